@@ -1,0 +1,15 @@
+# The two entry points of the README. Both run the (idempotent) setup first.
+.PHONY: setup demo test lint
+
+setup:
+	./scripts/setup.sh
+
+demo: setup
+	.venv/bin/huge train --env four_rooms --mode huge --feedback oracle --seed 0 \
+		--max-env-steps 40000 --stop-on-success --out runs/demo
+
+test: setup
+	./scripts/test.sh
+
+lint: setup
+	.venv/bin/ruff check . && .venv/bin/mypy

@@ -1,0 +1,91 @@
+"""The environments this project ships: Gymnasium ids, named layouts, and per-env HuGE defaults.
+
+The HuGE hyper-parameters that depend on the task (horizon, exploration length, label schedule)
+live here, next to the env, so the trainer's config has one place to take them from.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+
+from envs.layout import LayoutError, load_named_layout
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """How the CLI name of an env maps to a Gymnasium id, and its trainer defaults."""
+
+    name: str
+    gym_id: str
+    description: str
+    kwargs: dict[str, Any] = field(default_factory=dict)
+    train_defaults: dict[str, Any] = field(default_factory=dict)
+
+
+# Named 2-D layouts: the map is data (envs/layouts/*.txt), these are its units.
+FOUR_ROOMS_KWARGS = {"cell_size": 0.05, "step_size": 0.05, "success_threshold": 0.05, "max_episode_steps": 70}
+MAZE_KWARGS = {"cell_size": 1.0, "step_size": 0.25, "success_threshold": 0.5, "max_episode_steps": 250}
+
+ENVS: dict[str, EnvSpec] = {
+    "four_rooms": EnvSpec(
+        name="four_rooms",
+        gym_id="huge/FourRooms-v0",
+        description="2-D point, four rooms; start bottom-right, goal top-right, the long way round",
+        train_defaults={
+            "explore_steps": 15,
+            "label_every": 5,
+            "labels_per_batch": 5,
+            "label_last_steps": 10,
+        },
+    ),
+    "maze": EnvSpec(
+        name="maze",
+        gym_id="huge/Maze-v0",
+        description="2-D point in a 7x7-room maze; ~130 steps on the shortest path, horizon 250",
+        train_defaults={
+            "explore_steps": 20,
+            "label_every": 5,
+            "labels_per_batch": 5,
+            "label_last_steps": 50,
+        },
+    ),
+    "nav2d": EnvSpec(
+        name="nav2d",
+        gym_id="huge/Nav2D-v0",
+        description="2-D point on any ASCII map given with --layout FILE",
+        train_defaults={"explore_steps": 15, "label_every": 5, "labels_per_batch": 5, "label_last_steps": 10},
+    ),
+}
+
+
+def _make_named(layout_name: str, defaults: dict[str, Any]):
+    def factory(**kwargs):
+        from envs.nav2d import Nav2DEnv
+
+        return Nav2DEnv(load_named_layout(layout_name), **{**defaults, **kwargs})
+
+    return factory
+
+
+def register_all() -> None:
+    if "huge/Nav2D-v0" in gym.registry:
+        return
+    gym.register(id="huge/Nav2D-v0", entry_point="envs.nav2d:Nav2DEnv")
+    gym.register(id="huge/FourRooms-v0", entry_point=_make_named("four_rooms", FOUR_ROOMS_KWARGS))
+    gym.register(id="huge/Maze-v0", entry_point=_make_named("maze", MAZE_KWARGS))
+
+
+def make_env(name: str, *, layout: str | None = None, **kwargs) -> gym.Env:
+    """Make an env by its CLI name (``four_rooms``, ``maze``, ``nav2d``) and return the raw env."""
+    if name not in ENVS:
+        raise KeyError(f"unknown env {name!r}; expected one of: {', '.join(ENVS)}")
+    if name == "nav2d":
+        if layout is None:
+            raise LayoutError("env 'nav2d' needs a map: pass --layout FILE (an ASCII map)")
+        kwargs["layout"] = layout
+    elif layout is not None:
+        raise LayoutError(f"--layout is only for env 'nav2d'; {name!r} has its own map")
+    return gym.make(ENVS[name].gym_id, disable_env_checker=True, **kwargs).unwrapped

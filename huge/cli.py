@@ -1,0 +1,213 @@
+"""The ``huge`` command line: train, benchmark and inspect HuGE runs."""
+
+from __future__ import annotations
+
+import json
+import os
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+app = typer.Typer(help="HuGE Crowd: teach robots from crowdsourced human comparisons.",
+                  no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False)
+bench_app = typer.Typer(help="Benchmarks that record their figures in BENCHMARKS.md.", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+console = Console()
+err_console = Console(stderr=True)
+
+
+class EnvName(StrEnum):
+    four_rooms = "four_rooms"
+    maze = "maze"
+    nav2d = "nav2d"
+
+
+class ModeName(StrEnum):
+    huge = "huge"
+    oracle = "oracle"
+    uniform = "uniform"
+    gcsl = "gcsl"
+
+
+def fail(message: str, code: int = 2) -> None:
+    """A user error: one clear line on stderr, a non-zero exit, no traceback."""
+    err_console.print(f"[bold red]error:[/] {message}", highlight=False)
+    raise typer.Exit(code)
+
+
+def _parse_overrides(pairs: list[str]) -> dict[str, object]:
+    out: dict[str, object] = {}
+    for pair in pairs:
+        if "=" not in pair:
+            fail(f"--set expects KEY=VALUE (a TrainConfig field), got {pair!r}")
+        key, raw = pair.split("=", 1)
+        try:
+            out[key.strip().replace("-", "_")] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key.strip().replace("-", "_")] = raw
+    return out
+
+
+@app.command()
+def train(
+    env: Annotated[EnvName, typer.Option("--env", "-e", help="Environment.")] = EnvName.four_rooms,
+    mode: Annotated[ModeName, typer.Option("--mode", "-m", help="Breadcrumb selection.")] = ModeName.huge,
+    feedback: Annotated[str, typer.Option(help="oracle, or replay:FILE (labels JSONL).")] = "oracle",
+    seed: Annotated[int, typer.Option("--seed", "-s")] = 0,
+    max_env_steps: Annotated[int, typer.Option("--max-env-steps", "--steps", "-n", min=1,
+                                               help="Budget of real env steps.")] = 40_000,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Run folder (default runs/ENV-MODE-sSEED).")] = None,
+    stop_on_success: Annotated[bool, typer.Option("--stop-on-success/--no-stop-on-success",
+                                                  help="Stop once eval success stays >= 0.9.")] = False,
+    layout: Annotated[Path | None, typer.Option(help="ASCII map file for --env nav2d.")] = None,
+    noise: Annotated[float, typer.Option("--noise", "--noise-std", min=0.0,
+                                         help="Oracle label noise sigma (world units).")] = 0.0,
+    mistake_prob: Annotated[float, typer.Option(min=0.0, max=1.0)] = 0.0,
+    skip_prob: Annotated[float, typer.Option(min=0.0, max=1.0, help="'I don't know' rate.")] = 0.0,
+    config: Annotated[Path | None, typer.Option(help="YAML file of TrainConfig fields.")] = None,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="Override a TrainConfig field: KEY=VALUE.")] = None,
+    resume: Annotated[bool, typer.Option(help="Continue the run in --out from its checkpoint.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Train a goal-conditioned policy with HuGE (or a baseline mode) and write DIR/summary.json."""
+    from envs import LayoutError
+    from trainer.config import TrainConfig
+    from trainer.feedback import LabelFileError
+    from trainer.loop import ConfigError, HuGE, checkpoint_config
+
+    out_dir = out or Path("runs") / f"{env}-{mode}-s{seed}"
+    overrides: dict[str, object] = {}
+    if config is not None:
+        import yaml
+
+        if not config.exists():
+            fail(f"config file {config} does not exist")
+        loaded = yaml.safe_load(config.read_text()) or {}
+        if not isinstance(loaded, dict):
+            fail(f"config file {config} must hold a mapping of TrainConfig fields, found {type(loaded).__name__}")
+        overrides.update(loaded)
+    overrides.update(_parse_overrides(set_ or []))
+    layout_text = None
+    if layout is not None:
+        if not layout.exists():
+            fail(f"layout file {layout} does not exist")
+        layout_text = layout.read_text()
+    overrides.update(mode=str(mode), feedback=feedback, seed=seed, max_env_steps=max_env_steps,
+                     stop_on_success=stop_on_success, layout=layout_text, noise_std=noise,
+                     mistake_prob=mistake_prob, skip_prob=skip_prob)
+    try:
+        if resume:
+            saved = checkpoint_config(out_dir)
+            if saved is None:
+                fail(f"--resume: no checkpoint in {out_dir}; run without --resume first")
+            cfg = TrainConfig.from_dict({**saved, "max_env_steps": max_env_steps, "stop_on_success": stop_on_success})
+        else:
+            cfg = TrainConfig.for_env(str(env), **overrides)
+        run = HuGE(cfg, out_dir)
+        if resume:
+            run.load_checkpoint()
+    except (LayoutError, LabelFileError, ConfigError, KeyError, TypeError, ValueError) as exc:
+        fail(str(exc.args[0]) if exc.args else str(exc))
+        return
+
+    console.print(f"[bold]HuGE[/] {cfg.env} / mode [cyan]{cfg.mode}[/] / feedback {cfg.feedback if cfg.mode == 'huge' else '-'}"
+                  f" / seed {cfg.seed} -> {out_dir}")
+    summary = _train_with_progress(run, quiet)
+    _print_summary(summary, out_dir)
+
+
+def _train_with_progress(run, quiet: bool) -> dict:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    if quiet:
+        return run.train()
+    columns = [TextColumn("env steps"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TextColumn("{task.fields[status]}")]
+    with Progress(*columns, console=console, transient=False) as progress:
+        task = progress.add_task("train", total=run.cfg.max_env_steps, status="")
+
+        def update(p) -> None:
+            success = "-" if p.success_rate is None else f"{p.success_rate:.2f}"
+            dist = "-" if p.final_distance is None else f"{p.final_distance:.3f}"
+            progress.update(task, completed=min(p.env_steps, p.max_env_steps),
+                            status=f"ep {p.episode}  success {success}  dist {dist}  labels {p.labels}")
+
+        return run.train(on_progress=update)
+
+
+def _print_summary(s: dict, out_dir: Path) -> None:
+    table = Table(title="HuGE run", show_header=False)
+    rows = [
+        ("env / mode / seed", f"{s['env']} / {s['mode']} / {s['seed']}"),
+        ("solved (final eval >= 0.9)", "yes" if s["solved"] else "no"),
+        ("final success rate", f"{s['success_rate']:.2f}"),
+        ("final distance (mean)", f"{s['final_distance']:.3f}  (threshold {s['success_threshold']})"),
+        ("env steps", f"{s['env_steps']:,}"),
+        ("env steps to success", "never" if s["env_steps_to_success"] is None else f"{s['env_steps_to_success']:,}"),
+        ("labels used", f"{s['labels_used']:,}  (skipped {s['labels_skipped']})"),
+        ("wall-clock", f"{s['wall_seconds']:.1f} s"),
+        ("time spent", ", ".join(f"{k} {v:.1f}s" for k, v in s["time_breakdown_seconds"].items())),
+    ]
+    for key, value in rows:
+        table.add_row(key, value)
+    console.print(table)
+    plots = [p for p in ("curves.png", "heatmap.png") if (out_dir / p).exists()]
+    console.print(f"summary: {out_dir / 'summary.json'}   plots: {', '.join(str(out_dir / p) for p in plots)}")
+
+
+@app.command("envs")
+def list_envs() -> None:
+    """List the environments, their Gymnasium ids and horizons."""
+    from envs import ENVS
+
+    table = Table("name", "gymnasium id", "task")
+    for spec in ENVS.values():
+        table.add_row(spec.name, spec.gym_id, spec.description)
+    console.print(table)
+
+
+@bench_app.command("nav")
+def bench_nav(
+    env: Annotated[EnvName, typer.Option("--env", "-e")] = EnvName.four_rooms,
+    modes: Annotated[str, typer.Option(help="Comma-separated modes.")] = "huge,oracle,uniform,gcsl",
+    seeds: Annotated[str, typer.Option(help="Seeds: '0-4' or '0,1,2'.")] = "0-4",
+    max_env_steps: Annotated[int, typer.Option("--max-env-steps", "--steps", "-n", min=1)] = 40_000,
+    noise: Annotated[float, typer.Option("--noise", "--noise-std", min=0.0)] = 0.0,
+    jobs: Annotated[int, typer.Option(min=1, help="Runs side by side (one torch thread each).")] = 2,
+    stop_on_success: Annotated[bool, typer.Option("--stop-on-success/--no-stop-on-success")] = True,
+    out: Annotated[Path, typer.Option("--out", "-o")] = Path("runs/bench"),
+    benchmarks_file: Annotated[Path, typer.Option(help="Markdown file to record the table in.")] = Path("BENCHMARKS.md"),
+    set_: Annotated[list[str] | None, typer.Option("--set", help="TrainConfig override KEY=VALUE for every run.")] = None,
+) -> None:
+    """Run modes x seeds side by side; write the paper-style table to BENCHMARKS.md and a PNG of the curves."""
+    from trainer.bench import run_nav_bench
+
+    try:
+        seed_list = _parse_seeds(seeds)
+        mode_list = [ModeName(m.strip()).value for m in modes.split(",") if m.strip()]
+    except ValueError as exc:
+        fail(f"{exc}; modes are {', '.join(m.value for m in ModeName)}, seeds like '0-4' or '0,2'")
+        return
+    run_nav_bench(env=str(env), modes=mode_list, seeds=seed_list, max_env_steps=max_env_steps, noise=noise,
+                  jobs=jobs, stop_on_success=stop_on_success, out=out, benchmarks_file=benchmarks_file,
+                  overrides=_parse_overrides(set_ or []), console=console)
+
+
+def _parse_seeds(text: str) -> list[int]:
+    if "-" in text and "," not in text:
+        lo, hi = text.split("-")
+        return list(range(int(lo), int(hi) + 1))
+    return [int(s) for s in text.split(",") if s.strip()]
+
+
+def main() -> None:  # pragma: no cover - console-script entry
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

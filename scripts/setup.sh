@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# One-time (idempotent) setup of a fresh machine: a virtualenv in .venv with the project installed.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3.11}
+command -v "$PY" >/dev/null 2>&1 || PY=python3
+if [ ! -x .venv/bin/python ]; then
+    "$PY" -m venv .venv
+fi
+stamp=.venv/.huge-setup-stamp
+if [ -f "$stamp" ] && [ "$stamp" -nt pyproject.toml ] && [ "$stamp" -nt scripts/setup.sh ]; then
+    exit 0
+fi
+.venv/bin/python -m pip install --quiet --upgrade pip
+# torch first and pinned: the CPU wheel of 2.13.0 lies on disk; anything else pulls a CUDA build.
+.venv/bin/python -m pip install --quiet "torch==2.13.0"
+.venv/bin/python -m pip install --quiet -e ".[dev]"
+touch "$stamp"
+echo "setup done: .venv ready (activate with 'source .venv/bin/activate')"

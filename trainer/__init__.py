@@ -1,0 +1,1 @@
+"""The HuGE trainer: exploration guided by a learned goal selector, GCSL policy learning."""

@@ -1,0 +1,123 @@
+"""One typed experiment config for the trainer. Per-env defaults come from ``envs.registry``."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from envs.registry import ENVS
+from trainer.breadcrumbs import Mode
+
+
+@dataclass
+class TrainConfig:
+    # ---- what to run --------------------------------------------------------------------------
+    env: str = "four_rooms"
+    """CLI name of the env (four_rooms, maze, nav2d)."""
+    layout: str | None = None
+    """ASCII map text for env nav2d."""
+    mode: Mode = Mode.HUGE
+    """huge (learned goal selector), oracle (true distance), uniform (least visited), gcsl (true goal)."""
+    feedback: str = "oracle"
+    """oracle (synthetic human) or replay:FILE (a labels JSONL file). Used in mode huge only."""
+    seed: int = 0
+    max_env_steps: int = 50_000
+    """Budget of real environment steps for exploration (evaluation steps are not counted)."""
+    stop_on_success: bool = False
+    """Stop once evaluation success stays >= success_rate_target for success_patience evaluations."""
+    success_rate_target: float = 0.9
+    success_patience: int = 2
+
+    # ---- exploration (Algorithm 2) --------------------------------------------------------------
+    horizon: int | None = None
+    """Episode length cap; None takes the env's max_episode_steps."""
+    explore_steps: int = 15
+    """Random actions after the policy phase (paper: 'Execute pi_random for H timesteps')."""
+    sticky_prob: float = 0.5
+    """Probability that a random exploration action repeats the previous one."""
+    random_episodes: int = 10
+    """The first episodes act at random only, to fill the buffer."""
+    frontier_start: int | None = None
+    """Optional frontier schedule: policy phase <= frontier - explore_steps; None = horizon."""
+    frontier_rate: int = 0
+    frontier_every: int = 100
+    stuck_window: int = 3
+    """Steps over which 'not moving' means stuck (switch to random exploration)."""
+    stuck_threshold: float | None = None
+    """None takes the env's stuck_threshold."""
+
+    # ---- breadcrumbs (paper eq. 3) ---------------------------------------------------------------
+    temperature: float = 1.0
+    """Softmax temperature over -f(s, g); 0 takes the argmin."""
+    num_candidates: int = 500
+    candidate_trajectories: int = 200
+    """Candidates come from the states of this many newest trajectories."""
+    true_goal_prob: float = 0.1
+    """Probability of commanding the true goal instead of a breadcrumb."""
+
+    # ---- policy (GCSL) -------------------------------------------------------------------------
+    policy_hidden: tuple[int, ...] = (256, 256)
+    policy_fourier: bool = True
+    policy_fourier_scale: float = 1.0
+    policy_lr: float = 5e-4
+    policy_batch: int = 100
+    policy_updates_per_episode: int = 50
+    grad_clip: float = 5.0
+    buffer_trajectories: int = 20_000
+
+    # ---- goal selector (Bradley-Terry) and feedback ---------------------------------------------
+    selector_hidden: tuple[int, ...] = (128, 128)
+    selector_fourier: bool = True
+    selector_fourier_scale: float = 1.0
+    selector_lr: float = 1e-3
+    selector_batch: int = 64
+    selector_steps: int = 100
+    """Gradient steps per goal-selector update (warm-started)."""
+    holdout_fraction: float = 0.2
+    label_every: int = 5
+    """Episodes between label batches."""
+    labels_per_batch: int = 5
+    label_last_steps: int = 10
+    """Pairs come from the last k steps ..."""
+    label_last_trajectories: int = 20
+    """... of the last m trajectories."""
+    noise_std: float = 0.0
+    """Oracle: Gaussian noise on each distance (world units)."""
+    mistake_prob: float = 0.0
+    skip_prob: float = 0.0
+
+    # ---- evaluation, logging, checkpoints ---------------------------------------------------------
+    eval_every: int = 10
+    eval_episodes: int = 10
+    final_eval_episodes: int = 20
+    checkpoint_every: int = 50
+    device: str = "auto"
+    threads: int = 1
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def for_env(cls, env: str, **overrides: Any) -> TrainConfig:
+        """Field defaults, then the env's defaults (envs.registry), then explicit overrides."""
+        if env not in ENVS:
+            raise KeyError(f"unknown env {env!r}; expected one of: {', '.join(ENVS)}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(overrides) - names)
+        if unknown:
+            raise KeyError(f"unknown config field(s): {', '.join(unknown)}")
+        values = {**ENVS[env].train_defaults, **{k: v for k, v in overrides.items() if v is not None}}
+        values["mode"] = Mode(values.get("mode", Mode.HUGE))
+        return cls(env=env, **values)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["mode"] = str(self.mode)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        d = dict(d)
+        d["mode"] = Mode(d["mode"])
+        for key in ("policy_hidden", "selector_hidden"):
+            d[key] = tuple(d[key])
+        return cls(**d)

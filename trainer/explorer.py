@@ -1,0 +1,75 @@
+"""One exploration episode (paper Algorithm 2): go to the breadcrumb, then explore at random."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from trainer.policy import GoalConditionedPolicy
+from trainer.types import Trajectory
+
+
+def is_stuck(states: list[np.ndarray], window: int, threshold: float) -> bool:
+    """True when the newest state is within ``threshold`` of each of the ``window`` states before it.
+
+    The test is one Euclidean norm per step (the reference code took a single matrix norm over
+    the whole window, which hides a single large move among many small ones).
+    """
+    if len(states) <= window:
+        return False
+    newest = states[-1]
+    return all(np.linalg.norm(newest - states[-1 - j]) < threshold for j in range(1, window + 1))
+
+
+class Explorer:
+    """Runs the policy toward a breadcrumb until reached / stuck / budget, then random actions."""
+
+    def __init__(self, env, *, explore_steps: int, sticky_prob: float, stuck_window: int,
+                 stuck_threshold: float, reach_threshold: float):
+        self.env = env
+        self.explore_steps = explore_steps
+        self.sticky_prob = sticky_prob
+        self.stuck_window = stuck_window
+        self.stuck_threshold = stuck_threshold
+        self.reach_threshold = reach_threshold
+
+    def rollout(self, obs: dict, policy: GoalConditionedPolicy | None, breadcrumb: np.ndarray, *,
+                policy_budget: int, rng: np.random.Generator) -> Trajectory:
+        """Starts from ``obs`` of a freshly reset env. policy=None: random for the whole budget."""
+        env = self.env
+        goal = obs["desired_goal"]
+        states = [obs["observation"]]
+        actions: list[int] = []
+        reached = stuck = False
+        if policy is not None:
+            while len(actions) < policy_budget:
+                actions.append(policy.act(states[-1], breadcrumb, rng))
+                obs, *_ = env.step(actions[-1])
+                states.append(obs["observation"])
+                if np.linalg.norm(obs["achieved_goal"] - breadcrumb) < self.reach_threshold:
+                    reached = True
+                    break
+                if is_stuck(states, self.stuck_window, self.stuck_threshold):
+                    # drop the redundant stuck steps; keep the true current state as the last one
+                    stuck = True
+                    del actions[-self.stuck_window :]
+                    del states[-self.stuck_window :]
+                    states[-1] = obs["observation"]
+                    break
+        policy_steps = len(actions)
+        random_steps = self.explore_steps if policy is not None else policy_budget
+        action = int(rng.integers(env.action_space.n))
+        for _ in range(random_steps):
+            if rng.random() >= self.sticky_prob:
+                action = int(rng.integers(env.action_space.n))
+            obs, *_ = env.step(action)
+            actions.append(action)
+            states.append(obs["observation"])
+        return Trajectory(
+            states=np.asarray(states, np.float32),
+            actions=np.asarray(actions, np.int64),
+            breadcrumb=np.asarray(breadcrumb, np.float32),
+            goal=np.asarray(goal, np.float32),
+            policy_steps=policy_steps,
+            reached_breadcrumb=reached,
+            stuck=stuck,
+        )

@@ -1,0 +1,106 @@
+"""The goal selector f(s, g): a learned "distance to goal", fitted to comparisons (Bradley-Terry)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from huge.wire import Choice
+from trainer.networks import MLP
+from trainer.types import Label
+
+
+def bradley_terry_loss(f_left: torch.Tensor, f_right: torch.Tensor, right_closer: torch.Tensor) -> torch.Tensor:
+    """-log P(answer), with P(left closer) = exp(-f_left) / (exp(-f_left) + exp(-f_right)).
+
+    f_* are distances (B,), lower = closer; right_closer is (B,) long, 1 when "right" was chosen.
+    """
+    logits = torch.stack([-f_left, -f_right], dim=1)  # (B, 2)
+    return nn.functional.cross_entropy(logits, right_closer)
+
+
+class GoalSelector:
+    """Keeps the labelled pairs and trains f on them; ``distances`` scores candidate breadcrumbs."""
+
+    def __init__(self, state_low, state_high, goal_low, goal_high, *, hidden=(128, 128), fourier=True,
+                 fourier_scale=1.0, lr=1e-3, grad_clip=5.0, batch_size=64, steps_per_update=100,
+                 holdout_fraction=0.2, device: torch.device):
+        low = np.concatenate([state_low, goal_low])
+        high = np.concatenate([state_high, goal_high])
+        self.net = MLP(low, high, 1, tuple(hidden), fourier, fourier_scale).to(device)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=lr)
+        self.grad_clip = grad_clip
+        self.batch_size = batch_size
+        self.steps_per_update = steps_per_update
+        self.holdout_fraction = holdout_fraction
+        self.device = device
+        # labelled pairs: (left, right, goal, right_closer, held_out)
+        self.pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray, int, bool]] = []
+        self.skipped = 0
+
+    @property
+    def num_labels(self) -> int:
+        """Answered (left/right) labels held, training and held-out together."""
+        return len(self.pairs)
+
+    def add(self, labels: list[Label], rng: np.random.Generator) -> None:
+        for label in labels:
+            if label.choice == Choice.UNKNOWN:
+                self.skipped += 1
+                continue
+            held_out = bool(rng.random() < self.holdout_fraction)
+            self.pairs.append((label.left_state, label.right_state, label.goal,
+                               int(label.choice == Choice.RIGHT), held_out))
+
+    def distances(self, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """f(s, g) for states (N, state_dim) and one goal: (N,). Lower means closer."""
+        goals = np.broadcast_to(np.asarray(goal, np.float32), (len(states), len(goal)))
+        x = torch.as_tensor(np.concatenate([states, goals], axis=1), dtype=torch.float32, device=self.device)
+        with torch.inference_mode():
+            return self.net(x)[:, 0].cpu().numpy()
+
+    def _tensors(self, held_out: bool):
+        rows = [p for p in self.pairs if p[4] == held_out]
+        if not rows:
+            return None
+        left, right, goal, y, _ = zip(*rows, strict=True)
+        as_t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=self.device)  # noqa: E731
+        return as_t(left), as_t(right), as_t(goal), torch.as_tensor(y, device=self.device)
+
+    def _f(self, states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([states, goals], dim=1))[:, 0]
+
+    def update(self, rng: np.random.Generator) -> dict[str, float]:
+        """Warm-started training on all training pairs; returns loss and held-out accuracy."""
+        train = self._tensors(held_out=False)
+        if train is None:
+            return {}
+        left, right, goal, y = train
+        losses = []
+        for _ in range(self.steps_per_update):
+            idx = torch.as_tensor(rng.integers(0, len(y), size=min(self.batch_size, len(y))), device=self.device)
+            loss = bradley_terry_loss(self._f(left[idx], goal[idx]), self._f(right[idx], goal[idx]), y[idx])
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(self.net.parameters(), self.grad_clip)
+            self.optimizer.step()
+            losses.append(float(loss.detach()))
+        metrics = {"loss": float(np.mean(losses))}
+        held = self._tensors(held_out=True)
+        if held is not None:
+            with torch.inference_mode():
+                h_left, h_right, h_goal, h_y = held
+                pred = (self._f(h_right, h_goal) < self._f(h_left, h_goal)).long()
+                metrics["accuracy"] = float((pred == h_y).float().mean())
+        return metrics
+
+    def state_dict(self) -> dict:
+        return {"net": self.net.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "pairs": list(self.pairs), "skipped": self.skipped}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.net.load_state_dict(state["net"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.pairs = list(state["pairs"])
+        self.skipped = state["skipped"]

@@ -1,0 +1,353 @@
+"""The HuGE training loop (paper Algorithms 1 and 2), one linear function in ``HuGE.train``.
+
+Read ``train`` next to the paper: sample goal, pick breadcrumb, explore, relabel + train the
+policy, collect feedback, train the goal selector. Everything else in this file is wiring,
+evaluation and bookkeeping.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from envs import make_env
+from trainer.breadcrumbs import BreadcrumbSampler, Mode
+from trainer.buffer import ReplayBuffer
+from trainer.config import TrainConfig
+from trainer.evaluate import EvalResult, evaluate
+from trainer.explorer import Explorer
+from trainer.feedback import FeedbackSource, OracleFeedback, ReplayFeedback
+from trainer.goal_selector import GoalSelector
+from trainer.metrics import MetricsLogger
+from trainer.policy import GoalConditionedPolicy
+from trainer.types import Label, Query
+
+log = logging.getLogger(__name__)
+CHECKPOINT = "checkpoint.pt"
+
+
+class ConfigError(ValueError):
+    """A config the trainer cannot run, with what was expected."""
+
+
+@dataclass
+class Progress:
+    env_steps: int
+    max_env_steps: int
+    episode: int
+    success_rate: float | None
+    final_distance: float | None
+    labels: int
+
+
+@dataclass
+class Counters:
+    episode: int = 0
+    env_steps: int = 0
+    eval_env_steps: int = 0
+    labels_used: int = 0  # every answer received, "I don't know" included (the humans' effort)
+    labels_requested: int = 0
+    queries_made: int = 0
+    wall_seconds: float = 0.0
+    env_steps_to_success: int | None = None
+    labels_to_success: int | None = None
+    seconds_to_success: float | None = None
+    success_streak: int = 0
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+class HuGE:
+    """Owns the env, the components and the counters of one training run."""
+
+    def __init__(self, config: TrainConfig, out_dir: Path):
+        self.cfg = cfg = config
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        self.device = resolve_device(cfg.device)
+        self.rng = np.random.default_rng(cfg.seed)
+
+        self.env = make_env(cfg.env, layout=cfg.layout)
+        env = self.env
+        self.horizon = int(cfg.horizon or env.max_episode_steps)
+        space = env.observation_space
+        s_low, s_high = space["observation"].low, space["observation"].high
+        g_low, g_high = space["desired_goal"].low, space["desired_goal"].high
+        stuck_threshold = cfg.stuck_threshold if cfg.stuck_threshold is not None else env.stuck_threshold
+
+        self.buffer = ReplayBuffer(cfg.buffer_trajectories, self.horizon, len(s_low), len(g_low),
+                                   env.achieved_goal, visit_bin=2 * stuck_threshold)
+        self.policy = GoalConditionedPolicy(
+            s_low, s_high, g_low, g_high, env.action_space.n, hidden=cfg.policy_hidden,
+            fourier=cfg.policy_fourier, fourier_scale=cfg.policy_fourier_scale, lr=cfg.policy_lr,
+            grad_clip=cfg.grad_clip, device=self.device)
+        self.goal_selector = GoalSelector(
+            s_low, s_high, g_low, g_high, hidden=cfg.selector_hidden, fourier=cfg.selector_fourier,
+            fourier_scale=cfg.selector_fourier_scale, lr=cfg.selector_lr, grad_clip=cfg.grad_clip,
+            batch_size=cfg.selector_batch, steps_per_update=cfg.selector_steps,
+            holdout_fraction=cfg.holdout_fraction, device=self.device)
+        self.sampler = BreadcrumbSampler(cfg.mode, temperature=cfg.temperature,
+                                         true_goal_prob=cfg.true_goal_prob, achieved_goal=env.achieved_goal)
+        self.explorer = Explorer(env, explore_steps=cfg.explore_steps, sticky_prob=cfg.sticky_prob,
+                                 stuck_window=cfg.stuck_window, stuck_threshold=stuck_threshold,
+                                 reach_threshold=env.success_threshold)
+        self.feedback = self._make_feedback() if cfg.mode == Mode.HUGE else None
+        self.counters = Counters()
+        self.history: list[dict[str, Any]] = []
+        self.breadcrumbs: list[np.ndarray] = []
+        self.last_eval: EvalResult | None = None
+        self._recent: dict[str, list[float]] = {"policy_loss": [], "reached": [], "stuck": [], "crumb_dist": []}
+        self._selector_metrics: dict[str, float] = {}
+        self.metrics = MetricsLogger(self.out_dir)
+
+    def _make_feedback(self) -> FeedbackSource:
+        cfg, env = self.cfg, self.env
+        if cfg.feedback == "oracle":
+            return OracleFeedback(env, noise_std=cfg.noise_std, mistake_prob=cfg.mistake_prob,
+                                  skip_prob=cfg.skip_prob, seed=cfg.seed + 7919)
+        if cfg.feedback.startswith("replay:"):
+            space = env.observation_space
+            return ReplayFeedback(cfg.feedback.removeprefix("replay:"), state_dim=space["observation"].shape[0],
+                                  goal_dim=space["desired_goal"].shape[0])
+        raise ConfigError(f"unknown feedback {cfg.feedback!r}; expected 'oracle' or 'replay:FILE'")
+
+    # =============================================================================================
+    def train(self, on_progress: Callable[[Progress], None] | None = None) -> dict[str, Any]:
+        """Run HuGE until the env-step budget is spent (or success, with stop_on_success)."""
+        cfg, env, rng, c = self.cfg, self.env, self.rng, self.counters
+        started = time.perf_counter() - c.wall_seconds
+        while c.env_steps < cfg.max_env_steps and not self._should_stop():
+            # ---- Algorithm 1, line 4: sample the task's goal g ~ p(g) ----------------------------
+            with self._timed("rollout"):
+                obs, _ = env.reset(seed=int(rng.integers(2**31)))
+                goal = self.goal = obs["desired_goal"]
+                random_phase = c.episode < cfg.random_episodes
+
+            # ---- Algorithm 2, line 2: pick a breadcrumb g_b among visited states ------------------
+            with self._timed("breadcrumbs"):
+                breadcrumb = goal if random_phase else self.sampler.sample(
+                    goal, self._candidates(), self._score, rng)
+                self.breadcrumbs.append(np.asarray(breadcrumb))
+
+            # ---- Algorithm 2, lines 4-9: go to g_b (until reached / stuck), then explore at random
+            with self._timed("rollout"):
+                trajectory = self.explorer.rollout(
+                    obs, None if random_phase else self.policy, breadcrumb,
+                    policy_budget=self._policy_budget(), rng=rng)
+                self.buffer.add(trajectory)  # relabelled in hindsight when sampled
+                c.env_steps += trajectory.length
+                c.episode += 1
+                self._track_exploration(trajectory, goal)
+
+            # ---- Algorithm 1, line 7: GCSL policy update on hindsight-relabelled data -------------
+            with self._timed("policy_update"):
+                for _ in range(cfg.policy_updates_per_episode):
+                    self._recent["policy_loss"].append(self.policy.update(self.buffer.sample(cfg.policy_batch, rng)))
+
+            # ---- Algorithm 1, lines 8-9: collect comparisons, train the goal selector -------------
+            if self.feedback is not None and c.episode % cfg.label_every == 0:
+                with self._timed("feedback"):
+                    labels = self.feedback.request(self._make_queries())
+                with self._timed("goal_selector_update"):
+                    self._ingest(labels)
+
+            if c.episode % cfg.eval_every == 0:
+                c.wall_seconds = time.perf_counter() - started
+                with self._timed("eval"):
+                    self._evaluate()
+            if c.episode % cfg.checkpoint_every == 0:
+                c.wall_seconds = time.perf_counter() - started
+                with self._timed("checkpoint"):
+                    self.save_checkpoint()
+            if on_progress is not None:
+                on_progress(self._progress())
+
+        c.wall_seconds = time.perf_counter() - started
+        self.save_checkpoint()
+        return self.finish()
+
+    # =============================================================================================
+    def _candidates(self) -> np.ndarray:
+        states = self.buffer.recent_states(self.cfg.candidate_trajectories)
+        if len(states) > self.cfg.num_candidates:
+            states = states[self.rng.choice(len(states), self.cfg.num_candidates, replace=False)]
+        return states
+
+    def _score(self, candidates: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        mode = self.cfg.mode
+        if mode == Mode.HUGE:
+            return self.goal_selector.distances(candidates, goal)
+        if mode == Mode.ORACLE:
+            return self.env.goal_distances(candidates, goal)
+        return self.buffer.visit_counts(self.env.achieved_goal(candidates)).astype(np.float64)
+
+    def _policy_budget(self) -> int:
+        cfg = self.cfg
+        frontier = self.horizon
+        if cfg.frontier_start is not None:
+            frontier = min(self.horizon, cfg.frontier_start + cfg.frontier_rate * (self.counters.episode // cfg.frontier_every))
+        return max(frontier - cfg.explore_steps, 1)
+
+    def _make_queries(self) -> list[Query]:
+        """K random pairs from the last k steps of the last m trajectories, against the task goal."""
+        cfg, rng = self.cfg, self.rng
+        pool = self.buffer.recent_states(cfg.label_last_trajectories, cfg.label_last_steps)
+        goal = np.asarray(self.goal, np.float32)
+        queries = []
+        for _ in range(cfg.labels_per_batch if len(pool) >= 2 else 0):
+            i, j = rng.choice(len(pool), size=2, replace=False)
+            queries.append(Query(str(uuid.UUID(int=int(rng.integers(2**63)) << 64 | self.counters.queries_made)),
+                                 pool[i].copy(), pool[j].copy(), goal))
+            self.counters.queries_made += 1
+        self.counters.labels_requested += len(queries)
+        return queries
+
+    def _ingest(self, labels: list[Label]) -> None:
+        if not labels:
+            return
+        self.counters.labels_used += len(labels)
+        self.goal_selector.add(labels, self.rng)
+        if self.goal_selector.num_labels:
+            self._selector_metrics = self.goal_selector.update(self.rng)
+
+    def _track_exploration(self, trajectory, goal) -> None:
+        r = self._recent
+        r["reached"].append(float(trajectory.reached_breadcrumb))
+        r["stuck"].append(float(trajectory.stuck))
+        r["crumb_dist"].append(self.env.goal_distance(trajectory.breadcrumb, goal))
+
+    def _evaluate(self) -> None:
+        cfg, c = self.cfg, self.counters
+        result = evaluate(self.env, self.policy, episodes=cfg.eval_episodes, horizon=self.horizon,
+                          seed=10_000_019 * (cfg.seed + 1), reach_threshold=self.env.success_threshold)
+        c.eval_env_steps += result.env_steps
+        self.last_eval = result
+        passed = result.success_rate >= cfg.success_rate_target
+        c.success_streak = c.success_streak + 1 if passed else 0
+        if passed and c.env_steps_to_success is None:
+            c.env_steps_to_success = c.env_steps
+            c.labels_to_success = c.labels_used
+            c.seconds_to_success = round(c.wall_seconds, 2)
+        mean = lambda k: float(np.mean(self._recent[k])) if self._recent[k] else None  # noqa: E731
+        row = {
+            "time/env_steps": c.env_steps, "time/episodes": c.episode, "time/wall_seconds": round(c.wall_seconds, 3),
+            "eval/success_rate": result.success_rate, "eval/final_distance": result.final_distance,
+            "eval/final_distance_median": result.final_distance_median,
+            "labels/used": c.labels_used, "labels/answered": self.goal_selector.num_labels,
+            "labels/skipped": self.goal_selector.skipped,
+            "goal_selector/accuracy": self._selector_metrics.get("accuracy"),
+            "losses/goal_selector": self._selector_metrics.get("loss"),
+            "losses/policy": mean("policy_loss"), "explore/reached_breadcrumb": mean("reached"),
+            "explore/stuck": mean("stuck"), "explore/breadcrumb_distance": mean("crumb_dist"),
+        }
+        self.history.append(row)
+        self.metrics.eval_row(row)
+        for values in self._recent.values():
+            values.clear()
+
+    def _should_stop(self) -> bool:
+        return self.cfg.stop_on_success and self.counters.success_streak >= self.cfg.success_patience
+
+    def _progress(self) -> Progress:
+        e = self.last_eval
+        return Progress(self.counters.env_steps, self.cfg.max_env_steps, self.counters.episode,
+                        e.success_rate if e else None, e.final_distance if e else None, self.counters.labels_used)
+
+    class _Timer:
+        def __init__(self, timings: dict[str, float], key: str):
+            self.timings, self.key = timings, key
+
+        def __enter__(self):
+            self.t0 = time.perf_counter()
+
+        def __exit__(self, *exc):
+            self.timings[self.key] = self.timings.get(self.key, 0.0) + time.perf_counter() - self.t0
+
+    def _timed(self, key: str) -> HuGE._Timer:
+        return HuGE._Timer(self.counters.timings, key)
+
+    # ---- end of run -----------------------------------------------------------------------------
+    def finish(self) -> dict[str, Any]:
+        """Final evaluation on fresh episodes, summary.json and plots."""
+        cfg, c = self.cfg, self.counters
+        final = evaluate(self.env, self.policy, episodes=cfg.final_eval_episodes, horizon=self.horizon,
+                         seed=20_000_003 * (cfg.seed + 1), reach_threshold=self.env.success_threshold)
+        summary = {
+            "env": cfg.env, "mode": str(cfg.mode), "seed": cfg.seed, "feedback": cfg.feedback if self.feedback else None,
+            "noise_std": cfg.noise_std,
+            "success_rate": final.success_rate, "final_distance": final.final_distance,
+            "final_distance_median": final.final_distance_median,
+            "solved": final.success_rate >= cfg.success_rate_target,
+            "env_steps": c.env_steps, "episodes": c.episode, "eval_env_steps": c.eval_env_steps,
+            "env_steps_to_success": c.env_steps_to_success, "labels_to_success": c.labels_to_success,
+            "seconds_to_success": c.seconds_to_success,
+            "labels_used": c.labels_used, "labels_answered": self.goal_selector.num_labels,
+            "labels_skipped": self.goal_selector.skipped, "labels_requested": c.labels_requested,
+            "wall_seconds": round(c.wall_seconds, 2),
+            "time_breakdown_seconds": {k: round(v, 2) for k, v in sorted(c.timings.items())},
+            "success_threshold": self.env.success_threshold, "max_env_steps": cfg.max_env_steps,
+            "device": str(self.device),
+        }
+        (self.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        self.metrics.close()
+        from trainer import plots
+
+        plots.write_run_plots(self)
+        return summary
+
+    # ---- checkpoints ----------------------------------------------------------------------------
+    def save_checkpoint(self) -> None:
+        state = {
+            "config": self.cfg.to_dict(),
+            "counters": self.counters.__dict__.copy(),
+            "rng": self.rng.bit_generator.state,
+            "policy": self.policy.state_dict(),
+            "goal_selector": self.goal_selector.state_dict(),
+            "buffer": self.buffer.state_dict(),
+            "feedback": self.feedback.state_dict() if self.feedback else {},
+            "history": self.history,
+            "breadcrumbs": self.breadcrumbs,
+            "selector_metrics": self._selector_metrics,
+            "recent": self._recent,
+        }
+        tmp = self.out_dir / (CHECKPOINT + ".tmp")
+        torch.save(state, tmp)
+        tmp.replace(self.out_dir / CHECKPOINT)
+
+    def load_checkpoint(self) -> None:
+        state = torch.load(self.out_dir / CHECKPOINT, weights_only=False, map_location=self.device)
+        self.counters = Counters(**state["counters"])
+        self.rng.bit_generator.state = state["rng"]
+        self.policy.load_state_dict(state["policy"])
+        self.goal_selector.load_state_dict(state["goal_selector"])
+        self.buffer.load_state_dict(state["buffer"])
+        if self.feedback is not None:
+            self.feedback.load_state_dict(state["feedback"])
+        self.history = state["history"]
+        self.breadcrumbs = state["breadcrumbs"]
+        self._selector_metrics = state["selector_metrics"]
+        self._recent = state["recent"]
+        self.metrics.rewrite(self.history)  # drop rows logged after this checkpoint
+
+
+def checkpoint_config(out_dir: Path) -> dict[str, Any] | None:
+    path = Path(out_dir) / CHECKPOINT
+    if not path.exists():
+        return None
+    return torch.load(path, weights_only=False, map_location="cpu")["config"]

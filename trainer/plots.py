@@ -1,0 +1,88 @@
+"""PNG plots of a run: learning curves, and for 2-D maps the goal-selector heat map."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from trainer.breadcrumbs import Mode  # noqa: E402
+
+if TYPE_CHECKING:
+    from trainer.loop import HuGE
+
+
+def write_run_plots(run: HuGE) -> None:
+    plot_curves({f"{run.cfg.mode} seed {run.cfg.seed}": run.history}, run.out_dir / "curves.png",
+                title=f"{run.cfg.env}: {run.cfg.mode}")
+    if hasattr(run.env, "world"):
+        plot_heatmap(run, run.out_dir / "heatmap.png")
+
+
+def plot_curves(runs: dict[str, list[dict]], path: Path, *, title: str, threshold: float | None = None) -> None:
+    """Success rate and final distance against env steps, one line per run."""
+    fig, (ax_s, ax_d) = plt.subplots(1, 2, figsize=(11, 4))
+    for name, rows in runs.items():
+        if not rows:
+            continue
+        steps = [r["time/env_steps"] for r in rows]
+        ax_s.plot(steps, [r["eval/success_rate"] for r in rows], label=name, lw=1.4)
+        ax_d.plot(steps, [r["eval/final_distance"] for r in rows], label=name, lw=1.4)
+    ax_s.set(xlabel="env steps", ylabel="eval success rate", ylim=(-0.03, 1.03), title=f"{title}: success")
+    ax_d.set(xlabel="env steps", ylabel="final distance to goal (mean)", title=f"{title}: distance")
+    if threshold is not None:
+        ax_d.axhline(threshold, color="gray", ls="--", lw=1, label="success threshold")
+    ax_d.set_yscale("symlog", linthresh=0.05)
+    for ax in (ax_s, ax_d):
+        ax.grid(alpha=0.3)
+    handles, labels = ax_s.get_legend_handles_labels()
+    if len(labels) <= 12:
+        ax_d.legend(fontsize=8, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_heatmap(run: HuGE, path: Path, resolution: int = 120) -> None:
+    """f(s, g) over the map (goal selector; true distance for oracle), visited states, breadcrumbs."""
+    env, world = run.env, run.env.world
+    x_max, y_max = world.extent
+    xs = np.linspace(0, x_max, resolution)
+    ys = np.linspace(0, y_max, int(resolution * y_max / x_max))
+    grid = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2).astype(np.float32)
+    goal = np.asarray(getattr(run, "goal", world.goal_position), np.float32)
+    if run.cfg.mode == Mode.HUGE:
+        values, label = run.goal_selector.distances(grid, goal), "goal selector f(s, g) (lower = closer)"
+    else:
+        values, label = env.goal_distances(grid, goal), "true shaped distance (this mode learns no selector)"
+    values = np.where(world.is_free(grid), values, np.nan).reshape(len(ys), len(xs))
+
+    fig, ax = plt.subplots(figsize=(6.2, 5.4))
+    mesh = ax.pcolormesh(xs, ys, values, cmap="viridis_r", shading="auto")
+    fig.colorbar(mesh, ax=ax, label=label, shrink=0.85)
+    walls = np.where(world.walls[::-1], 1.0, np.nan)
+    ax.imshow(walls, extent=(0, x_max, 0, y_max), origin="lower", cmap="Greys", vmin=0, vmax=1.2,
+              interpolation="nearest", zorder=2)
+    visited = run.buffer.recent_states(run.buffer.size)
+    if len(visited):
+        pick = np.random.default_rng(0).choice(len(visited), size=min(4000, len(visited)), replace=False)
+        ax.scatter(visited[pick, 0], visited[pick, 1], s=1.5, c="white", alpha=0.35, lw=0, zorder=3,
+                   label="visited states")
+    crumbs = np.asarray(run.breadcrumbs[run.cfg.random_episodes:][-150:])
+    if len(crumbs):
+        ax.scatter(crumbs[:, 0], crumbs[:, 1], s=14, marker="x", c="orange", lw=1, zorder=4,
+                   label="breadcrumbs (last 150)")
+    start = world.start_position
+    ax.scatter([start[0]], [start[1]], s=90, c="royalblue", edgecolors="white", zorder=5, label="start")
+    ax.scatter([goal[0]], [goal[1]], s=140, marker="*", c="limegreen", edgecolors="black", zorder=5, label="goal")
+    ax.set(xlim=(0, x_max), ylim=(0, y_max), aspect="equal", xlabel="x", ylabel="y",
+           title=f"{run.cfg.env} / {run.cfg.mode}: {run.counters.env_steps} env steps, {run.counters.labels_used} labels")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=4, fontsize=7, frameon=False)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,56 @@
+"""Typed containers that travel between the trainer's components."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from huge.wire import Choice
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """One exploration episode as it is stored."""
+
+    states: np.ndarray  # (L + 1, state_dim) float32
+    actions: np.ndarray  # (L,) int64
+    breadcrumb: np.ndarray  # (goal_dim,) the goal the policy was commanded
+    goal: np.ndarray  # (goal_dim,) the task's true goal
+    policy_steps: int  # steps taken by the policy before random exploration
+    reached_breadcrumb: bool
+    stuck: bool
+
+    @property
+    def length(self) -> int:
+        return int(len(self.actions))
+
+
+@dataclass(frozen=True)
+class PolicyBatch:
+    """Hindsight-relabelled samples for GCSL: act like a[t1] to reach the state at t2 > t1."""
+
+    observations: np.ndarray  # (B, state_dim)
+    goals: np.ndarray  # (B, goal_dim)
+    actions: np.ndarray  # (B,)
+
+
+@dataclass(frozen=True)
+class Query:
+    """A comparison to label: which of left / right is closer to goal?"""
+
+    query_id: str
+    left_state: np.ndarray  # (state_dim,)
+    right_state: np.ndarray  # (state_dim,)
+    goal: np.ndarray  # (goal_dim,)
+
+
+@dataclass(frozen=True)
+class Label:
+    """An answer to a comparison query."""
+
+    query_id: str
+    left_state: np.ndarray
+    right_state: np.ndarray
+    goal: np.ndarray
+    choice: Choice
