@@ -149,5 +149,6 @@ class Nav2DEnv(gym.Env):
         return {"observation": pos, "achieved_goal": pos.copy(), "desired_goal": self._goal.astype(np.float32)}
 
     def _info(self) -> dict[str, Any]:
-        distance = self.goal_distance(self._position, self._goal)
-        return {"distance": distance, "is_success": distance < self.success_threshold}
+        # geodesic >= straight-line distance, so only a close point needs the (slower) geodesic
+        close = np.linalg.norm(self._position - self._goal) < self.success_threshold
+        return {"is_success": bool(close and self.is_success(self._position, self._goal))}

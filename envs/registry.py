@@ -26,7 +26,8 @@ class EnvSpec:
 
 
 # Named 2-D layouts: the map is data (envs/layouts/*.txt), these are its units.
-FOUR_ROOMS_KWARGS = {"cell_size": 0.05, "step_size": 0.05, "success_threshold": 0.05, "max_episode_steps": 70}
+FOUR_ROOMS_KWARGS = {"cell_size": 0.05, "step_size": 0.05, "success_threshold": 0.05, "max_episode_steps": 70,
+                     "start_noise": 0.0}
 MAZE_KWARGS = {"cell_size": 1.0, "step_size": 0.25, "success_threshold": 0.5, "max_episode_steps": 250}
 
 ENVS: dict[str, EnvSpec] = {

@@ -235,7 +235,8 @@ class HuGE:
     def _evaluate(self) -> None:
         cfg, c = self.cfg, self.counters
         result = evaluate(self.env, self.policy, episodes=cfg.eval_episodes, horizon=self.horizon,
-                          seed=10_000_019 * (cfg.seed + 1), reach_threshold=self.env.success_threshold)
+                          seed=10_000_019 * (cfg.seed + 1) + 1_000 * len(self.history),
+                          reach_threshold=self.env.success_threshold)
         c.eval_env_steps += result.env_steps
         self.last_eval = result
         passed = result.success_rate >= cfg.success_rate_target

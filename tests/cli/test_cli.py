@@ -1,0 +1,120 @@
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from huge.cli import app
+
+runner = CliRunner()
+TINY = ["--set", "policy_hidden=[32,32]", "--set", "selector_hidden=[16,16]", "--set", "policy_updates_per_episode=5",
+        "--set", "selector_steps=5", "--set", "eval_episodes=2", "--set", "final_eval_episodes=2"]
+
+
+def run(*args):
+    result = runner.invoke(app, [str(a) for a in args])
+    assert "Traceback" not in result.output, result.output
+    return result
+
+
+def test_help_lists_every_command():
+    result = run("--help")
+    assert result.exit_code == 0
+    for command in ("train", "bench", "envs"):
+        assert command in result.output
+    assert "nav" in run("bench", "--help").output
+
+
+def test_train_contract_flags_write_the_summary(tmp_path):
+    out = tmp_path / "run"
+    result = run("train", "--env", "four_rooms", "--mode", "huge", "--feedback", "oracle", "--seed", "0",
+                 "--max-env-steps", "400", "--out", out, "--quiet", *TINY)
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["env"] == "four_rooms" and summary["mode"] == "huge" and summary["seed"] == 0
+    assert summary["env_steps"] >= 400
+    assert "HuGE run" in result.output  # the results table
+    assert (out / "curves.png").exists() and (out / "heatmap.png").exists()
+
+
+def test_resume_continues_a_run(tmp_path):
+    out = tmp_path / "run"
+    assert run("train", "--max-env-steps", "300", "--out", out, "-q", *TINY).exit_code == 0
+    result = run("train", "--max-env-steps", "700", "--out", out, "-q", "--resume")
+    assert result.exit_code == 0, result.output
+    assert json.loads((out / "summary.json").read_text())["env_steps"] >= 700
+
+
+def test_custom_layout_file(tmp_path):
+    layout = tmp_path / "map.txt"
+    layout.write_text("#########\n#S......#\n#.#####.#\n#......G#\n#########\n")
+    result = run("train", "--env", "nav2d", "--layout", layout, "--max-env-steps", "300", "--out", tmp_path / "r",
+                 "-q", *TINY)
+    assert result.exit_code == 0, result.output
+    assert json.loads((tmp_path / "r" / "summary.json").read_text())["env"] == "nav2d"
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--env", "moon"], "'moon' is not one of"),
+        (["--mode", "random"], "'random' is not one of"),
+        (["--env", "nav2d"], "needs a map: pass --layout FILE"),
+        (["--env", "nav2d", "--layout", "/nonexistent/map.txt"], "layout file /nonexistent/map.txt does not exist"),
+        (["--feedback", "telepathy"], "unknown feedback 'telepathy'"),
+        (["--set", "no_such_field=1"], "unknown config field(s): no_such_field"),
+        (["--resume", "--out", "/nonexistent/run"], "no checkpoint in /nonexistent/run"),
+    ],
+)
+def test_user_errors_are_clear_and_fail(tmp_path, args, message):
+    result = run("train", "--max-env-steps", "10", *(["--out", str(tmp_path / "r")] if "--out" not in args else []),
+                 *args)
+    assert result.exit_code != 0
+    assert message in " ".join(result.output.split()), result.output
+
+
+def test_malformed_layout_names_the_problem(tmp_path):
+    layout = tmp_path / "bad.txt"
+    layout.write_text("#####\n#S..#\n#..G##\n#####\n")
+    result = run("train", "--env", "nav2d", "--layout", layout, "--out", tmp_path / "r")
+    assert result.exit_code == 2
+    assert "map row 3 has 6 characters but row 1 has 5" in result.output
+
+
+def test_bad_labels_file_names_the_line(tmp_path):
+    labels = tmp_path / "labels.jsonl"
+    labels.write_text('{"left_state": [0.1, 0.2], "right_state": [0.3, 0.4], "goal": [0.8, 0.7], "choice": "left"}\n'
+                      '{"left_state": [0.1, 0.2], "right_state": [0.3, 0.4], "goal": [0.8, 0.7], "choice": "maybe"}\n')
+    result = run("train", "--feedback", f"replay:{labels}", "--out", tmp_path / "r")
+    assert result.exit_code == 2
+    flat = " ".join(result.output.split())
+    assert "line 2" in flat and "choice" in flat
+
+
+def test_replay_feedback_trains(tmp_path):
+    labels = tmp_path / "labels.jsonl"
+    row = '{"left_state": [0.8, 0.3], "right_state": [0.3, 0.3], "goal": [0.8, 0.7], "choice": "right"}\n'
+    labels.write_text(row * 50)
+    result = run("train", "--feedback", f"replay:{labels}", "--max-env-steps", "400", "--out", tmp_path / "r", "-q",
+                 *TINY)
+    assert result.exit_code == 0, result.output
+    assert json.loads((tmp_path / "r" / "summary.json").read_text())["labels_used"] > 0
+
+
+def test_bench_nav_writes_a_table(tmp_path):
+    bench_file = tmp_path / "BENCH.md"
+    result = run("bench", "nav", "--modes", "gcsl,huge", "--seeds", "0", "--max-env-steps", "200", "--jobs", "2",
+                 "--out", tmp_path / "bench", "--benchmarks-file", bench_file, *TINY)
+    assert result.exit_code == 0, result.output
+    text = bench_file.read_text()
+    assert "| gcsl | " in text and "| huge | " in text and "final distance (mean +- std)" in text
+    assert "huge bench nav --env four_rooms" in text
+    assert list((tmp_path / "bench").glob("*-curves.png"))
+    # a second run replaces its section instead of appending a copy
+    run("bench", "nav", "--modes", "gcsl,huge", "--seeds", "0", "--max-env-steps", "200", "--jobs", "2",
+        "--out", tmp_path / "bench", "--benchmarks-file", bench_file, *TINY)
+    assert bench_file.read_text().count("### nav: four_rooms") == 1
+
+
+def test_envs_lists_the_registered_envs():
+    result = run("envs")
+    assert result.exit_code == 0 and "huge/FourRooms-v0" in result.output and "huge/Maze-v0" in result.output

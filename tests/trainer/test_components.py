@@ -1,0 +1,123 @@
+import numpy as np
+import pytest
+import torch
+
+from envs import make_env
+from huge.wire import Choice
+from trainer.breadcrumbs import BreadcrumbSampler, Mode, softmax_sample
+from trainer.buffer import ReplayBuffer
+from trainer.explorer import is_stuck
+from trainer.goal_selector import GoalSelector, bradley_terry_loss
+from trainer.types import Label
+from tests.utils.factories import traceable_trajectory
+
+
+# ---- Bradley-Terry ------------------------------------------------------------------------------
+def test_bradley_terry_loss_direction():
+    left_closer = torch.tensor([0])
+    good = bradley_terry_loss(torch.tensor([0.1]), torch.tensor([2.0]), left_closer)
+    bad = bradley_terry_loss(torch.tensor([2.0]), torch.tensor([0.1]), left_closer)
+    tie = bradley_terry_loss(torch.tensor([1.0]), torch.tensor([1.0]), left_closer)
+    assert good < tie < bad
+    assert tie.item() == pytest.approx(np.log(2))
+
+
+def test_bradley_terry_gradient_pulls_the_chosen_state_closer():
+    f_left = torch.tensor([0.3], requires_grad=True)
+    f_right = torch.tensor([-0.2], requires_grad=True)
+    bradley_terry_loss(f_left, f_right, torch.tensor([0])).backward()  # "left is closer"
+    p_left = np.exp(-0.3) / (np.exp(-0.3) + np.exp(0.2))
+    # d loss / d f_left = 1 - P(left): descending lowers f_left; d / d f_right = -(1 - P(left))
+    assert f_left.grad.item() == pytest.approx(1 - p_left, rel=1e-5)
+    assert f_right.grad.item() == pytest.approx(-(1 - p_left), rel=1e-5)
+
+
+def test_goal_selector_learns_an_ordering_from_comparisons():
+    rng = np.random.default_rng(0)
+    low, high = np.zeros(2, np.float32), np.ones(2, np.float32)
+    selector = GoalSelector(low, high, low, high, hidden=(32, 32), steps_per_update=300, device=torch.device("cpu"))
+    goal = np.array([0.9, 0.9], np.float32)
+    labels = []
+    for i in range(300):
+        a, b = rng.random(2).astype(np.float32), rng.random(2).astype(np.float32)
+        right = np.linalg.norm(b - goal) < np.linalg.norm(a - goal)
+        labels.append(Label(str(i), a, b, goal, Choice.RIGHT if right else Choice.LEFT))
+    labels.append(Label("skip", a, b, goal, Choice.UNKNOWN))
+    selector.add(labels, rng)
+    assert selector.num_labels == 300 and selector.skipped == 1
+    metrics = selector.update(rng)
+    assert metrics["accuracy"] > 0.85
+    f = selector.distances(np.array([[0.9, 0.85], [0.1, 0.1]], np.float32), goal)
+    assert f[0] < f[1]
+
+
+# ---- replay buffer and relabelling --------------------------------------------------------------
+def test_relabelling_picks_only_later_states_of_the_same_trajectory():
+    buffer = ReplayBuffer(capacity=8, max_length=30, state_dim=2, goal_dim=2, achieved_goal=lambda s: s, visit_bin=1.0)
+    for i in range(12):  # wraps around the ring
+        buffer.add(traceable_trajectory(i, length=5 + (i % 4) * 7))
+    batch = buffer.sample(5000, np.random.default_rng(0))
+    same_trajectory = batch.observations[:, 0] == batch.goals[:, 0]
+    later = batch.goals[:, 1] > batch.observations[:, 1]
+    assert same_trajectory.all() and later.all()
+    assert set(np.unique(batch.observations[:, 0])) == set(range(4, 12))  # only the 8 newest survive
+    # the action is the one taken at t1
+    np.testing.assert_array_equal(batch.actions, batch.observations[:, 1].astype(int) % 9)
+    # t2 reaches the final state too
+    assert (batch.goals[:, 1] == 5 + (batch.goals[:, 0] % 4) * 7).any()
+
+
+def test_recent_states_takes_the_last_steps_of_the_newest_trajectories():
+    buffer = ReplayBuffer(capacity=8, max_length=30, state_dim=2, goal_dim=2, achieved_goal=lambda s: s, visit_bin=1.0)
+    for i in range(5):
+        buffer.add(traceable_trajectory(i, length=10))
+    pool = buffer.recent_states(2, last_steps=3)
+    assert sorted(map(tuple, pool.tolist())) == sorted((i, t) for i in (3, 4) for t in (8, 9, 10))
+
+
+# ---- breadcrumbs --------------------------------------------------------------------------------
+@pytest.mark.parametrize("temperature", [0.5, 1.0, 3.0])
+def test_softmax_breadcrumbs_follow_the_temperature(temperature):
+    scores = np.array([0.0, 0.5, 1.0, 2.0])
+    rng = np.random.default_rng(1)
+    n = 40_000
+    counts = np.bincount([softmax_sample(scores, temperature, rng) for _ in range(n)], minlength=4)
+    expected = np.exp(-scores / temperature) / np.exp(-scores / temperature).sum()
+    np.testing.assert_allclose(counts / n, expected, atol=0.01)
+
+
+def test_temperature_extremes():
+    scores = np.array([3.0, 1.0, 2.0])
+    rng = np.random.default_rng(0)
+    assert softmax_sample(scores, 0.0, rng) == 1
+    hot = np.bincount([softmax_sample(scores, 1e6, rng) for _ in range(6000)], minlength=3) / 6000
+    np.testing.assert_allclose(hot, 1 / 3, atol=0.03)
+
+
+def test_breadcrumb_modes():
+    env = make_env("four_rooms")
+    candidates = np.array([[0.8, 0.3], [0.3, 0.3], [0.3, 0.8], [0.7, 0.8]], np.float32)  # BR, BL, TL, TR
+    goal = env.world.goal_position.astype(np.float32)
+    rng = np.random.default_rng(0)
+    oracle = BreadcrumbSampler(Mode.ORACLE, temperature=1.0, true_goal_prob=0.0, achieved_goal=lambda s: s)
+    np.testing.assert_array_equal(oracle.sample(goal, candidates, env.goal_distances, rng), candidates[3])
+    gcsl = BreadcrumbSampler(Mode.GCSL, temperature=1.0, true_goal_prob=0.0, achieved_goal=lambda s: s)
+    np.testing.assert_array_equal(gcsl.sample(goal, candidates, env.goal_distances, rng), goal)
+    uniform = BreadcrumbSampler(Mode.UNIFORM, temperature=1.0, true_goal_prob=0.0, achieved_goal=lambda s: s)
+    visits = lambda states, g: np.array([5.0, 3.0, 0.0, 9.0])  # noqa: E731
+    np.testing.assert_array_equal(uniform.sample(goal, candidates, visits, rng), candidates[2])
+
+
+# ---- stuck detection ----------------------------------------------------------------------------
+def test_stuck_detection_is_per_step():
+    still = [np.array([0.0, 0.0]), np.array([0.0, 0.001]), np.array([0.001, 0.001]), np.array([0.0, 0.002])]
+    assert is_stuck(still, window=3, threshold=0.01)
+    # one real move inside the window: not stuck, although the window's overall spread is small
+    moved = [np.array([0.0, 0.0]), np.array([0.02, 0.0]), np.array([0.021, 0.0]), np.array([0.021, 0.001])]
+    assert not is_stuck(moved, window=3, threshold=0.01)
+    assert is_stuck(moved, window=2, threshold=0.01)
+    assert not is_stuck(still[:3], window=3, threshold=0.01), "needs window + 1 states"
+    # a matrix norm over the window (the reference code's test) would call this stuck
+    drift = [np.array([0.0, 0.0]), np.array([0.006, 0.0]), np.array([0.012, 0.0]), np.array([0.018, 0.0])]
+    assert np.linalg.norm(np.diff(np.array(drift), axis=0)) < 0.011
+    assert not is_stuck(drift, window=3, threshold=0.011)

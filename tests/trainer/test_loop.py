@@ -1,0 +1,70 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from trainer.loop import HuGE
+from tests.utils.factories import tiny_config
+
+
+def weights(run):
+    return torch.cat([p.detach().flatten() for p in run.policy.net.parameters()]
+                     + [p.detach().flatten() for p in run.goal_selector.net.parameters()])
+
+
+def test_counts_real_env_steps_and_writes_the_summary(tmp_path):
+    run = HuGE(tiny_config(max_env_steps=500), tmp_path)
+    summary = run.train()
+    lengths = run.buffer.lengths[: run.buffer.size]
+    assert summary["env_steps"] == int(lengths.sum()) >= 500
+    assert summary["env_steps"] < summary["episodes"] * run.horizon  # episodes end early
+    saved = json.loads((tmp_path / "summary.json").read_text())
+    for key in ("success_rate", "final_distance", "env_steps", "env_steps_to_success", "labels_used",
+                "wall_seconds", "mode", "env", "seed"):
+        assert key in saved
+    assert saved["labels_used"] > 0
+    for name in ("metrics.csv", "curves.png", "heatmap.png", "checkpoint.pt"):
+        assert (tmp_path / name).exists(), name
+    assert any(p.name.startswith("events.out.tfevents") for p in (tmp_path / "tb").iterdir())
+    header = (tmp_path / "metrics.csv").read_text().splitlines()[0]
+    assert "eval/success_rate" in header and "time/env_steps" in header and "labels/used" in header
+
+
+def test_resume_gives_the_same_result_as_an_uninterrupted_run(tmp_path):
+    straight = HuGE(tiny_config(max_env_steps=1200), tmp_path / "straight")
+    expected = straight.train()
+
+    first = HuGE(tiny_config(max_env_steps=600), tmp_path / "resumed")
+    first.train()
+    resumed = HuGE(tiny_config(max_env_steps=1200), tmp_path / "resumed")
+    resumed.load_checkpoint()
+    got = resumed.train()
+
+    for key in ("env_steps", "episodes", "labels_used", "success_rate", "final_distance"):
+        assert got[key] == expected[key], key
+    assert torch.equal(weights(straight), weights(resumed))
+    np.testing.assert_array_equal(straight.buffer.states[: straight.buffer.size],
+                                  resumed.buffer.states[: resumed.buffer.size])
+    assert len(resumed.history) == len(straight.history)
+
+
+@pytest.mark.parametrize("mode", ["oracle", "uniform", "gcsl"])
+def test_baseline_modes_run_without_labels(tmp_path, mode):
+    summary = HuGE(tiny_config(mode=mode, max_env_steps=300), tmp_path).train()
+    assert summary["mode"] == mode and summary["labels_used"] == 0
+
+
+def test_stop_on_success_needs_a_streak(tmp_path):
+    run = HuGE(tiny_config(max_env_steps=100_000, stop_on_success=True, success_rate_target=0.0), tmp_path)
+    summary = run.train()
+    # target 0 passes every evaluation: stops after `success_patience` evaluations
+    assert summary["episodes"] == run.cfg.eval_every * run.cfg.success_patience
+    assert summary["env_steps_to_success"] is not None
+
+
+def test_nav2d_trains_on_a_custom_map(tmp_path):
+    from tests.utils.factories import TINY_MAP
+
+    summary = HuGE(tiny_config(env="nav2d", layout=TINY_MAP, max_env_steps=300), tmp_path).train()
+    assert summary["env"] == "nav2d" and summary["env_steps"] >= 300
