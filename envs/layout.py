@@ -19,8 +19,9 @@ from scipy.sparse.csgraph import dijkstra
 
 LAYOUT_DIR = Path(__file__).parent / "layouts"
 _ALLOWED = set("#.SG")
-# A moving point stops this far (world units) before a wall, so it is never inside one.
-_CONTACT_MARGIN = 1e-7
+# A moving point stops this far before a wall (relative to the map's size), so it is never
+# inside one, even after its position is rounded to float32 in an observation.
+_CONTACT_MARGIN = 1e-5
 
 
 class LayoutError(ValueError):
@@ -185,6 +186,10 @@ class World:
         k = idx[np.argmin(t_enter[idx])]
         return max(float(t_enter[k]), 0.0), int(np.argmax(tmin[k]))
 
+    @cached_property
+    def _margin(self) -> float:
+        return _CONTACT_MARGIN * max(self.extent)
+
     def move(self, position: np.ndarray, delta: np.ndarray) -> np.ndarray:
         """Move a point by delta, stopping at walls and sliding along them; never passes through."""
         p = np.asarray(position, dtype=np.float64).copy()
@@ -197,7 +202,7 @@ class World:
             if t >= 1.0:
                 p += d
                 break
-            t_stop = max(t - _CONTACT_MARGIN / norm, 0.0)
+            t_stop = max(t - self._margin / norm, 0.0)
             p += d * t_stop
             d *= 1.0 - t_stop
             d[axis] = 0.0  # slide along the wall that blocked us

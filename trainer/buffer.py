@@ -50,12 +50,22 @@ class ReplayBuffer:
         for key in map(tuple, np.floor(self.goals[i, : length + 1] / self.visit_bin).astype(np.int64)):
             self.visits[key] = self.visits.get(key, 0) + 1
 
-    def sample(self, batch_size: int, rng: np.random.Generator) -> PolicyBatch:
-        """Transitions uniformly over all stored steps; goal = achieved goal at a later t2 in (t1, L]."""
+    def sample(self, batch_size: int, rng: np.random.Generator, *, skip_still: bool = True) -> PolicyBatch:
+        """Transitions uniformly over all stored steps; goal = achieved goal at a later t2 in (t1, L].
+
+        With ``skip_still`` a transition that did not change the state (a "stay" action, or a
+        push into a wall) is never used: it cannot be an optimal step toward any other state, and
+        training on it teaches the policy to stop short of its goal.
+        """
         lengths = self.lengths[: self.size]
         traj = rng.choice(self.size, size=batch_size, p=lengths / lengths.sum())
         length = lengths[traj]
         t1 = np.floor(rng.random(batch_size) * length).astype(np.int64)
+        for _ in range(20 if skip_still else 0):
+            still = np.all(self.states[traj, t1 + 1] == self.states[traj, t1], axis=1)
+            if not still.any():
+                break
+            t1[still] = np.floor(rng.random(int(still.sum())) * length[still]).astype(np.int64)
         t2 = t1 + 1 + np.floor(rng.random(batch_size) * (length - t1)).astype(np.int64)
         return PolicyBatch(
             observations=self.states[traj, t1],

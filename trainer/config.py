@@ -67,12 +67,12 @@ class TrainConfig:
     buffer_trajectories: int = 20_000
 
     # ---- goal selector (Bradley-Terry) and feedback ---------------------------------------------
-    selector_hidden: tuple[int, ...] = (128, 128)
+    selector_hidden: tuple[int, ...] = (64, 64)
     selector_fourier: bool = True
     selector_fourier_scale: float = 1.0
     selector_lr: float = 1e-3
     selector_batch: int = 64
-    selector_steps: int = 100
+    selector_steps: int = 50
     """Gradient steps per goal-selector update (warm-started)."""
     holdout_fraction: float = 0.2
     label_every: int = 5

@@ -29,8 +29,8 @@ class FeedbackSource(ABC):
     def state_dict(self) -> dict:
         return {}
 
-    def load_state_dict(self, state: dict) -> None:
-        pass
+    def load_state_dict(self, state: dict) -> None:  # noqa: B027 - stateless sources keep nothing
+        return None
 
 
 class OracleFeedback(FeedbackSource):

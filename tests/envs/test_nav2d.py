@@ -94,7 +94,7 @@ def test_sliding_along_a_wall():
     world = World.from_string("######\n#S...#\n#...G#\n######", cell_size=1.0)
     start = world.start_position  # (1.5, 2.5); the wall above is at y = 3
     p = world.move(start, np.array([1.0, 1.0]))
-    assert p[0] == pytest.approx(2.5) and p[1] == pytest.approx(3.0, abs=1e-6) and p[1] < 3.0
+    assert p[0] == pytest.approx(2.5) and p[1] == pytest.approx(3.0, abs=1e-3) and p[1] < 3.0
 
 
 def test_geodesic_is_euclidean_in_sight_and_longer_behind_walls():
@@ -144,3 +144,13 @@ def test_custom_map_horizon_scales_with_it():
 def test_malformed_layouts_say_what_is_wrong(layout, message):
     with pytest.raises(LayoutError, match=message.replace("(", r"\(").replace(")", r"\)")):
         Nav2DEnv(layout)
+
+
+def test_observations_stay_out_of_walls_after_float32_rounding():
+    env = gym.make("huge/Maze-v0").unwrapped
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(3000):
+        obs, *_ = env.step(int(rng.integers(9)))
+        assert env.world.is_free(obs["observation"].astype(np.float64))[0]
+    assert np.isfinite(env.goal_distance(obs["observation"], obs["desired_goal"]))

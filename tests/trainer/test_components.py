@@ -4,12 +4,12 @@ import torch
 
 from envs import make_env
 from huge.wire import Choice
+from tests.utils.factories import traceable_trajectory
 from trainer.breadcrumbs import BreadcrumbSampler, Mode, softmax_sample
 from trainer.buffer import ReplayBuffer
 from trainer.explorer import is_stuck
 from trainer.goal_selector import GoalSelector, bradley_terry_loss
 from trainer.types import Label
-from tests.utils.factories import traceable_trajectory
 
 
 # ---- Bradley-Terry ------------------------------------------------------------------------------
@@ -121,3 +121,16 @@ def test_stuck_detection_is_per_step():
     drift = [np.array([0.0, 0.0]), np.array([0.006, 0.0]), np.array([0.012, 0.0]), np.array([0.018, 0.0])]
     assert np.linalg.norm(np.diff(np.array(drift), axis=0)) < 0.011
     assert not is_stuck(drift, window=3, threshold=0.011)
+
+
+def test_transitions_that_do_not_move_are_never_trained_on():
+    buffer = ReplayBuffer(capacity=4, max_length=20, state_dim=2, goal_dim=2, achieved_goal=lambda s: s, visit_bin=1.0)
+    trajectory = traceable_trajectory(0, length=12)
+    states = trajectory.states.copy()
+    states[5] = states[4]  # a "stay" (or a push into a wall): t=4 -> 5 does not move
+    states[9] = states[8]
+    buffer.add(type(trajectory)(**{**trajectory.__dict__, "states": states}))
+    batch = buffer.sample(4000, np.random.default_rng(0))
+    assert not np.isin(batch.observations[:, 1], [4.0, 8.0]).any()
+    with_still = buffer.sample(4000, np.random.default_rng(0), skip_still=False)
+    assert np.isin(with_still.observations[:, 1], [4.0, 8.0]).any()

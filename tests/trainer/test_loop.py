@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from trainer.loop import HuGE
 from tests.utils.factories import tiny_config
+from trainer.loop import HuGE
 
 
 def weights(run):
