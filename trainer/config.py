@@ -80,7 +80,7 @@ class TrainConfig:
     labels_per_batch: int = 5
     label_last_steps: int = 10
     """Pairs come from the last k steps ..."""
-    label_last_trajectories: int = 20
+    label_last_trajectories: int = 200
     """... of the last m trajectories."""
     noise_std: float = 0.0
     """Oracle: Gaussian noise on each distance (world units)."""

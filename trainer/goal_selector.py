@@ -7,7 +7,7 @@ import torch
 from torch import nn
 
 from huge.wire import Choice
-from trainer.networks import MLP
+from trainer.networks import MLP, adam
 from trainer.types import Label
 
 
@@ -29,7 +29,7 @@ class GoalSelector:
         low = np.concatenate([state_low, goal_low])
         high = np.concatenate([state_high, goal_high])
         self.net = MLP(low, high, 1, tuple(hidden), fourier, fourier_scale).to(device)
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=lr)
+        self.optimizer = adam(self.net.parameters(), lr=lr)
         self.grad_clip = grad_clip
         self.batch_size = batch_size
         self.steps_per_update = steps_per_update

@@ -263,7 +263,20 @@ class HuGE:
             values.clear()
 
     def _should_stop(self) -> bool:
-        return self.cfg.stop_on_success and self.counters.success_streak >= self.cfg.success_patience
+        """With stop_on_success: after a streak of passing evaluations, confirm on a larger set of
+        fresh episodes (a greedy policy can pass 10 episodes by luck and still loop on others)."""
+        cfg, c = self.cfg, self.counters
+        if not cfg.stop_on_success or c.success_streak < cfg.success_patience:
+            return False
+        with self._timed("eval"):
+            confirm = evaluate(self.env, self.policy, episodes=cfg.final_eval_episodes, horizon=self.horizon,
+                               seed=30_000_001 * (cfg.seed + 1) + 1_000 * len(self.history),
+                               reach_threshold=self.env.success_threshold)
+        c.eval_env_steps += confirm.env_steps
+        if confirm.success_rate >= cfg.success_rate_target:
+            return True
+        c.success_streak = 0
+        return False
 
     def _progress(self) -> Progress:
         e = self.last_eval

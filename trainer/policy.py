@@ -6,7 +6,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from trainer.networks import MLP
+from trainer.networks import MLP, adam
 from trainer.types import PolicyBatch
 
 
@@ -19,7 +19,7 @@ class GoalConditionedPolicy:
         low = np.concatenate([state_low, goal_low])
         high = np.concatenate([state_high, goal_high])
         self.net = MLP(low, high, num_actions, tuple(hidden), fourier, fourier_scale).to(device)
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=lr)
+        self.optimizer = adam(self.net.parameters(), lr=lr)
         self.grad_clip = grad_clip
         self.device = device
         self.num_actions = num_actions

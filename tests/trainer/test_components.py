@@ -131,6 +131,7 @@ def test_transitions_that_do_not_move_are_never_trained_on():
     states[9] = states[8]
     buffer.add(type(trajectory)(**{**trajectory.__dict__, "states": states}))
     batch = buffer.sample(4000, np.random.default_rng(0))
-    assert not np.isin(batch.observations[:, 1], [4.0, 8.0]).any()
+    # the action encodes t1 (actions are t % 9, t < 12): t1 = 4 and t1 = 8 never come back
+    assert not np.isin(batch.actions, [4, 8]).any()
     with_still = buffer.sample(4000, np.random.default_rng(0), skip_still=False)
-    assert np.isin(with_still.observations[:, 1], [4.0, 8.0]).any()
+    assert np.isin(with_still.actions, [4, 8]).any()
