@@ -51,6 +51,9 @@ ENVS: dict[str, EnvSpec] = {
             "label_every": 5,
             "labels_per_batch": 5,
             "label_last_steps": 50,
+            # pairs among the newest trajectories keep the selector sharp at the frontier
+            "label_last_trajectories": 20,
+            "eval_every": 25,
         },
     ),
     "nav2d": EnvSpec(

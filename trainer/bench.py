@@ -81,7 +81,8 @@ def run_nav_bench(*, env: str, modes: list[str], seeds: list[int], max_env_steps
         if (run_dir / "metrics.csv").exists():
             curves[f"{mode} s{seed}"] = read_metrics(run_dir / "metrics.csv")
     png = out / f"{tag}-curves.png"
-    plot_curves(curves, png, title=f"{env} (noise {noise:g})")
+    threshold = next((r["success_threshold"] for rs in results.values() for r in rs), None)
+    plot_curves(curves, png, title=f"{env} (noise {noise:g})", threshold=threshold)
 
     command = ("huge bench nav " + f"--env {env} --modes {','.join(modes)} --seeds {','.join(map(str, seeds))} "
                f"--max-env-steps {max_env_steps} --noise {noise:g} --jobs {jobs}"

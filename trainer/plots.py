@@ -19,7 +19,7 @@ if TYPE_CHECKING:
 
 def write_run_plots(run: HuGE) -> None:
     plot_curves({f"{run.cfg.mode} seed {run.cfg.seed}": run.history}, run.out_dir / "curves.png",
-                title=f"{run.cfg.env}: {run.cfg.mode}")
+                title=f"{run.cfg.env}: {run.cfg.mode}", threshold=run.env.success_threshold)
     if hasattr(run.env, "world"):
         plot_heatmap(run, run.out_dir / "heatmap.png")
 

@@ -1,0 +1,263 @@
+"""The queue between trainer and server: queries out (with lease semantics), labels back.
+
+One interface, two implementations that pass the same contract tests:
+``RedisBroker`` (Redis Streams: one query stream and one label stream per experiment, consumer
+groups for leases and acks, images under keys with a TTL) and ``InProcessBroker`` (the embedded
+single-process mode). No business logic lives here: validation and SQL are the server's job.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+from huge import keys
+from huge.keys import ImageKind
+from huge.wire import LabelPublic, QueryCreate
+
+
+class LeasedQuery(NamedTuple):
+    entry_id: str  # the broker's id of this delivery; complete_query takes it
+    query: QueryCreate
+
+
+class LabelEvent(NamedTuple):
+    entry_id: str  # ack_labels takes it
+    label: LabelPublic
+
+
+class Broker(ABC):
+    """Queries flow trainer -> annotators (leased for ``lease_seconds``), labels flow back."""
+
+    def __init__(self, *, lease_seconds: float = 30.0, image_ttl_seconds: float = 24 * 3600):
+        self.lease_seconds = lease_seconds
+        self.image_ttl_seconds = image_ttl_seconds
+
+    @abstractmethod
+    def publish_query(self, query: QueryCreate, images: Mapping[str, bytes]) -> None:
+        """Store the query's PNGs (keys goal, left, right) and put the query in its experiment's pool."""
+
+    @abstractmethod
+    def lease_query(self, experiment: str, consumer: str) -> LeasedQuery | None:
+        """The next waiting query (or one whose lease expired), leased to ``consumer``; None if none."""
+
+    @abstractmethod
+    def complete_query(self, experiment: str, entry_id: str) -> None:
+        """The leased query was answered: it leaves the pool for good."""
+
+    @abstractmethod
+    def image(self, query_id: str, which: ImageKind | str) -> bytes | None:
+        """A query's PNG, or None when unknown or expired."""
+
+    @abstractmethod
+    def publish_label(self, experiment: str, label: LabelPublic) -> str:
+        """Append a label (already committed to SQL) to the experiment's label stream."""
+
+    @abstractmethod
+    def read_labels(self, experiment: str, consumer: str, *, count: int = 100,
+                    block_seconds: float = 0.0) -> list[LabelEvent]:
+        """Labels not yet acknowledged: first those delivered before and never acked, then new ones.
+        Delivery is at least once; readers deduplicate by label id."""
+
+    @abstractmethod
+    def ack_labels(self, experiment: str, entry_ids: Sequence[str]) -> None:
+        """The trainer has ingested these label events."""
+
+    @abstractmethod
+    def queue_depth(self, experiment: str) -> int:
+        """Queries in the pool not yet answered (waiting or leased)."""
+
+    @abstractmethod
+    def ping(self) -> bool:
+        """Whether the broker is reachable."""
+
+
+# ==================================================================================================
+class RedisBroker(Broker):
+    def __init__(self, url: str, *, prefix: str = "huge", **kwargs):
+        super().__init__(**kwargs)
+        import redis
+
+        self.redis = redis.Redis.from_url(url, decode_responses=False)
+        self.prefix = prefix
+        self._groups: set[tuple[str, str]] = set()
+
+    def _group(self, stream: str, group: str) -> None:
+        if (stream, group) in self._groups:
+            return
+        import redis
+
+        try:
+            self.redis.xgroup_create(stream, group, id="0", mkstream=True)
+        except redis.ResponseError as exc:
+            if "BUSYGROUP" not in str(exc):
+                raise
+        self._groups.add((stream, group))
+
+    def publish_query(self, query: QueryCreate, images: Mapping[str, bytes]) -> None:
+        stream = keys.query_stream(self.prefix, query.experiment)
+        self._group(stream, keys.QUERY_GROUP)
+        pipe = self.redis.pipeline(transaction=True)
+        ttl = max(1, int(self.image_ttl_seconds))
+        for which, png in images.items():
+            pipe.set(keys.image_key(self.prefix, query.query_id, which), png, ex=ttl)
+        pipe.xadd(stream, {"query": query.model_dump_json()})
+        pipe.execute()
+
+    def lease_query(self, experiment: str, consumer: str) -> LeasedQuery | None:
+        stream = keys.query_stream(self.prefix, experiment)
+        self._group(stream, keys.QUERY_GROUP)
+        # a lease that ran out returns to the pool: claim it first
+        _, claimed, *_ = self.redis.xautoclaim(stream, keys.QUERY_GROUP, consumer,
+                                               min_idle_time=int(self.lease_seconds * 1000), start_id="0-0", count=1)
+        entries = [e for e in claimed if e and e[1]]
+        if not entries:
+            reply = self.redis.xreadgroup(keys.QUERY_GROUP, consumer, {stream: ">"}, count=1)
+            entries = reply[0][1] if reply else []
+        if not entries:
+            return None
+        entry_id, fields = entries[0]
+        return LeasedQuery(entry_id.decode(), QueryCreate.model_validate_json(fields[b"query"]))
+
+    def complete_query(self, experiment: str, entry_id: str) -> None:
+        stream = keys.query_stream(self.prefix, experiment)
+        pipe = self.redis.pipeline(transaction=True)
+        pipe.xack(stream, keys.QUERY_GROUP, entry_id)
+        pipe.xdel(stream, entry_id)
+        pipe.execute()
+
+    def image(self, query_id: str, which: ImageKind | str) -> bytes | None:
+        return self.redis.get(keys.image_key(self.prefix, query_id, which))
+
+    def publish_label(self, experiment: str, label: LabelPublic) -> str:
+        stream = keys.label_stream(self.prefix, experiment)
+        return self.redis.xadd(stream, {"label": label.model_dump_json()}).decode()
+
+    def read_labels(self, experiment: str, consumer: str, *, count: int = 100,
+                    block_seconds: float = 0.0) -> list[LabelEvent]:
+        stream = keys.label_stream(self.prefix, experiment)
+        self._group(stream, keys.LABEL_GROUP)
+        pending = self.redis.xreadgroup(keys.LABEL_GROUP, consumer, {stream: "0"}, count=count)
+        entries = [e for e in (pending[0][1] if pending else []) if e[1]]
+        if not entries:
+            block = int(block_seconds * 1000) or None
+            reply = self.redis.xreadgroup(keys.LABEL_GROUP, consumer, {stream: ">"}, count=count, block=block)
+            entries = reply[0][1] if reply else []
+        return [LabelEvent(i.decode(), LabelPublic.model_validate_json(f[b"label"])) for i, f in entries]
+
+    def ack_labels(self, experiment: str, entry_ids: Sequence[str]) -> None:
+        if entry_ids:
+            self.redis.xack(keys.label_stream(self.prefix, experiment), keys.LABEL_GROUP, *entry_ids)
+
+    def queue_depth(self, experiment: str) -> int:
+        return int(self.redis.xlen(keys.query_stream(self.prefix, experiment)))
+
+    def ping(self) -> bool:
+        try:
+            return bool(self.redis.ping())
+        except Exception:  # noqa: BLE001 - any connection failure means "not reachable"
+            return False
+
+
+# ==================================================================================================
+@dataclass
+class _Pool:
+    entries: dict[str, QueryCreate] = field(default_factory=dict)  # insertion order = arrival order
+    leases: dict[str, tuple[str, float]] = field(default_factory=dict)  # entry -> (consumer, expires)
+
+
+@dataclass
+class _LabelLog:
+    entries: list[tuple[str, LabelPublic]] = field(default_factory=list)
+    delivered: dict[str, str] = field(default_factory=dict)  # entry -> consumer, until acked
+    acked: set[str] = field(default_factory=set)
+    cursor: int = 0  # next never-delivered index
+
+
+class InProcessBroker(Broker):
+    """The same semantics in one process (embedded mode): thread-safe, nothing survives a restart."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self._lock = threading.Condition()
+        self._pools: dict[str, _Pool] = {}
+        self._labels: dict[str, _LabelLog] = {}
+        self._images: dict[str, tuple[bytes, float]] = {}
+        self._seq = 0
+
+    def _next_id(self) -> str:
+        self._seq += 1
+        return f"{int(time.time() * 1000)}-{self._seq}"
+
+    def publish_query(self, query: QueryCreate, images: Mapping[str, bytes]) -> None:
+        expires = time.monotonic() + self.image_ttl_seconds
+        with self._lock:
+            for which, png in images.items():
+                self._images[keys.image_key("mem", query.query_id, which)] = (png, expires)
+            self._pools.setdefault(query.experiment, _Pool()).entries[self._next_id()] = query
+
+    def lease_query(self, experiment: str, consumer: str) -> LeasedQuery | None:
+        now = time.monotonic()
+        with self._lock:
+            pool = self._pools.get(experiment)
+            if pool is None:
+                return None
+            for entry_id, query in pool.entries.items():
+                lease = pool.leases.get(entry_id)
+                if lease is None or lease[1] <= now:
+                    pool.leases[entry_id] = (consumer, now + self.lease_seconds)
+                    return LeasedQuery(entry_id, query)
+        return None
+
+    def complete_query(self, experiment: str, entry_id: str) -> None:
+        with self._lock:
+            pool = self._pools.get(experiment)
+            if pool is not None:
+                pool.entries.pop(entry_id, None)
+                pool.leases.pop(entry_id, None)
+
+    def image(self, query_id: str, which: ImageKind | str) -> bytes | None:
+        with self._lock:
+            item = self._images.get(keys.image_key("mem", query_id, which))
+        if item is None or item[1] <= time.monotonic():
+            return None
+        return item[0]
+
+    def publish_label(self, experiment: str, label: LabelPublic) -> str:
+        with self._lock:
+            entry_id = self._next_id()
+            self._labels.setdefault(experiment, _LabelLog()).entries.append((entry_id, label))
+            self._lock.notify_all()
+        return entry_id
+
+    def read_labels(self, experiment: str, consumer: str, *, count: int = 100,
+                    block_seconds: float = 0.0) -> list[LabelEvent]:
+        deadline = time.monotonic() + block_seconds
+        with self._lock:
+            log = self._labels.setdefault(experiment, _LabelLog())
+            pending = [(i, lab) for i, lab in log.entries if log.delivered.get(i) == consumer and i not in log.acked]
+            if pending:
+                return [LabelEvent(i, lab) for i, lab in pending[:count]]
+            while log.cursor >= len(log.entries) and time.monotonic() < deadline:
+                self._lock.wait(timeout=deadline - time.monotonic())
+            fresh = log.entries[log.cursor : log.cursor + count]
+            log.cursor += len(fresh)
+            for entry_id, _ in fresh:
+                log.delivered[entry_id] = consumer
+            return [LabelEvent(i, lab) for i, lab in fresh]
+
+    def ack_labels(self, experiment: str, entry_ids: Sequence[str]) -> None:
+        with self._lock:
+            self._labels.setdefault(experiment, _LabelLog()).acked.update(entry_ids)
+
+    def queue_depth(self, experiment: str) -> int:
+        with self._lock:
+            pool = self._pools.get(experiment)
+            return 0 if pool is None else len(pool.entries)
+
+    def ping(self) -> bool:
+        return True

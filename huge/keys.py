@@ -1,0 +1,26 @@
+"""Every Redis key and stream name, in one place. ``prefix`` separates deployments and test runs."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+QUERY_GROUP = "server"  # the consumer group whose pending entries are the leases
+LABEL_GROUP = "trainer"  # the trainer's consumer group on the label stream
+
+
+class ImageKind(StrEnum):
+    GOAL = "goal"
+    LEFT = "left"
+    RIGHT = "right"
+
+
+def query_stream(prefix: str, experiment: str) -> str:
+    return f"{prefix}:exp:{experiment}:queries"
+
+
+def label_stream(prefix: str, experiment: str) -> str:
+    return f"{prefix}:exp:{experiment}:labels"
+
+
+def image_key(prefix: str, query_id: str, which: ImageKind | str) -> str:
+    return f"{prefix}:img:{query_id}:{ImageKind(which)}"

@@ -1,0 +1,158 @@
+"""One contract, two brokers: the Redis broker (real Redis) and the in-process one behave the same."""
+
+import threading
+import time
+import uuid
+
+import pytest
+
+from huge.broker import Broker, InProcessBroker, RedisBroker
+from huge.wire import Choice, LabelPublic, QueryCreate
+from tests.utils.services import REDIS_URL, delete_prefix, fresh_prefix, redis_or_fail
+
+LEASE = 0.4
+
+
+@pytest.fixture(params=["redis", "in_process"])
+def make_broker(request):
+    made = []
+    if request.param == "redis":
+        client = redis_or_fail()
+        prefix = fresh_prefix()
+
+        def factory(**kwargs) -> Broker:
+            broker = RedisBroker(REDIS_URL, prefix=prefix, **{"lease_seconds": LEASE, **kwargs})
+            made.append(broker)
+            return broker
+
+        yield factory
+        delete_prefix(client, prefix)
+    else:
+        shared = {}
+
+        def factory(**kwargs) -> Broker:
+            if "broker" not in shared or kwargs:
+                shared["broker"] = InProcessBroker(**{"lease_seconds": LEASE, **kwargs})
+            return shared["broker"]
+
+        yield factory
+
+
+def query(experiment="exp-a", n=0) -> QueryCreate:
+    return QueryCreate(query_id=str(uuid.uuid4()), experiment=experiment, left_state=[0.1 * n, 0.2],
+                       right_state=[0.3, 0.4], goal=[0.8, 0.7], oracle_choice=Choice.LEFT)
+
+
+def label(q: QueryCreate, choice=Choice.RIGHT) -> LabelPublic:
+    return LabelPublic(label_id=str(uuid.uuid4()), query_id=q.query_id, choice=choice, response_ms=800)
+
+
+def test_queries_are_leased_in_order_and_completed(make_broker):
+    broker = make_broker()
+    qs = [query(n=i) for i in range(3)]
+    for q in qs:
+        broker.publish_query(q, {"goal": b"G", "left": b"L", "right": b"R"})
+    assert broker.queue_depth("exp-a") == 3
+    leased = [broker.lease_query("exp-a", f"annotator-{i}") for i in range(3)]
+    assert [lq.query.query_id for lq in leased] == [q.query_id for q in qs]
+    assert leased[0].query == qs[0]
+    assert broker.lease_query("exp-a", "annotator-9") is None, "every query is leased"
+    for lq in leased:
+        broker.complete_query("exp-a", lq.entry_id)
+    assert broker.queue_depth("exp-a") == 0
+    assert broker.lease_query("exp-a", "annotator-0") is None
+
+
+def test_experiments_are_separate(make_broker):
+    broker = make_broker()
+    broker.publish_query(query("exp-a"), {})
+    assert broker.lease_query("exp-b", "x") is None
+    assert broker.queue_depth("exp-b") == 0 and broker.queue_depth("exp-a") == 1
+
+
+def test_an_expired_lease_returns_the_query_to_the_pool(make_broker):
+    broker = make_broker()
+    q = query()
+    broker.publish_query(q, {})
+    first = broker.lease_query("exp-a", "slow-annotator")
+    assert first is not None and broker.lease_query("exp-a", "other") is None
+    time.sleep(LEASE + 0.2)
+    again = broker.lease_query("exp-a", "other")
+    assert again is not None and again.query.query_id == q.query_id
+    broker.complete_query("exp-a", again.entry_id)
+    time.sleep(LEASE + 0.2)
+    assert broker.lease_query("exp-a", "third") is None, "a completed query never comes back"
+
+
+def test_concurrent_consumers_never_share_a_lease(make_broker):
+    broker = make_broker()
+    for i in range(40):
+        broker.publish_query(query(n=i), {})
+    got, lock = [], threading.Lock()
+
+    def worker(name):
+        while (lq := broker.lease_query("exp-a", name)) is not None:
+            with lock:
+                got.append(lq.query.query_id)
+
+    threads = [threading.Thread(target=worker, args=(f"w{i}",)) for i in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(got) == 40 and len(set(got)) == 40
+
+
+def test_images_by_query_and_kind_with_a_ttl(make_broker):
+    broker = make_broker(image_ttl_seconds=1)
+    q = query()
+    broker.publish_query(q, {"goal": b"\x89PNG goal", "left": b"\x89PNG left", "right": b"\x89PNG right"})
+    assert broker.image(q.query_id, "left") == b"\x89PNG left"
+    assert broker.image(q.query_id, "goal") == b"\x89PNG goal"
+    assert broker.image(str(uuid.uuid4()), "left") is None
+    with pytest.raises(ValueError):
+        broker.image(q.query_id, "middle")
+    time.sleep(2.1)
+    assert broker.image(q.query_id, "left") is None
+
+
+def test_labels_are_delivered_at_least_once_until_acked(make_broker):
+    broker = make_broker()
+    q = query()
+    labels = [label(q, c) for c in (Choice.LEFT, Choice.RIGHT, Choice.UNKNOWN)]
+    for lab in labels:
+        broker.publish_label("exp-a", lab)
+    first = broker.read_labels("exp-a", "trainer-1")
+    assert [e.label for e in first] == labels
+    # not acked: the same consumer gets them again (e.g. after a crash), nothing is lost
+    again = broker.read_labels("exp-a", "trainer-1")
+    assert [e.label.label_id for e in again] == [lab.label_id for lab in labels]
+    broker.ack_labels("exp-a", [e.entry_id for e in again])
+    assert broker.read_labels("exp-a", "trainer-1") == []
+    new = label(q)
+    broker.publish_label("exp-a", new)
+    assert [e.label for e in broker.read_labels("exp-a", "trainer-1")] == [new]
+
+
+def test_a_blocking_read_wakes_up_on_a_new_label(make_broker):
+    broker = make_broker()
+    broker.read_labels("exp-a", "trainer-1")  # creates the reader
+    q = query()
+    lab = label(q)
+    threading.Timer(0.2, lambda: broker.publish_label("exp-a", lab)).start()
+    started = time.monotonic()
+    events = broker.read_labels("exp-a", "trainer-1", block_seconds=3.0)
+    assert [e.label for e in events] == [lab]
+    assert time.monotonic() - started < 2.5
+    t0 = time.monotonic()
+    broker.ack_labels("exp-a", [e.entry_id for e in events])
+    assert broker.read_labels("exp-a", "trainer-1", block_seconds=0.3) == []
+    assert time.monotonic() - t0 >= 0.25
+
+
+def test_ping(make_broker):
+    assert make_broker().ping()
+
+
+def test_redis_broker_reports_an_unreachable_server():
+    assert not RedisBroker("redis://127.0.0.1:1/0").ping()
