@@ -13,7 +13,7 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 from huge import keys
 from huge.keys import ImageKind
@@ -78,11 +78,11 @@ class Broker(ABC):
 
 # ==================================================================================================
 class RedisBroker(Broker):
-    def __init__(self, url: str, *, prefix: str = "huge", **kwargs):
+    def __init__(self, url: str, *, prefix: str = "huge", **kwargs: Any) -> None:
         super().__init__(**kwargs)
         import redis
 
-        self.redis = redis.Redis.from_url(url, decode_responses=False)
+        self.redis: Any = redis.Redis.from_url(url, decode_responses=False)  # redis-py types are sync|async unions
         self.prefix = prefix
         self._groups: set[tuple[str, str]] = set()
 
@@ -181,7 +181,7 @@ class _LabelLog:
 class InProcessBroker(Broker):
     """The same semantics in one process (embedded mode): thread-safe, nothing survives a restart."""
 
-    def __init__(self, **kwargs):
+    def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
         self._lock = threading.Condition()
         self._pools: dict[str, _Pool] = {}
