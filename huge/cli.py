@@ -16,6 +16,8 @@ app = typer.Typer(help="HuGE Crowd: teach robots from crowdsourced human compari
                   no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False)
 bench_app = typer.Typer(help="Benchmarks that record their figures in BENCHMARKS.md.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
+db_app = typer.Typer(help="The SQL schema (Alembic migrations).", no_args_is_help=True)
+app.add_typer(db_app, name="db")
 console = Console()
 err_console = Console(stderr=True)
 
@@ -195,6 +197,51 @@ def bench_nav(
     run_nav_bench(env=str(env), modes=mode_list, seeds=seed_list, max_env_steps=max_env_steps, noise=noise,
                   jobs=jobs, stop_on_success=stop_on_success, out=out, benchmarks_file=benchmarks_file,
                   overrides=_parse_overrides(set_ or []), console=console)
+
+
+DatabaseUrl = Annotated[str, typer.Option("--database-url", envvar="HUGE_DATABASE_URL",
+                                         help="SQLAlchemy URL (postgresql+psycopg://... or sqlite:///FILE).")]
+
+
+@db_app.command("upgrade")
+def db_upgrade(database_url: DatabaseUrl = "sqlite:///huge.db",
+               revision: Annotated[str, typer.Argument()] = "head") -> None:
+    """Apply the migrations up to REVISION (default head)."""
+    _run_db(lambda db: db.upgrade(database_url, revision), database_url)
+    console.print(f"database at revision {_db_current(database_url)}")
+
+
+@db_app.command("downgrade")
+def db_downgrade(revision: Annotated[str, typer.Argument(help="Target revision, e.g. base.")],
+                 database_url: DatabaseUrl = "sqlite:///huge.db") -> None:
+    """Revert the migrations down to REVISION."""
+    _run_db(lambda db: db.downgrade(database_url, revision), database_url)
+    console.print(f"database at revision {_db_current(database_url)}")
+
+
+@db_app.command("current")
+def db_current(database_url: DatabaseUrl = "sqlite:///huge.db") -> None:
+    """Print the database's current revision."""
+    console.print(_db_current(database_url))
+
+
+def _run_db(action, database_url: str) -> None:
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from server import db
+
+    try:
+        action(db)
+    except (SQLAlchemyError, OSError) as exc:
+        fail(f"cannot migrate {database_url}: {str(exc).splitlines()[0]}")
+
+
+def _db_current(database_url: str) -> str:
+    from server import db
+
+    holder: list[str | None] = []
+    _run_db(lambda d: holder.append(d.current_revision(database_url)), database_url)
+    return holder[0] or "base (empty)"
 
 
 def _parse_seeds(text: str) -> list[int]:

@@ -19,7 +19,7 @@ def run(*args):
 def test_help_lists_every_command():
     result = run("--help")
     assert result.exit_code == 0
-    for command in ("train", "bench", "envs"):
+    for command in ("train", "bench", "envs", "db"):
         assert command in result.output
     assert "nav" in run("bench", "--help").output
 
@@ -118,3 +118,18 @@ def test_bench_nav_writes_a_table(tmp_path):
 def test_envs_lists_the_registered_envs():
     result = run("envs")
     assert result.exit_code == 0 and "huge/FourRooms-v0" in result.output and "huge/Maze-v0" in result.output
+
+
+def test_db_upgrade_on_postgres_and_a_clear_error_when_unreachable():
+    from tests.utils.services import fresh_postgres_database
+
+    url, drop = fresh_postgres_database()
+    try:
+        result = run("db", "upgrade", "--database-url", url)
+        assert result.exit_code == 0, result.output
+        assert "revision 0001" in result.output
+        assert "0001" in run("db", "current", "--database-url", url).output
+    finally:
+        drop()
+    bad = run("db", "upgrade", "--database-url", "postgresql+psycopg://nobody@127.0.0.1:1/x")
+    assert bad.exit_code == 2 and "cannot migrate" in bad.output

@@ -1,0 +1,52 @@
+"""The service's one settings object (pydantic-settings, ``HUGE_`` prefix), cached per process."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+from pydantic import model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_SECRET = "change-me"  # noqa: S105 - the placeholder the server refuses outside development
+DEFAULT_ADMIN_TOKEN = "change-me-admin"  # noqa: S105
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="HUGE_", env_file=".env", extra="ignore")
+
+    env: str = "production"
+    """'development' allows the default secrets; anything else refuses them."""
+    database_url: str = "sqlite:///huge.db"
+    """SQLAlchemy URL: postgresql+psycopg://... in production, SQLite for the embedded mode."""
+    redis_url: str | None = None
+    """redis://host:port/db; None uses the in-process broker (embedded mode)."""
+    key_prefix: str = "huge"
+    admin_token: str = DEFAULT_ADMIN_TOKEN
+    secret_key: str = DEFAULT_SECRET
+    lease_seconds: float = 30.0
+    image_ttl_seconds: float = 24 * 3600
+    rate_limit_per_ip: int = 600
+    """Requests per minute from one IP address."""
+    rate_limit_per_annotator: int = 240
+    """Requests per minute from one annotator."""
+    max_body_bytes: int = 4096
+    labels_target: int = 30
+    """Answers per annotator before the thank-you page (they may go on)."""
+
+    @model_validator(mode="after")
+    def _refuse_default_secrets(self) -> Settings:
+        if self.env != "development":
+            for name, value, default in (("HUGE_SECRET_KEY", self.secret_key, DEFAULT_SECRET),
+                                         ("HUGE_ADMIN_TOKEN", self.admin_token, DEFAULT_ADMIN_TOKEN)):
+                if value == default or len(value) < 16:
+                    raise ValueError(
+                        f"{name} is the default or shorter than 16 characters; set a random value "
+                        f"(python -c 'import secrets; print(secrets.token_urlsafe(32))'), "
+                        "or set HUGE_ENV=development for local experiments"
+                    )
+        return self
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()
