@@ -237,7 +237,6 @@ def _run_db(action, database_url: str) -> None:
 
 
 def _db_current(database_url: str) -> str:
-    from server import db
 
     holder: list[str | None] = []
     _run_db(lambda d: holder.append(d.current_revision(database_url)), database_url)

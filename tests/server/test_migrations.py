@@ -24,7 +24,7 @@ def test_upgrade_creates_the_schema_and_downgrade_removes_it(database_url):
     db.upgrade(database_url)
     assert db.current_revision(database_url) == "0001"
     engine = db.make_engine(database_url)
-    assert TABLES <= set(inspect(engine).get_table_names())
+    assert set(inspect(engine).get_table_names()) >= TABLES
     engine.dispose()
     db.downgrade(database_url, "base")
     engine = db.make_engine(database_url)
