@@ -52,6 +52,10 @@ class Query(Base):
     image_keys: Mapped[dict[str, str] | None] = mapped_column(JSON)
     created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), server_default=func.now())
     first_served_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
+    # the current lease: who may answer, until when, and the broker's entry to complete
+    leased_to: Mapped[str | None] = mapped_column(String(36))
+    lease_expires_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
+    lease_entry_id: Mapped[str | None] = mapped_column(String(64))
 
     experiment: Mapped[Experiment] = relationship(back_populates="queries")
 

@@ -30,6 +30,10 @@ class Settings(BaseSettings):
     rate_limit_per_annotator: int = 240
     """Requests per minute from one annotator."""
     max_body_bytes: int = 4096
+    cookie_secure: bool = False
+    """Mark cookies Secure (set when served over HTTPS)."""
+    allowed_origins: list[str] = []
+    """Extra origins allowed on unsafe methods besides the server's own (CSRF check)."""
     labels_target: int = 30
     """Answers per annotator before the thank-you page (they may go on)."""
 

@@ -48,6 +48,9 @@ def upgrade() -> None:
     sa.Column('image_keys', sa.JSON(), nullable=True),
     sa.Column('created_at', sa.DateTime(timezone=True), server_default=sa.func.now(), nullable=False),
     sa.Column('first_served_at', sa.DateTime(timezone=True), nullable=True),
+    sa.Column('leased_to', sa.String(length=36), nullable=True),
+    sa.Column('lease_expires_at', sa.DateTime(timezone=True), nullable=True),
+    sa.Column('lease_entry_id', sa.String(length=64), nullable=True),
     sa.ForeignKeyConstraint(['experiment_id'], ['experiments.id'], ondelete='CASCADE'),
     sa.PrimaryKeyConstraint('id')
     )

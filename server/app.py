@@ -1,0 +1,124 @@
+"""The FastAPI application: wiring, middleware (body limit, CSRF origin check, per-IP rate limit)."""
+
+from __future__ import annotations
+
+import logging
+import threading
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from huge.broker import Broker, InProcessBroker, RedisBroker
+from server import db, services
+from server.routes import admin, annotators, experiments, health, queries
+from server.security import CookieSigner, RateLimiter
+from server.settings import Settings, get_settings
+
+log = logging.getLogger(__name__)
+UNSAFE = {"POST", "PUT", "PATCH", "DELETE"}
+
+
+class BodyLimit:
+    """413 for request bodies over ``max_bytes``, whether or not Content-Length is sent."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int):
+        self.app, self.max_bytes = app, max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        length = dict(scope["headers"]).get(b"content-length")
+        if length is not None and int(length) > self.max_bytes:
+            return await _reject(send, 413, f"request body over {self.max_bytes} bytes")
+        seen = 0
+
+        async def limited() -> Message:
+            nonlocal seen
+            message = await receive()
+            seen += len(message.get("body", b""))
+            if seen > self.max_bytes:
+                raise _TooLarge()
+            return message
+
+        try:
+            await self.app(scope, limited, send)
+        except _TooLarge:
+            await _reject(send, 413, f"request body over {self.max_bytes} bytes")
+
+
+class _TooLarge(Exception):
+    pass
+
+
+async def _reject(send: Send, status: int, detail: str) -> None:
+    body = JSONResponse({"detail": detail}, status_code=status).body
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+    await send({"type": "http.response.body", "body": body})
+
+
+def make_broker(settings: Settings) -> Broker:
+    kwargs = {"lease_seconds": settings.lease_seconds, "image_ttl_seconds": settings.image_ttl_seconds}
+    if settings.redis_url:
+        return RedisBroker(settings.redis_url, prefix=settings.key_prefix, **kwargs)
+    return InProcessBroker(**kwargs)
+
+
+def create_app(settings: Settings | None = None, *, broker: Broker | None = None) -> FastAPI:
+    settings = settings or get_settings()
+    engine = db.make_engine(settings.database_url)
+    sessions = db.session_factory(engine)
+    broker = broker or make_broker(settings)
+    stop = threading.Event()
+
+    def flush_outbox() -> None:  # labels whose publish failed go out once the broker is back
+        while not stop.wait(2.0):
+            try:
+                with sessions() as session:
+                    sent = services.publish_pending(session, broker)
+                if sent:
+                    log.info("published %d labels from the outbox", sent)
+            except Exception:  # noqa: BLE001 - broker or SQL down: try again later
+                log.debug("outbox flush failed", exc_info=True)
+
+    @asynccontextmanager
+    async def lifespan(_: FastAPI):
+        worker = threading.Thread(target=flush_outbox, name="outbox", daemon=True)
+        worker.start()
+        yield
+        stop.set()
+        engine.dispose()
+
+    app = FastAPI(title="HuGE Crowd", version="0.1.0", lifespan=lifespan,
+                  description="Crowdsourced state comparisons for HuGE (annotator, trainer and admin APIs).")
+    app.state.settings = settings
+    app.state.sessions = sessions
+    app.state.broker = broker
+    app.state.signer = CookieSigner(settings.secret_key)
+    app.state.annotator_limiter = RateLimiter(settings.rate_limit_per_annotator)
+    ip_limiter = RateLimiter(settings.rate_limit_per_ip)
+
+    @app.middleware("http")
+    async def guard(request: Request, call_next):
+        client = request.client.host if request.client else "unknown"
+        if not ip_limiter.allow(client):
+            return JSONResponse({"detail": "too many requests from this address; retry in a minute"}, status_code=429)
+        if request.method in UNSAFE:
+            origin = request.headers.get("origin")
+            own = f"{request.url.scheme}://{request.url.netloc}"
+            if origin is not None and origin != own and origin not in settings.allowed_origins:
+                return JSONResponse({"detail": f"cross-site request from {origin} refused"}, status_code=403)
+            if request.headers.get("sec-fetch-site") == "cross-site":
+                return JSONResponse({"detail": "cross-site request refused"}, status_code=403)
+        return await call_next(request)
+
+    @app.exception_handler(services.ServiceError)
+    async def service_error(_: Request, exc: services.ServiceError):
+        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code)
+
+    for module in (health, annotators, experiments, queries, admin):
+        app.include_router(module.router)
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    return app

@@ -1,0 +1,32 @@
+"""Anonymous annotator sessions and their demographics."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request, Response
+
+from server import services
+from server.deps import AnnotatorDep, SessionDep
+from server.schemas import AnnotatorCreate, AnnotatorPublic, DemographicsUpdate, ErrorPublic
+from server.security import ANNOTATOR_COOKIE, COOKIE_MAX_AGE
+
+router = APIRouter(prefix="/api/v1/annotators", tags=["annotators"])
+
+
+@router.post("", status_code=201, response_model=AnnotatorPublic,
+             responses={403: {"model": ErrorPublic}, 413: {"model": ErrorPublic}, 422: {"model": ErrorPublic},
+                        429: {"model": ErrorPublic}})
+def start_session(request: Request, response: Response, session: SessionDep,
+                  body: AnnotatorCreate | None = None) -> AnnotatorPublic:
+    """Start an anonymous session: a random annotator id in a signed, HttpOnly, SameSite cookie."""
+    annotator = services.create_annotator(session, **(body or AnnotatorCreate()).model_dump())
+    settings = request.app.state.settings
+    response.set_cookie(ANNOTATOR_COOKIE, request.app.state.signer.annotator_cookie(annotator.id),
+                        max_age=COOKIE_MAX_AGE, httponly=True, samesite="lax", secure=settings.cookie_secure)
+    return AnnotatorPublic(annotator_id=annotator.id)
+
+
+@router.put("/me/demographics", responses={401: {"model": ErrorPublic}, 422: {"model": ErrorPublic}})
+def put_demographics(body: DemographicsUpdate, annotator_id: AnnotatorDep, session: SessionDep) -> dict[str, str]:
+    """Store the demographics form (all fields optional)."""
+    services.set_demographics(session, annotator_id=annotator_id, values=body.model_dump())
+    return {"status": "ok"}

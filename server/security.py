@@ -1,0 +1,67 @@
+"""The annotator's signed cookie, admin authentication, CSRF origin checks, rate limits."""
+
+from __future__ import annotations
+
+import hmac
+import threading
+import time
+from collections import defaultdict
+
+from itsdangerous import BadSignature, URLSafeTimedSerializer
+
+ANNOTATOR_COOKIE = "huge_annotator"
+ADMIN_COOKIE = "huge_admin"
+COOKIE_MAX_AGE = 60 * 60 * 24 * 30
+
+
+class CookieSigner:
+    def __init__(self, secret: str):
+        self._annotator = URLSafeTimedSerializer(secret, salt="huge-annotator")
+        self._admin = URLSafeTimedSerializer(secret, salt="huge-admin")
+
+    def annotator_cookie(self, annotator_id: str) -> str:
+        return self._annotator.dumps(annotator_id)
+
+    def annotator_id(self, cookie: str | None) -> str | None:
+        if not cookie:
+            return None
+        try:
+            return str(self._annotator.loads(cookie, max_age=COOKIE_MAX_AGE))
+        except BadSignature:
+            return None
+
+    def admin_cookie(self) -> str:
+        return self._admin.dumps("admin")
+
+    def is_admin_cookie(self, cookie: str | None) -> bool:
+        if not cookie:
+            return False
+        try:
+            return self._admin.loads(cookie, max_age=60 * 60 * 12) == "admin"
+        except BadSignature:
+            return False
+
+
+def token_matches(given: str | None, expected: str) -> bool:
+    return given is not None and hmac.compare_digest(given.encode(), expected.encode())
+
+
+class RateLimiter:
+    """Fixed one-minute windows per key, in this process's memory."""
+
+    def __init__(self, per_minute: int):
+        self.per_minute = per_minute
+        self._lock = threading.Lock()
+        self._counts: dict[str, int] = defaultdict(int)
+        self._window = int(time.time() // 60)
+
+    def allow(self, key: str) -> bool:
+        if self.per_minute <= 0:
+            return True
+        with self._lock:
+            window = int(time.time() // 60)
+            if window != self._window:
+                self._counts.clear()
+                self._window = window
+            self._counts[key] += 1
+            return self._counts[key] <= self.per_minute

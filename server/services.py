@@ -1,0 +1,166 @@
+"""Database work of the service, as plain keyword-only functions; routes stay thin."""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+
+from sqlalchemy import func, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from huge.broker import Broker
+from huge.wire import Choice, LabelPublic
+from server.models import Annotator, Experiment, Label, Query
+
+log = logging.getLogger(__name__)
+
+
+class ServiceError(Exception):
+    status_code = 400
+
+    def __init__(self, detail: str):
+        super().__init__(detail)
+        self.detail = detail
+
+
+class NotFound(ServiceError):
+    status_code = 404
+
+
+class Conflict(ServiceError):
+    status_code = 409
+
+
+class Gone(ServiceError):
+    status_code = 410
+
+
+def now() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+
+def _aware(value: dt.datetime | None) -> dt.datetime | None:
+    """SQLite hands back naive datetimes; they are UTC."""
+    if value is not None and value.tzinfo is None:
+        return value.replace(tzinfo=dt.UTC)
+    return value
+
+
+def ensure_experiment(session: Session, *, name: str, env: str | None = None) -> Experiment:
+    experiment = session.scalar(select(Experiment).where(Experiment.name == name))
+    if experiment is None:
+        experiment = Experiment(name=name, env=env)
+        session.add(experiment)
+        try:
+            session.commit()
+        except IntegrityError:  # created concurrently by another process
+            session.rollback()
+            experiment = session.scalars(select(Experiment).where(Experiment.name == name)).one()
+    return experiment
+
+
+def get_experiment(session: Session, *, name: str) -> Experiment:
+    experiment = session.scalar(select(Experiment).where(Experiment.name == name))
+    if experiment is None:
+        raise NotFound(f"no experiment named {name!r}")
+    return experiment
+
+
+def active_experiments(session: Session) -> list[Experiment]:
+    return list(session.scalars(select(Experiment).where(Experiment.active).order_by(Experiment.name)))
+
+
+def create_annotator(session: Session, **study_ids: str | None) -> Annotator:
+    annotator = Annotator(**study_ids, last_seen_at=now())
+    session.add(annotator)
+    session.commit()
+    return annotator
+
+
+def set_demographics(session: Session, *, annotator_id: str, values: dict[str, str | None]) -> None:
+    session.execute(update(Annotator).where(Annotator.id == annotator_id).values(**values))
+    session.commit()
+
+
+def labels_done(session: Session, *, annotator_id: str) -> int:
+    return int(session.scalar(select(func.count()).select_from(Label).where(Label.annotator_id == annotator_id)) or 0)
+
+
+def lease_next(session: Session, broker: Broker, *, experiment: Experiment, annotator_id: str) -> Query | None:
+    """Lease the next query to this annotator; its states go to SQL when first served."""
+    leased = broker.lease_query(experiment.name, annotator_id)
+    if leased is None:
+        return None
+    q = leased.query
+    row = session.get(Query, q.query_id)
+    stamp = now()
+    if row is None:
+        row = Query(id=q.query_id, experiment_id=experiment.id, left_state=q.left_state, right_state=q.right_state,
+                    goal=q.goal, oracle_choice=q.oracle_choice.value if q.oracle_choice else None,
+                    image_keys={k: f"{q.query_id}:{k}" for k in ("goal", "left", "right")}, first_served_at=stamp)
+        session.add(row)
+    row.leased_to = annotator_id
+    row.lease_expires_at = stamp + dt.timedelta(seconds=broker.lease_seconds)
+    row.lease_entry_id = leased.entry_id
+    session.execute(update(Annotator).where(Annotator.id == annotator_id).values(last_seen_at=stamp))
+    session.commit()
+    return row
+
+
+def record_label(session: Session, broker: Broker, *, query_id: str, annotator_id: str, choice: Choice,
+                 response_ms: int | None) -> Label:
+    """Commit the label to SQL first (the source of truth), then publish it; a failed publish is
+    retried later by ``publish_pending`` (the rows with published_at NULL are the outbox)."""
+    query = session.get(Query, query_id)
+    if query is None:
+        raise NotFound(f"no query {query_id!r}")
+    if session.scalar(select(Label.id).where(Label.query_id == query_id, Label.annotator_id == annotator_id)):
+        raise Conflict("you have already answered this query")
+    expires = _aware(query.lease_expires_at)
+    if query.leased_to != annotator_id or expires is None or expires < now():
+        raise Gone("the lease on this query has expired; ask for the next query")
+    label = Label(query_id=query_id, annotator_id=annotator_id, choice=choice.value, response_ms=response_ms)
+    session.add(label)
+    query.leased_to = None
+    entry_id = query.lease_entry_id
+    try:
+        session.commit()
+    except IntegrityError:
+        session.rollback()
+        raise Conflict("you have already answered this query") from None
+    experiment_name = query.experiment.name
+    try:
+        if entry_id:
+            broker.complete_query(experiment_name, entry_id)
+        _publish(session, broker, label, experiment_name)
+    except Exception:  # noqa: BLE001 - the label is safe in SQL; the outbox retries the publish
+        log.warning("publishing label %s failed; it stays in the outbox", label.id, exc_info=True)
+    return label
+
+
+def _publish(session: Session, broker: Broker, label: Label, experiment: str) -> None:
+    broker.publish_label(experiment, LabelPublic(label_id=label.id, query_id=label.query_id,
+                                                 choice=Choice(label.choice), response_ms=label.response_ms,
+                                                 annotator_id=label.annotator_id))
+    label.published_at = now()
+    session.commit()
+
+
+def publish_pending(session: Session, broker: Broker, *, limit: int = 500) -> int:
+    """Publish labels whose publish failed (the outbox). Returns how many went out."""
+    rows = session.execute(
+        select(Label, Experiment.name).join(Query, Label.query_id == Query.id)
+        .join(Experiment, Query.experiment_id == Experiment.id)
+        .where(Label.published_at.is_(None)).order_by(Label.seq).limit(limit)
+    ).all()
+    for label, experiment in rows:
+        _publish(session, broker, label, experiment)
+    return len(rows)
+
+
+def labels_after(session: Session, *, experiment: Experiment, after: int, limit: int) -> list[Label]:
+    return list(session.scalars(
+        select(Label).join(Query, Label.query_id == Query.id)
+        .where(Query.experiment_id == experiment.id, Label.seq > after).order_by(Label.seq).limit(limit)
+    ))

@@ -1,0 +1,181 @@
+"""The HTTP contract of DESIGN.md section 6 against the real PostgreSQL and Redis."""
+
+import time
+
+from sqlalchemy import func, select
+
+from huge.wire import Choice
+from server.models import Annotator, Label
+from server.security import ANNOTATOR_COOKIE
+
+
+def count_labels(service):
+    with service.app.state.sessions() as session:
+        return session.scalar(select(func.count()).select_from(Label))
+
+
+def test_health_and_readiness(service):
+    assert service.client.get("/healthz").json() == {"status": "ok"}
+    ready = service.client.get("/readyz")
+    assert ready.status_code == 200 and ready.json()["sql"] and ready.json()["broker"]
+
+
+def test_annotator_cookie_is_signed_httponly_samesite(service):
+    response = service.client.post("/api/v1/annotators", json={"prolific_pid": "P1", "study_id": "S1"})
+    assert response.status_code == 201
+    cookie = response.headers["set-cookie"]
+    assert ANNOTATOR_COOKIE in cookie and "HttpOnly" in cookie and "SameSite=lax" in cookie
+    annotator_id = response.json()["annotator_id"]
+    with service.app.state.sessions() as session:
+        assert session.get(Annotator, annotator_id).prolific_pid == "P1"
+
+
+def test_a_full_labelling_round_trip(service):
+    (q,) = service.seed()
+    annotator = service.new_annotator()
+    got = annotator.get("/api/v1/experiments/exp-a/queries/next")
+    assert got.status_code == 200
+    body = got.json()
+    assert body["query_id"] == q.query_id and body["progress"] == {"done": 0, "target": 30}
+    for which in ("goal", "left", "right"):
+        image = annotator.get(body[f"{which}_image_url"])
+        assert image.status_code == 200 and image.headers["content-type"] == "image/png"
+        assert image.content == f"\x89PNG-{which}".encode("latin-1")
+    posted = annotator.post(f"/api/v1/queries/{q.query_id}/label", json={"choice": "right", "response_ms": 1234})
+    assert posted.status_code == 201
+    label_id = posted.json()["label_id"]
+    with service.app.state.sessions() as session:
+        row = session.scalar(select(Label).where(Label.id == label_id))
+        assert row.choice == "right" and row.response_ms == 1234 and row.published_at is not None
+    events = service.broker.read_labels("exp-a", "trainer")
+    assert [(e.label.label_id, e.label.choice) for e in events] == [(label_id, Choice.RIGHT)]
+    assert annotator.get("/api/v1/experiments/exp-a/queries/next").status_code == 204
+    assert service.broker.queue_depth("exp-a") == 0
+    # answering twice is a conflict, and stores nothing
+    again = annotator.post(f"/api/v1/queries/{q.query_id}/label", json={"choice": "left"})
+    assert again.status_code == 409 and count_labels(service) == 1
+
+
+def test_identity_comes_from_the_cookie_only(service):
+    service.seed()
+    anonymous = service.client
+    anonymous.cookies.clear()
+    assert anonymous.get("/api/v1/experiments/exp-a/queries/next").status_code == 401
+    anonymous.cookies.set(ANNOTATOR_COOKIE, "forged.cookie.value")
+    assert anonymous.get("/api/v1/experiments/exp-a/queries/next").status_code == 401
+    assert anonymous.put("/api/v1/annotators/me/demographics", json={"country": "X"}).status_code == 401
+
+
+def test_demographics_validation(service):
+    annotator = service.new_annotator()
+    ok = annotator.put("/api/v1/annotators/me/demographics",
+                       json={"country": "Spain", "gender": "prefer not to say", "age_group": "25-34"})
+    assert ok.status_code == 200
+    assert annotator.put("/api/v1/annotators/me/demographics", json={"shoe_size": "44"}).status_code == 422
+    assert annotator.put("/api/v1/annotators/me/demographics", json={"country": "x" * 65}).status_code == 422
+
+
+def test_bad_requests(service):
+    (q,) = service.seed()
+    annotator = service.new_annotator()
+    assert annotator.get("/api/v1/experiments/nope/queries/next").status_code == 404
+    annotator.get("/api/v1/experiments/exp-a/queries/next")
+    assert annotator.post(f"/api/v1/queries/{q.query_id}/label", json={"choice": "up"}).status_code == 422
+    malformed = annotator.post(f"/api/v1/queries/{q.query_id}/label", content=b"{not json",
+                               headers={"content-type": "application/json"})
+    assert malformed.status_code == 422
+    assert annotator.post("/api/v1/queries/00000000-0000-0000-0000-000000000000/label",
+                          json={"choice": "left"}).status_code == 404
+    big = annotator.post(f"/api/v1/queries/{q.query_id}/label", json={"choice": "left", "pad": "x" * 10_000})
+    assert big.status_code == 413
+    assert annotator.get(f"/api/v1/queries/{q.query_id}/images/middle.png").status_code == 422
+    assert count_labels(service) == 0
+
+
+def test_answering_after_the_lease_is_gone(service):
+    (q,) = service.seed()
+    slow = service.new_annotator()
+    slow.get("/api/v1/experiments/exp-a/queries/next")
+    time.sleep(service.settings.lease_seconds + 0.3)
+    late = slow.post(f"/api/v1/queries/{q.query_id}/label", json={"choice": "left"})
+    assert late.status_code == 410
+    # the query went back to the pool: someone else gets it and can answer
+    other = service.new_annotator()
+    assert other.get("/api/v1/experiments/exp-a/queries/next").json()["query_id"] == q.query_id
+    assert other.post(f"/api/v1/queries/{q.query_id}/label", json={"choice": "left"}).status_code == 201
+
+
+def test_unsafe_requests_from_another_origin_are_refused(service):
+    (q,) = service.seed()
+    annotator = service.new_annotator()
+    annotator.get("/api/v1/experiments/exp-a/queries/next")
+    evil = annotator.post(f"/api/v1/queries/{q.query_id}/label", json={"choice": "left"},
+                          headers={"Origin": "https://evil.example"})
+    assert evil.status_code == 403
+    same = annotator.post(f"/api/v1/queries/{q.query_id}/label", json={"choice": "left"},
+                          headers={"Origin": "http://testserver"})
+    assert same.status_code == 201
+
+
+def test_admin_endpoints_need_the_token(service):
+    (q,) = service.seed(oracle=Choice.RIGHT)
+    annotator = service.new_annotator()
+    annotator.get("/api/v1/experiments/exp-a/queries/next")
+    path = f"/api/v1/admin/queries/{q.query_id}"
+    assert service.client.get(path).status_code == 401
+    assert service.client.get(path, headers={"Authorization": "Bearer wrong"}).status_code == 403
+    got = service.client.get(path, headers=service.admin_headers())
+    assert got.status_code == 200
+    assert got.json() == {"query_id": q.query_id, "experiment": "exp-a", "left_state": [0.0, 0.2],
+                          "right_state": [0.3, 0.4], "goal": [0.8, 0.7], "oracle_choice": "right"}
+    assert service.client.get("/api/v1/admin/queries/unknown", headers=service.admin_headers()).status_code == 404
+
+
+def test_label_backfill_pages_through_the_labels(service):
+    qs = service.seed(n=3)
+    annotator = service.new_annotator()
+    for _ in qs:
+        body = annotator.get("/api/v1/experiments/exp-a/queries/next").json()
+        assert annotator.post(f"/api/v1/queries/{body['query_id']}/label", json={"choice": "left"}).status_code == 201
+    path = "/api/v1/experiments/exp-a/labels"
+    assert service.client.get(path).status_code == 401
+    first = service.client.get(path, params={"limit": 2}, headers=service.admin_headers()).json()
+    assert first["count"] == 2
+    rest = service.client.get(path, params={"after": first["next_after"]}, headers=service.admin_headers()).json()
+    assert rest["count"] == 1
+    ids = [r["query_id"] for r in first["data"] + rest["data"]]
+    assert sorted(ids) == sorted(q.query_id for q in qs)
+
+
+def test_rate_limits_give_429(service):
+    service.app.state.annotator_limiter.per_minute = 3
+    annotator = service.new_annotator()
+    service.seed()
+    codes = [annotator.get("/api/v1/experiments/exp-a/queries/next").status_code for _ in range(5)]
+    assert codes[-1] == 429
+
+
+def test_a_label_survives_a_broker_failure_and_is_published_later(service, monkeypatch):
+    (q,) = service.seed()
+    annotator = service.new_annotator()
+    annotator.get("/api/v1/experiments/exp-a/queries/next")
+
+    def down(*args, **kwargs):
+        raise ConnectionError("redis down")
+
+    monkeypatch.setattr(service.broker, "publish_label", down)
+    assert annotator.post(f"/api/v1/queries/{q.query_id}/label", json={"choice": "left"}).status_code == 201
+    with service.app.state.sessions() as session:
+        assert session.scalar(select(Label)).published_at is None
+    monkeypatch.undo()
+    deadline = time.time() + 10
+    while time.time() < deadline and not service.broker.read_labels("exp-a", "trainer"):
+        time.sleep(0.3)
+    events = service.broker.read_labels("exp-a", "trainer")
+    assert len(events) == 1 and events[0].label.query_id == q.query_id
+
+
+def test_openapi_documents_the_errors(service):
+    spec = service.client.get("/openapi.json").json()
+    label = spec["paths"]["/api/v1/queries/{query_id}/label"]["post"]["responses"]
+    assert {"201", "401", "404", "409", "410", "422"} <= set(label)
