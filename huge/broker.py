@@ -38,6 +38,14 @@ class Broker(ABC):
         self.image_ttl_seconds = image_ttl_seconds
 
     @abstractmethod
+    def announce_experiment(self, name: str, env: str | None) -> None:
+        """Make an experiment known to the servers (they create its SQL row on first use)."""
+
+    @abstractmethod
+    def experiments(self) -> dict[str, str | None]:
+        """Every announced experiment: name -> env."""
+
+    @abstractmethod
     def publish_query(self, query: QueryCreate, images: Mapping[str, bytes]) -> None:
         """Store the query's PNGs (keys goal, left, right) and put the query in its experiment's pool."""
 
@@ -97,6 +105,13 @@ class RedisBroker(Broker):
             if "BUSYGROUP" not in str(exc):
                 raise
         self._groups.add((stream, group))
+
+    def announce_experiment(self, name: str, env: str | None) -> None:
+        self.redis.hset(keys.experiments_hash(self.prefix), name, env or "")
+
+    def experiments(self) -> dict[str, str | None]:
+        raw = self.redis.hgetall(keys.experiments_hash(self.prefix))
+        return {k.decode(): (v.decode() or None) for k, v in raw.items()}
 
     def publish_query(self, query: QueryCreate, images: Mapping[str, bytes]) -> None:
         stream = keys.query_stream(self.prefix, query.experiment)
@@ -187,11 +202,20 @@ class InProcessBroker(Broker):
         self._pools: dict[str, _Pool] = {}
         self._labels: dict[str, _LabelLog] = {}
         self._images: dict[str, tuple[bytes, float]] = {}
+        self._experiments: dict[str, str | None] = {}
         self._seq = 0
 
     def _next_id(self) -> str:
         self._seq += 1
         return f"{int(time.time() * 1000)}-{self._seq}"
+
+    def announce_experiment(self, name: str, env: str | None) -> None:
+        with self._lock:
+            self._experiments[name] = env
+
+    def experiments(self) -> dict[str, str | None]:
+        with self._lock:
+            return dict(self._experiments)
 
     def publish_query(self, query: QueryCreate, images: Mapping[str, bytes]) -> None:
         expires = time.monotonic() + self.image_ttl_seconds

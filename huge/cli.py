@@ -199,6 +199,61 @@ def bench_nav(
                   overrides=_parse_overrides(set_ or []), console=console)
 
 
+@app.command()
+def serve(
+    host: Annotated[str, typer.Option(help="Address to bind.")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(min=1, max=65535)] = 8000,
+    workers: Annotated[int, typer.Option(min=1, help="Server processes.")] = 1,
+) -> None:
+    """Start the crowdsourcing server (settings from HUGE_* environment variables or .env)."""
+    import uvicorn
+
+    from server.settings import get_settings
+
+    try:
+        get_settings()
+    except ValueError as exc:
+        fail(str(exc).splitlines()[-1] if "HUGE_" not in str(exc) else _settings_message(exc))
+    uvicorn.run("server.main:app_factory", factory=True, host=host, port=port, workers=workers,
+                log_level="info", access_log=False)
+
+
+def _settings_message(exc: Exception) -> str:
+    for line in str(exc).splitlines():
+        if "HUGE_" in line:
+            return line.strip().removeprefix("Value error, ")
+    return str(exc)
+
+
+queries_app = typer.Typer(help="Comparison queries without a trainer (demos, load tests).", no_args_is_help=True)
+app.add_typer(queries_app, name="queries")
+
+
+@queries_app.command("seed")
+def queries_seed(
+    experiment: Annotated[str, typer.Option(help="Experiment name (a URL-safe slug).")],
+    env: Annotated[EnvName, typer.Option("--env", "-e")] = EnvName.four_rooms,
+    count: Annotated[int, typer.Option(min=1, max=100_000)] = 20,
+    redis_url: Annotated[str, typer.Option(envvar="HUGE_REDIS_URL")] = "redis://127.0.0.1:6379/0",
+    key_prefix: Annotated[str, typer.Option(envvar="HUGE_KEY_PREFIX")] = "huge",
+    seed: Annotated[int, typer.Option()] = 0,
+) -> None:
+    """Render COUNT pairs of real env states and push them through the broker, as the trainer does."""
+    import re
+
+    from huge.broker import RedisBroker
+    from trainer.queries import seed_queries
+
+    if not re.fullmatch(r"[a-z0-9][a-z0-9_-]{0,63}", experiment):
+        fail(f"experiment must be a URL-safe slug (a-z, 0-9, '-', '_'), got {experiment!r}")
+    broker = RedisBroker(redis_url, prefix=key_prefix)
+    if not broker.ping():
+        fail(f"Redis is not reachable at {redis_url}; start it or pass --redis-url")
+    sent = seed_queries(broker, experiment=experiment, env_name=str(env), count=count, seed=seed)
+    console.print(f"pushed {sent} queries to experiment {experiment!r} ({env}); queue depth "
+                  f"{broker.queue_depth(experiment)}")
+
+
 DatabaseUrl = Annotated[str, typer.Option("--database-url", envvar="HUGE_DATABASE_URL",
                                          help="SQLAlchemy URL (postgresql+psycopg://... or sqlite:///FILE).")]
 

@@ -14,6 +14,11 @@ class ImageKind(StrEnum):
     RIGHT = "right"
 
 
+def experiments_hash(prefix: str) -> str:
+    """name -> env of every experiment a trainer (or `huge queries seed`) has announced."""
+    return f"{prefix}:experiments"
+
+
 def query_stream(prefix: str, experiment: str) -> str:
     return f"{prefix}:exp:{experiment}:queries"
 

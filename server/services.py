@@ -60,14 +60,22 @@ def ensure_experiment(session: Session, *, name: str, env: str | None = None) ->
     return experiment
 
 
-def get_experiment(session: Session, *, name: str) -> Experiment:
+def get_experiment(session: Session, broker: Broker, *, name: str) -> Experiment:
+    """The experiment's SQL row; created on first use when a trainer has announced it."""
     experiment = session.scalar(select(Experiment).where(Experiment.name == name))
     if experiment is None:
-        raise NotFound(f"no experiment named {name!r}")
+        announced = broker.experiments()
+        if name not in announced:
+            raise NotFound(f"no experiment named {name!r}")
+        experiment = ensure_experiment(session, name=name, env=announced[name])
     return experiment
 
 
-def active_experiments(session: Session) -> list[Experiment]:
+def active_experiments(session: Session, broker: Broker) -> list[Experiment]:
+    known = set(session.scalars(select(Experiment.name)))
+    for name, env in broker.experiments().items():
+        if name not in known:
+            ensure_experiment(session, name=name, env=env)
     return list(session.scalars(select(Experiment).where(Experiment.active).order_by(Experiment.name)))
 
 

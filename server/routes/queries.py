@@ -21,7 +21,7 @@ Slug = Annotated[str, Path(pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$")]
 def next_query(experiment: Slug, annotator_id: AnnotatorDep, session: SessionDep, broker: BrokerDep,
                settings: SettingsDep) -> QueryPublic | Response:
     """Lease the next query for 30 s (HUGE_LEASE_SECONDS); 204 when none is waiting."""
-    exp = services.get_experiment(session, name=experiment)
+    exp = services.get_experiment(session, broker, name=experiment)
     query = services.lease_next(session, broker, experiment=exp, annotator_id=annotator_id)
     if query is None:
         return Response(status_code=204)

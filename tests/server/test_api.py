@@ -179,3 +179,22 @@ def test_openapi_documents_the_errors(service):
     spec = service.client.get("/openapi.json").json()
     label = spec["paths"]["/api/v1/queries/{query_id}/label"]["post"]["responses"]
     assert {"201", "401", "404", "409", "410", "422"} <= set(label)
+
+
+def test_seeded_queries_from_a_real_env_reach_annotators(service):
+    from trainer.queries import seed_queries
+
+    assert seed_queries(service.broker, experiment="seeded", env_name="four_rooms", count=3) == 3
+    listed = service.client.get("/api/v1/experiments").json()
+    assert {"name": "seeded", "env": "four_rooms", "queue_depth": 3} in listed["data"]
+    annotator = service.new_annotator()
+    body = annotator.get("/api/v1/experiments/seeded/queries/next").json()
+    image = annotator.get(body["left_image_url"])
+    assert image.status_code == 200 and image.content.startswith(b"\x89PNG")
+    import io
+
+    from PIL import Image
+
+    assert Image.open(io.BytesIO(image.content)).size == (192, 192)
+    query = service.client.get(f"/api/v1/admin/queries/{body['query_id']}", headers=service.admin_headers()).json()
+    assert len(query["left_state"]) == 2 and query["oracle_choice"] in ("left", "right")

@@ -156,3 +156,10 @@ def test_ping(make_broker):
 
 def test_redis_broker_reports_an_unreachable_server():
     assert not RedisBroker("redis://127.0.0.1:1/0").ping()
+
+
+def test_experiments_are_announced(make_broker):
+    broker = make_broker()
+    broker.announce_experiment("exp-a", "four_rooms")
+    broker.announce_experiment("exp-b", None)
+    assert broker.experiments() == {"exp-a": "four_rooms", "exp-b": None}

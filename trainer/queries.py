@@ -1,0 +1,62 @@
+"""Turning state pairs into broker queries: PNG rendering, and seeding queries without a trainer."""
+
+from __future__ import annotations
+
+import io
+import uuid
+
+import numpy as np
+from PIL import Image
+
+from envs import make_env
+from huge.broker import Broker
+from huge.wire import Choice, QueryCreate
+from trainer.types import Query
+
+
+def png(image: np.ndarray) -> bytes:
+    out = io.BytesIO()
+    Image.fromarray(np.asarray(image, np.uint8)).save(out, format="PNG", optimize=False)
+    return out.getvalue()
+
+
+def oracle_choice(env, query: Query) -> Choice | None:
+    """The shaped distance's answer, sent along for agreement statistics only."""
+    if not hasattr(env, "goal_distances"):
+        return None
+    d_left, d_right = env.goal_distances(np.stack([query.left_state, query.right_state]), query.goal)
+    return Choice.RIGHT if d_right < d_left else Choice.LEFT
+
+
+def publish(broker: Broker, env, query: Query, *, experiment: str) -> None:
+    """Render goal, left and right with the env's own renderer and push the query."""
+    images = {
+        "goal": png(env.render_state(query.goal)),
+        "left": png(env.render_state(query.left_state, query.goal)),
+        "right": png(env.render_state(query.right_state, query.goal)),
+    }
+    wire = QueryCreate(query_id=query.query_id, experiment=experiment,
+                       left_state=[float(v) for v in query.left_state],
+                       right_state=[float(v) for v in query.right_state],
+                       goal=[float(v) for v in query.goal], oracle_choice=oracle_choice(env, query))
+    broker.publish_query(wire, images)
+
+
+def seed_queries(broker: Broker, *, experiment: str, env_name: str, count: int, seed: int = 0) -> int:
+    """COUNT queries from pairs of states visited by random rollouts of the real env."""
+    env = make_env(env_name)
+    rng = np.random.default_rng(seed)
+    broker.announce_experiment(experiment, env_name)
+    states: list[np.ndarray] = []
+    obs, _ = env.reset(seed=seed)
+    goal = obs["desired_goal"]
+    while len(states) < max(2 * count, 200):
+        obs, _ = env.reset(seed=int(rng.integers(2**31)))
+        for _ in range(int(env.max_episode_steps)):
+            obs, *_ = env.step(int(rng.integers(env.action_space.n)))
+            states.append(obs["observation"].copy())
+    pool = np.asarray(states)
+    for _ in range(count):
+        i, j = rng.choice(len(pool), size=2, replace=False)
+        publish(broker, env, Query(str(uuid.uuid4()), pool[i], pool[j], goal), experiment=experiment)
+    return count
