@@ -118,7 +118,7 @@ class Nav2DEnv(gym.Env):
             self._background = grid_image(self.world.walls, self.image_size)
         image = self._background.copy()
         scale = self.image_size / max(self.world.extent)
-        radius = max(5.0, 0.35 * self.world.cell_size * scale)
+        radius = max(0.035 * self.image_size, 0.35 * self.world.cell_size * scale)
         if goal is not None:
             gx, gy = self._to_pixels(np.asarray(goal, np.float64))
             draw_disc(image, gx, gy, radius * 1.3, (46, 170, 70))

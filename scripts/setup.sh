@@ -2,6 +2,13 @@
 # One-time (idempotent) setup of a fresh machine: a virtualenv in .venv with the project installed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# System packages: Chromium for the browser tests (Debian's package; Playwright never downloads one).
+if ! command -v chromium >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1; then
+    SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+    $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null \
+        || { $SUDO apt-get update -q >/dev/null && $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null; } \
+        || echo "warning: could not install chromium; the browser tests will fail" >&2
+fi
 PY=${PYTHON:-python3.11}
 command -v "$PY" >/dev/null 2>&1 || PY=python3
 if [ ! -x .venv/bin/python ]; then

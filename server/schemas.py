@@ -26,6 +26,13 @@ class AnnotatorPublic(BaseModel):
     annotator_id: str
 
 
+class AnnotatorMe(BaseModel):
+    annotator_id: str
+    done: int
+    target: int
+    completion_code: str | None
+
+
 class DemographicsUpdate(BaseModel):
     """The paper's demographics; every field optional, 'prefer not to say' is a value like any other."""
 

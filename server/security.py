@@ -18,6 +18,7 @@ class CookieSigner:
     def __init__(self, secret: str):
         self._annotator = URLSafeTimedSerializer(secret, salt="huge-annotator")
         self._admin = URLSafeTimedSerializer(secret, salt="huge-admin")
+        self._secret = secret.encode()
 
     def annotator_cookie(self, annotator_id: str) -> str:
         return self._annotator.dumps(annotator_id)
@@ -29,6 +30,10 @@ class CookieSigner:
             return str(self._annotator.loads(cookie, max_age=COOKIE_MAX_AGE))
         except BadSignature:
             return None
+
+    def completion_code(self, annotator_id: str) -> str:
+        digest = hmac.new(self._secret, f"completion:{annotator_id}".encode(), "sha256").hexdigest()
+        return digest[:10].upper()
 
     def admin_cookie(self) -> str:
         return self._admin.dumps("admin")

@@ -6,7 +6,13 @@ from fastapi import APIRouter, Request, Response
 
 from server import services
 from server.deps import AnnotatorDep, SessionDep
-from server.schemas import AnnotatorCreate, AnnotatorPublic, DemographicsUpdate, ErrorPublic
+from server.schemas import (
+    AnnotatorCreate,
+    AnnotatorMe,
+    AnnotatorPublic,
+    DemographicsUpdate,
+    ErrorPublic,
+)
 from server.security import ANNOTATOR_COOKIE, COOKIE_MAX_AGE
 
 router = APIRouter(prefix="/api/v1/annotators", tags=["annotators"])
@@ -23,6 +29,15 @@ def start_session(request: Request, response: Response, session: SessionDep,
     response.set_cookie(ANNOTATOR_COOKIE, request.app.state.signer.annotator_cookie(annotator.id),
                         max_age=COOKIE_MAX_AGE, httponly=True, samesite="lax", secure=settings.cookie_secure)
     return AnnotatorPublic(annotator_id=annotator.id)
+
+
+@router.get("/me", response_model=AnnotatorMe, responses={401: {"model": ErrorPublic}})
+def me(request: Request, annotator_id: AnnotatorDep, session: SessionDep) -> AnnotatorMe:
+    """This annotator's progress, and the completion code once the target is reached."""
+    settings = request.app.state.settings
+    done = services.labels_done(session, annotator_id=annotator_id)
+    code = request.app.state.signer.completion_code(annotator_id) if done >= settings.labels_target else None
+    return AnnotatorMe(annotator_id=annotator_id, done=done, target=settings.labels_target, completion_code=code)
 
 
 @router.put("/me/demographics", responses={401: {"model": ErrorPublic}, 422: {"model": ErrorPublic}})

@@ -1,0 +1,82 @@
+"""The labelling page in Debian's Chromium, driven by Playwright, on a phone and a desktop viewport.
+
+Screenshots of every screen are kept in test-artifacts/browser/ (look at them).
+"""
+
+from pathlib import Path
+
+import pytest
+from sqlalchemy import select
+
+from server.models import Annotator, Label
+from trainer.queries import seed_queries
+
+ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts" / "browser"
+CHROMIUM = "/usr/bin/chromium"
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+VIEWPORTS = {"phone": {"width": 360, "height": 740}, "desktop": {"width": 1280, "height": 800}}
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not Path(CHROMIUM).exists():
+        pytest.fail("Chromium is missing: `apt-get install -y chromium` (scripts/setup.sh does it)")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        yield browser
+        browser.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("device", ["phone", "desktop"])
+def test_an_annotator_labels_three_pairs_by_click_and_three_by_keyboard(service, browser, device):
+    from tests.utils.live_server import LiveServer
+
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    seed_queries(service.broker, experiment="rooms", env_name="four_rooms", count=8)
+    with LiveServer(service.app) as live:
+        page = browser.new_page(viewport=VIEWPORTS[device], is_mobile=device == "phone")
+        shot = lambda name: page.screenshot(path=str(ARTIFACTS / f"{device}-{name}.png"), full_page=True)  # noqa: E731
+        page.goto(f"{live.url}/e/rooms")
+        page.get_by_role("button", name="I agree, start").wait_for()
+        shot("1-consent")
+        page.get_by_role("button", name="I agree, start").click()
+        page.locator("#screen-demographics").wait_for(state="visible")
+        page.select_option("select[name=country]", "Spain")
+        page.select_option("select[name=gender]", "Prefer not to say")
+        page.select_option("select[name=age_group]", "25-34")
+        shot("2-demographics")
+        page.get_by_role("button", name="Continue").click()
+        page.locator("#screen-label").wait_for(state="visible")
+        page.wait_for_function("document.getElementById('img-left').complete")
+        shot("3-pair")
+        ready = "#app[data-state=ready]"
+        for i, choice in enumerate(["left", "right", "unknown"]):  # three answers by click
+            page.locator(ready).wait_for()
+            page.locator(f"button.answer.{choice}").click()
+            page.wait_for_function(f"document.getElementById('progress').textContent.startsWith('{i + 1} /')")
+        for i, key in enumerate(["ArrowLeft", "ArrowDown", "ArrowRight"]):  # and three by keyboard
+            page.locator(ready).wait_for()
+            page.keyboard.press(key)
+            page.wait_for_function(f"document.getElementById('progress').textContent.startsWith('{i + 4} /')")
+        shot("4-after-six")
+        # two queries left; answer them and the page says nothing is waiting
+        for i in range(2):
+            page.locator(ready).wait_for()
+            page.keyboard.press("ArrowLeft")
+            page.wait_for_function(f"document.getElementById('progress').textContent.startsWith('{i + 7} /')")
+        page.locator("#screen-wait").wait_for(state="visible")
+        shot("5-waiting")
+        page.close()
+
+    with service.app.state.sessions() as session:
+        labels = list(session.scalars(select(Label).order_by(Label.seq)))
+        assert [label.choice for label in labels] == ["left", "right", "unknown", "left", "unknown", "right",
+                                                      "left", "left"]
+        assert all(label.response_ms is not None and label.response_ms >= 0 for label in labels)
+        annotator = session.get(Annotator, labels[0].annotator_id)
+        assert (annotator.country, annotator.gender, annotator.age_group) == ("Spain", "Prefer not to say", "25-34")
+        assert len({label.annotator_id for label in labels}) == 1
