@@ -47,7 +47,10 @@ ENVS: dict[str, EnvSpec] = {
         gym_id="huge/Maze-v0",
         description="2-D point in a 7x7-room maze; ~130 steps on the shortest path, horizon 250",
         train_defaults={
-            "explore_steps": 20,
+            # longer random exploration and more policy steps per (longer) episode than FourRooms:
+            # the frontier has ~130 steps of winding corridor to cover
+            "explore_steps": 40,
+            "policy_updates_per_episode": 100,
             "label_every": 5,
             "labels_per_batch": 5,
             "label_last_steps": 50,
