@@ -13,7 +13,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from huge.broker import Broker, InProcessBroker, RedisBroker
 from server import db, services
-from server.routes import admin, annotators, experiments, health, pages, queries
+from server.routes import admin, annotators, dashboard, experiments, health, pages, queries
 from server.security import CookieSigner, RateLimiter
 from server.settings import Settings, get_settings
 
@@ -119,7 +119,7 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
     async def service_error(_: Request, exc: services.ServiceError):
         return JSONResponse({"detail": exc.detail}, status_code=exc.status_code)
 
-    for module in (health, annotators, experiments, queries, admin, pages):
+    for module in (health, annotators, experiments, queries, admin, pages, dashboard):
         app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=str(pages.WEBUI / "static")), name="static")
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)

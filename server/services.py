@@ -40,11 +40,13 @@ def now() -> dt.datetime:
     return dt.datetime.now(dt.UTC)
 
 
-def _aware(value: dt.datetime | None) -> dt.datetime | None:
+def utc(value: dt.datetime) -> dt.datetime:
     """SQLite hands back naive datetimes; they are UTC."""
-    if value is not None and value.tzinfo is None:
-        return value.replace(tzinfo=dt.UTC)
-    return value
+    return value.replace(tzinfo=dt.UTC) if value.tzinfo is None else value
+
+
+def _aware(value: dt.datetime | None) -> dt.datetime | None:
+    return None if value is None else utc(value)
 
 
 def ensure_experiment(session: Session, *, name: str, env: str | None = None) -> Experiment:

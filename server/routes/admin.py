@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+import csv
+import io
+import json
+
+from fastapi import APIRouter, HTTPException
+from fastapi.responses import Response
 
 from huge.wire import Choice
-from server import services
-from server.deps import AdminDep, SessionDep
+from server import services, stats
+from server.deps import AdminDep, BrokerDep, SessionDep
 from server.models import Query
 from server.schemas import AdminQueryPublic, ErrorPublic
 
@@ -23,3 +28,39 @@ def admin_query(query_id: str, _: AdminDep, session: SessionDep) -> AdminQueryPu
     return AdminQueryPublic(query_id=query.id, experiment=query.experiment.name, left_state=query.left_state,
                             right_state=query.right_state, goal=query.goal,
                             oracle_choice=Choice(query.oracle_choice) if query.oracle_choice else None)
+
+
+@router.get("/stats", responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}})
+def admin_stats(_: AdminDep, session: SessionDep, broker: BrokerDep) -> dict:
+    """Labels per experiment / hour / choice, annotators total and active now, per-annotator quality."""
+    return stats.dashboard_stats(session, broker)
+
+
+@router.get("/demographics", responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}})
+def admin_demographics(_: AdminDep, session: SessionDep) -> dict:
+    """Counts and percentages per demographics field (the paper's tables)."""
+    return stats.demographics_tables(session)
+
+
+EXPORT_COLUMNS = ["label_id", "query_id", "annotator_id", "choice", "response_ms", "created_at", "oracle_choice",
+                  "left_state", "right_state", "goal"]
+
+
+@router.get("/experiments/{experiment}/labels.{fmt}", response_class=Response,
+            responses={200: {"content": {"text/csv": {}, "application/x-ndjson": {}}},
+                       401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 404: {"model": ErrorPublic}})
+def export_labels(experiment: str, fmt: str, _: AdminDep, session: SessionDep, broker: BrokerDep) -> Response:
+    """Every label of an experiment with its query's states, as CSV or JSONL."""
+    if fmt not in ("csv", "jsonl"):
+        raise HTTPException(404, "export formats are labels.csv and labels.jsonl")
+    rows = stats.export_rows(session, experiment=services.get_experiment(session, broker, name=experiment))
+    headers = {"Content-Disposition": f'attachment; filename="{experiment}-labels.{fmt}"'}
+    if fmt == "jsonl":
+        return Response("".join(json.dumps(r) + "\n" for r in rows), media_type="application/x-ndjson",
+                        headers=headers)
+    out = io.StringIO()
+    writer = csv.DictWriter(out, fieldnames=EXPORT_COLUMNS)
+    writer.writeheader()
+    for r in rows:
+        writer.writerow({k: json.dumps(v) if isinstance(v, list) else v for k, v in r.items()})
+    return Response(out.getvalue(), media_type="text/csv", headers=headers)

@@ -80,3 +80,31 @@ def test_an_annotator_labels_three_pairs_by_click_and_three_by_keyboard(service,
         annotator = session.get(Annotator, labels[0].annotator_id)
         assert (annotator.country, annotator.gender, annotator.age_group) == ("Spain", "Prefer not to say", "25-34")
         assert len({label.annotator_id for label in labels}) == 1
+
+
+@pytest.mark.slow
+def test_the_admin_page_shows_labels_and_escapes_what_annotators_typed(service, browser):
+    from tests.utils.live_server import LiveServer
+
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    seed_queries(service.broker, experiment="rooms", env_name="four_rooms", count=3)
+    annotator = service.new_annotator()
+    attack = "<script>alert(1)</script>"
+    assert annotator.put("/api/v1/annotators/me/demographics", json={"country": attack, "gender": "Woman"}).status_code == 200
+    for choice in ("left", "right", "unknown"):
+        body = annotator.get("/api/v1/experiments/rooms/queries/next").json()
+        annotator.post(f"/api/v1/queries/{body['query_id']}/label", json={"choice": choice, "response_ms": 900})
+    with LiveServer(service.app) as live:
+        page = browser.new_page(viewport=VIEWPORTS["desktop"])
+        dialogs = []
+        page.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
+        page.goto(f"{live.url}/admin")
+        page.fill("input[name=token]", service.settings.admin_token)
+        page.get_by_role("button", name="Log in").click()
+        page.wait_for_function("document.getElementById('labels-total').textContent === '3'")
+        page.get_by_text(attack).wait_for()
+        page.screenshot(path=str(ARTIFACTS / "desktop-6-admin.png"), full_page=True)
+        assert dialogs == [], "a script from the demographics ran"
+        assert page.locator("#labels-unknown").text_content() == "1"
+        assert page.locator("#experiments tr").count() == 1
+        page.close()

@@ -198,3 +198,47 @@ def test_seeded_queries_from_a_real_env_reach_annotators(service):
     assert Image.open(io.BytesIO(image.content)).size == (192, 192)
     query = service.client.get(f"/api/v1/admin/queries/{body['query_id']}", headers=service.admin_headers()).json()
     assert len(query["left_state"]) == 2 and query["oracle_choice"] in ("left", "right")
+
+
+def answer_all(service, annotator, choices, experiment="exp-a"):
+    for choice in choices:
+        body = annotator.get(f"/api/v1/experiments/{experiment}/queries/next").json()
+        assert annotator.post(f"/api/v1/queries/{body['query_id']}/label",
+                              json={"choice": choice, "response_ms": 1500}).status_code == 201
+
+
+def test_admin_stats_demographics_and_exports(service):
+    service.seed(n=4, oracle=Choice.LEFT)
+    annotator = service.new_annotator()
+    annotator.put("/api/v1/annotators/me/demographics", json={"country": "Kenya", "gender": "Prefer not to say"})
+    answer_all(service, annotator, ["left", "left", "right", "unknown"])
+    assert service.client.get("/api/v1/admin/stats").status_code == 401
+    stats = service.client.get("/api/v1/admin/stats", headers=service.admin_headers()).json()
+    assert stats["labels"]["total"] == 4
+    assert stats["labels"]["by_choice"] == {"left": 2, "right": 1, "unknown": 1}
+    assert sum(h["count"] for h in stats["labels"]["per_hour"]) == 4 and len(stats["labels"]["per_hour"]) == 24
+    assert stats["annotators"] == {"total": 1, "active_now": 1, "active_window_minutes": 5}
+    (row,) = stats["per_annotator"]
+    assert row["labels"] == 4 and row["skip_rate"] == 0.25 and row["median_response_ms"] == 1500
+    assert abs(row["oracle_agreement"] - 2 / 3) < 1e-9
+    assert stats["experiments"] == [{"name": "exp-a", "env": "four_rooms", "queue_depth": 0, "labels": 4}]
+    demo = service.client.get("/api/v1/admin/demographics", headers=service.admin_headers()).json()
+    assert {"value": "Kenya", "count": 1, "percent": 100.0} in demo["tables"]["country"]
+    csv_text = service.client.get("/api/v1/admin/experiments/exp-a/labels.csv", headers=service.admin_headers()).text
+    header = csv_text.splitlines()[0].split(",")
+    assert header[:6] == ["label_id", "query_id", "annotator_id", "choice", "response_ms", "created_at"]
+    assert len(csv_text.strip().splitlines()) == 5
+    jsonl = service.client.get("/api/v1/admin/experiments/exp-a/labels.jsonl", headers=service.admin_headers())
+    assert [__import__("json").loads(line)["choice"] for line in jsonl.text.splitlines()] == [
+        "left", "left", "right", "unknown"]
+
+
+def test_dashboard_login_with_the_token(service):
+    client = service.client
+    assert client.get("/admin", follow_redirects=False).status_code == 303
+    wrong = client.post("/admin/login", data={"token": "nope"}, follow_redirects=False)
+    assert wrong.status_code == 401
+    ok = client.post("/admin/login", data={"token": service.settings.admin_token}, follow_redirects=False)
+    assert ok.status_code == 303 and "HttpOnly" in ok.headers["set-cookie"]
+    assert client.get("/admin").status_code == 200
+    assert client.get("/api/v1/admin/stats").status_code == 200  # the session cookie works for the API too
