@@ -298,6 +298,32 @@ def _db_current(database_url: str) -> str:
     return holder[0] or "base (empty)"
 
 
+@bench_app.command("server")
+def bench_server(
+    levels: Annotated[str, typer.Option(help="Concurrent annotators per level, comma-separated.")] = "50,200,500",
+    seconds: Annotated[float, typer.Option(min=1, max=300, help="Duration of each level.")] = 20,
+    workers: Annotated[int, typer.Option(min=1, max=8, help="uvicorn worker processes.")] = 2,
+    port: Annotated[int, typer.Option(min=1024, max=65535)] = 8011,
+    database_admin_url: Annotated[str, typer.Option(help="PostgreSQL DSN used to create a fresh database.")] =
+        "postgresql://postgres@127.0.0.1:5432/postgres",
+    redis_url: Annotated[str, typer.Option()] = "redis://127.0.0.1:6379/0",
+    benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
+) -> None:
+    """Load-test uvicorn + PostgreSQL + Redis on 127.0.0.1 with simulated annotators; record in BENCHMARKS.md."""
+    from huge.loadtest import run_server_bench
+
+    try:
+        level_list = [int(x) for x in levels.split(",") if x.strip()]
+    except ValueError:
+        fail(f"--levels expects numbers like 50,200,500, got {levels!r}")
+        return
+    if any(n < 1 or n > 2000 for n in level_list):
+        fail("each level must be between 1 and 2000 concurrent annotators")
+    run_server_bench(levels=level_list, seconds=seconds, workers=workers, port=port,
+                     database_admin_url=database_admin_url, redis_url=redis_url, benchmarks_file=benchmarks_file,
+                     console=console)
+
+
 def _parse_seeds(text: str) -> list[int]:
     if "-" in text and "," not in text:
         lo, hi = text.split("-")

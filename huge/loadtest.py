@@ -1,0 +1,240 @@
+"""``huge bench server``: simulated annotators over HTTP (asyncio) against uvicorn + PostgreSQL + Redis.
+
+Bounded in count and time, loopback only. Each simulated annotator starts a session, then loops:
+lease the next query, fetch its three images, answer. At the end every 201 is checked against SQL
+(exactly one row) and the label stream (exactly one event).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import datetime as dt
+import os
+import subprocess
+import sys
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+
+from huge.broker import RedisBroker
+from huge.keys import label_stream
+from huge.wire import Choice, QueryCreate
+
+
+@dataclass
+class LevelResult:
+    concurrency: int
+    seconds: float
+    labels: int = 0
+    errors: dict[str, int] = field(default_factory=dict)
+    latency_ms: dict[str, list[float]] = field(default_factory=lambda: {"next": [], "image": [], "label": []})
+    label_ids: list[str] = field(default_factory=list)
+
+    def error(self, kind: str) -> None:
+        self.errors[kind] = self.errors.get(kind, 0) + 1
+
+
+def _pct(values: list[float], q: float) -> float | None:
+    if not values:
+        return None
+    values = sorted(values)
+    return values[min(len(values) - 1, int(q * len(values)))]
+
+
+async def _annotator(client: httpx.AsyncClient, experiment: str, stop_at: float, result: LevelResult,
+                     rng_seed: int) -> None:
+    import random
+
+    rng = random.Random(rng_seed)
+    try:
+        response = await client.post("/api/v1/annotators")
+        if response.status_code != 201:
+            result.error(f"session {response.status_code}")
+            return
+    except httpx.HTTPError as exc:
+        result.error(f"session {type(exc).__name__}")
+        return
+    while time.perf_counter() < stop_at:
+        try:
+            t0 = time.perf_counter()
+            got = await client.get(f"/api/v1/experiments/{experiment}/queries/next")
+            result.latency_ms["next"].append(1000 * (time.perf_counter() - t0))
+            if got.status_code == 204:
+                await asyncio.sleep(0.2)
+                continue
+            if got.status_code != 200:
+                result.error(f"next {got.status_code}")
+                await asyncio.sleep(0.1)
+                continue
+            query = got.json()
+            for key in ("goal_image_url", "left_image_url", "right_image_url"):
+                t0 = time.perf_counter()
+                image = await client.get(query[key])
+                result.latency_ms["image"].append(1000 * (time.perf_counter() - t0))
+                if image.status_code != 200:
+                    result.error(f"image {image.status_code}")
+            choice = rng.choice(["left", "right", "left", "right", "unknown"])
+            t0 = time.perf_counter()
+            posted = await client.post(f"/api/v1/queries/{query['query_id']}/label",
+                                       json={"choice": choice, "response_ms": rng.randint(300, 3000)})
+            result.latency_ms["label"].append(1000 * (time.perf_counter() - t0))
+            if posted.status_code == 201:
+                result.labels += 1
+                result.label_ids.append(posted.json()["label_id"])
+            else:
+                result.error(f"label {posted.status_code}")
+        except httpx.HTTPError as exc:
+            result.error(type(exc).__name__)
+            await asyncio.sleep(0.1)
+
+
+async def run_level(url: str, experiment: str, concurrency: int, seconds: float) -> LevelResult:
+    result = LevelResult(concurrency=concurrency, seconds=seconds)
+    limits = httpx.Limits(max_connections=None, max_keepalive_connections=None)
+    clients = [httpx.AsyncClient(base_url=url, timeout=30.0, limits=limits, headers={"Origin": url})
+               for _ in range(concurrency)]
+    stop_at = time.perf_counter() + seconds
+    started = time.perf_counter()
+    await asyncio.gather(*(_annotator(c, experiment, stop_at, result, i) for i, c in enumerate(clients)))
+    result.seconds = time.perf_counter() - started
+    await asyncio.gather(*(c.aclose() for c in clients))
+    return result
+
+
+def _seed(broker: RedisBroker, experiment: str, count: int, png: bytes) -> None:
+    pipe_batch = 500
+    for start in range(0, count, pipe_batch):
+        for i in range(start, min(count, start + pipe_batch)):
+            q = QueryCreate(query_id=str(uuid.uuid4()), experiment=experiment, left_state=[0.1, 0.2 + i * 1e-6],
+                            right_state=[0.3, 0.4], goal=[0.8, 0.7], oracle_choice=Choice.LEFT)
+            broker.publish_query(q, {"goal": png, "left": png, "right": png})
+
+
+def _example_png() -> bytes:
+    from envs import make_env
+    from trainer.queries import png
+
+    env = make_env("four_rooms")
+    obs, _ = env.reset(seed=0)
+    return png(env.render_state(obs["observation"], obs["desired_goal"]))
+
+
+def _wait_ready(url: str, timeout: float = 60.0) -> None:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        try:
+            if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.3)
+    raise RuntimeError(f"the server at {url} did not become ready")
+
+
+def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: int, database_admin_url: str,
+                     redis_url: str, benchmarks_file: Path, console) -> list[LevelResult]:
+    import psycopg
+
+    from server import db
+    from trainer.bench import machine_description, update_benchmarks
+
+    name = f"huge_bench_{uuid.uuid4().hex[:8]}"
+    with psycopg.connect(database_admin_url, autocommit=True) as conn:
+        conn.execute(f'CREATE DATABASE "{name}"')
+    database_url = database_admin_url.rsplit("/", 1)[0].replace("postgresql://", "postgresql+psycopg://", 1) + "/" + name
+    db.upgrade(database_url)
+    prefix = f"huge-bench-{uuid.uuid4().hex[:8]}"
+    experiment = "loadtest"
+    url = f"http://127.0.0.1:{port}"
+    env = {**os.environ, "HUGE_ENV": "development", "HUGE_DATABASE_URL": database_url, "HUGE_REDIS_URL": redis_url,
+           "HUGE_KEY_PREFIX": prefix, "HUGE_RATE_LIMIT_PER_IP": "0", "HUGE_RATE_LIMIT_PER_ANNOTATOR": "0",
+           "HUGE_SECRET_KEY": uuid.uuid4().hex * 2, "HUGE_ADMIN_TOKEN": uuid.uuid4().hex * 2}
+    server = subprocess.Popen([sys.executable, "-m", "huge.cli", "serve", "--port", str(port), "--workers",
+                               str(workers)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    broker = RedisBroker(redis_url, prefix=prefix)
+    results = []
+    try:
+        _wait_ready(url)
+        broker.announce_experiment(experiment, "four_rooms")
+        png = _example_png()
+        for level in levels:
+            _seed(broker, experiment, max(2000, int(level * seconds * 1.5)), png)
+            console.print(f"  {level} concurrent annotators for {seconds:.0f} s ...")
+            result = asyncio.run(run_level(url, experiment, level, seconds))
+            results.append(result)
+            lat = result.latency_ms
+            console.print(f"    {result.labels / result.seconds:.0f} labels/s, p99 next {_pct(lat['next'], .99):.0f} ms, "
+                          f"image {_pct(lat['image'], .99):.0f} ms, label {_pct(lat['label'], .99):.0f} ms, "
+                          f"errors {sum(result.errors.values())}")
+        time.sleep(3)  # let the outbox flush anything a failed publish left behind
+        counts = _count_check(database_url, broker, prefix, experiment, results)
+    finally:
+        server.terminate()
+        server.wait(timeout=20)
+        for key in broker.redis.scan_iter(match=f"{prefix}:*", count=1000):
+            broker.redis.delete(key)
+        with psycopg.connect(database_admin_url, autocommit=True) as conn:
+            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+    section = _format(results, counts, workers=workers, seconds=seconds, levels=levels, machine=machine_description())
+    update_benchmarks(benchmarks_file, "server", section)
+    console.print(section)
+    return results
+
+
+def _count_check(database_url: str, broker: RedisBroker, prefix: str, experiment: str,
+                 results: list[LevelResult]) -> dict:
+    from sqlalchemy import create_engine, text
+
+    created = [i for r in results for i in r.label_ids]
+    engine = create_engine(database_url)
+    with engine.connect() as conn:
+        rows = [r[0] for r in conn.execute(text("SELECT id FROM labels"))]
+    engine.dispose()
+    stream = broker.redis.xrange(label_stream(prefix, experiment))
+    import json
+
+    events = [json.loads(fields[b"label"])["label_id"] for _, fields in stream]
+    created_set = set(created)
+    return {
+        "responses_201": len(created), "unique_201": len(created_set),
+        "sql_rows": len(rows), "sql_rows_matching": len(created_set & set(rows)),
+        "sql_duplicates": len(rows) - len(set(rows)),
+        "stream_events": len(events), "stream_matching": len(created_set & set(events)),
+        "stream_duplicates": len(events) - len(set(events)),
+    }
+
+
+def _format(results, counts, *, workers, seconds, levels, machine) -> str:
+    cmd = f"huge bench server --levels {','.join(map(str, levels))} --seconds {seconds:g} --workers {workers}"
+    lines = [
+        "### server load: simulated annotators over HTTP",
+        "",
+        f"- command: `{cmd}`",
+        f"- date: {dt.date.today().isoformat()}; machine: {machine}; uvicorn with {workers} worker process(es) + "
+        "PostgreSQL + Redis + the load generator (one asyncio process), all on this machine",
+        "- one label = lease next query + 3 image GETs + the label POST (5 requests)",
+        "",
+        "| concurrent annotators | labels/s | requests/s | next p50 / p99 ms | image p50 / p99 ms | label p50 / p99 ms | errors |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        lat = r.latency_ms
+        reqs = sum(len(v) for v in lat.values()) / r.seconds
+
+        def pp(key, lat=lat):
+            return f"{_pct(lat[key], .5):.0f} / {_pct(lat[key], .99):.0f}" if lat[key] else "-"
+
+        errors = ", ".join(f"{k}: {v}" for k, v in sorted(r.errors.items())) or "0"
+        lines.append(f"| {r.concurrency} | {r.labels / r.seconds:.0f} | {reqs:.0f} | {pp('next')} | {pp('image')} "
+                     f"| {pp('label')} | {errors} |")
+    c = counts
+    ok = (c["sql_rows_matching"] == c["unique_201"] == c["responses_201"] == c["stream_matching"]
+          and c["sql_duplicates"] == 0 and c["stream_duplicates"] == 0 and c["sql_rows"] == c["responses_201"])
+    lines += ["", f"Count check ({'passed' if ok else 'FAILED'}): {c['responses_201']} responses 201, "
+              f"{c['sql_rows']} rows in SQL ({c['sql_rows_matching']} matching, {c['sql_duplicates']} duplicated), "
+              f"{c['stream_events']} events on the label stream ({c['stream_matching']} matching, "
+              f"{c['stream_duplicates']} duplicated)."]
+    return "\n".join(lines) + "\n"
