@@ -123,9 +123,25 @@ class RedisBroker(Broker):
         pipe.xadd(stream, {"query": query.model_dump_json()})
         pipe.execute()
 
+    def _grouped(self, stream: str, group: str, action):
+        """Run a consumer-group command; if Redis lost the group (restart, flush), recreate it once."""
+        import redis
+
+        self._group(stream, group)
+        try:
+            return action()
+        except redis.ResponseError as exc:
+            if "NOGROUP" not in str(exc):
+                raise
+            self._groups.discard((stream, group))
+            self._group(stream, group)
+            return action()
+
     def lease_query(self, experiment: str, consumer: str) -> LeasedQuery | None:
         stream = keys.query_stream(self.prefix, experiment)
-        self._group(stream, keys.QUERY_GROUP)
+        return self._grouped(stream, keys.QUERY_GROUP, lambda: self._lease(stream, consumer))
+
+    def _lease(self, stream: str, consumer: str) -> LeasedQuery | None:
         # a lease that ran out returns to the pool: claim it first
         _, claimed, *_ = self.redis.xautoclaim(stream, keys.QUERY_GROUP, consumer,
                                                min_idle_time=int(self.lease_seconds * 1000), start_id="0-0", count=1)
@@ -155,7 +171,9 @@ class RedisBroker(Broker):
     def read_labels(self, experiment: str, consumer: str, *, count: int = 100,
                     block_seconds: float = 0.0) -> list[LabelEvent]:
         stream = keys.label_stream(self.prefix, experiment)
-        self._group(stream, keys.LABEL_GROUP)
+        return self._grouped(stream, keys.LABEL_GROUP, lambda: self._read(stream, consumer, count, block_seconds))
+
+    def _read(self, stream: str, consumer: str, count: int, block_seconds: float) -> list[LabelEvent]:
         pending = self.redis.xreadgroup(keys.LABEL_GROUP, consumer, {stream: "0"}, count=count)
         entries = [e for e in (pending[0][1] if pending else []) if e[1]]
         if not entries:

@@ -140,11 +140,15 @@ def record_label(session: Session, broker: Broker, *, query_id: str, annotator_i
         session.rollback()
         raise Conflict("you have already answered this query") from None
     experiment_name = query.experiment.name
-    try:
-        if entry_id:
+    if entry_id:
+        try:
             broker.complete_query(experiment_name, entry_id)
+        except Exception:  # noqa: BLE001 - at worst the query is offered again and gets a 2nd label
+            log.warning("completing query %s in the broker failed", query_id, exc_info=True)
+    try:
         _publish(session, broker, label, experiment_name)
     except Exception:  # noqa: BLE001 - the label is safe in SQL; the outbox retries the publish
+        session.rollback()
         log.warning("publishing label %s failed; it stays in the outbox", label.id, exc_info=True)
     return label
 

@@ -1,0 +1,111 @@
+"""Faults during a run of simulated annotators: the server restarts, Redis is flushed.
+
+Every label that got a 201 must be in SQL afterwards, and reach a label-stream reader or the
+backfill API exactly once after deduplication by label id.
+"""
+
+import asyncio
+import os
+import subprocess
+import sys
+import time
+import uuid
+
+import httpx
+import pytest
+
+from huge.broker import RedisBroker
+from huge.loadtest import LevelResult, _annotator, _seed, _wait_ready
+from server import db
+from tests.utils.live_server import free_port
+from tests.utils.services import fresh_postgres_database, redis_or_fail
+
+FAULT_REDIS = "redis://127.0.0.1:6379/13"  # a database of its own: this test flushes it
+TOKEN = "fault-test-admin-token-0123456789"
+
+
+def start_server(env, port):
+    return subprocess.Popen([sys.executable, "-m", "huge.cli", "serve", "--port", str(port)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+
+
+@pytest.mark.slow
+def test_labels_survive_a_server_restart_and_a_redis_flush():
+    redis_or_fail()
+    url, drop = fresh_postgres_database()
+    db.upgrade(url)
+    prefix = f"huge-fault-{uuid.uuid4().hex[:8]}"
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    env = {**os.environ, "HUGE_ENV": "test", "HUGE_DATABASE_URL": url, "HUGE_REDIS_URL": FAULT_REDIS,
+           "HUGE_KEY_PREFIX": prefix, "HUGE_RATE_LIMIT_PER_IP": "0", "HUGE_RATE_LIMIT_PER_ANNOTATOR": "0",
+           "HUGE_SECRET_KEY": "fault-test-secret-0123456789abcdef", "HUGE_ADMIN_TOKEN": TOKEN}
+    broker = RedisBroker(FAULT_REDIS, prefix=prefix)
+    broker.redis.flushdb()
+    server = start_server(env, port)
+    try:
+        _wait_ready(base)
+        broker.announce_experiment("faults", "four_rooms")
+        _seed(broker, "faults", 3000, b"\x89PNG-fake")
+        result = LevelResult(concurrency=20, seconds=12)
+
+        async def annotators():
+            clients = [httpx.AsyncClient(base_url=base, timeout=10.0, headers={"Origin": base}) for _ in range(20)]
+            stop_at = time.perf_counter() + 12
+
+            async def keep_going(i):  # an annotator whose session died with the server starts a new one
+                while time.perf_counter() < stop_at:
+                    await _annotator(clients[i], "faults", stop_at, result, i)
+                    await asyncio.sleep(0.2)
+
+            await asyncio.gather(*(keep_going(i) for i in range(20)))
+            await asyncio.gather(*(c.aclose() for c in clients))
+
+        def faults():
+            nonlocal server
+            time.sleep(3)
+            server.kill()  # the server dies mid-run ...
+            server.wait()
+            time.sleep(1)
+            server = start_server(env, port)  # ... and comes back
+            _wait_ready(base)
+            time.sleep(2)
+            broker.redis.flushdb()  # Redis loses everything: queries, images, label events
+            broker._groups.clear()
+            _seed(broker, "faults", 1500, b"\x89PNG-fake")
+            broker.announce_experiment("faults", "four_rooms")
+
+        async def main():
+            await asyncio.gather(annotators(), asyncio.to_thread(faults))
+
+        asyncio.run(main())
+        time.sleep(3)  # the outbox flushes labels whose publish failed
+        created = set(result.label_ids)
+        assert len(created) == len(result.label_ids) and len(created) > 20, result.errors
+
+        from sqlalchemy import create_engine, text
+
+        engine = create_engine(url)
+        with engine.connect() as conn:
+            rows = [r[0] for r in conn.execute(text("SELECT id FROM labels"))]
+        engine.dispose()
+        assert created <= set(rows), "a label that got a 201 is missing from SQL"
+        assert len(rows) == len(set(rows))
+
+        streamed = [e.label.label_id for e in broker.read_labels("faults", "trainer", count=100_000)]
+        backfill, after = [], 0
+        while True:
+            page = httpx.get(f"{base}/api/v1/experiments/faults/labels", params={"after": after, "limit": 1000},
+                             headers={"Authorization": f"Bearer {TOKEN}"}).json()
+            backfill += [r["label_id"] for r in page["data"]]
+            if not page["data"]:
+                break
+            after = page["next_after"]
+        delivered = set(streamed) | set(backfill)
+        assert created <= delivered
+        assert len(backfill) == len(set(backfill)) == len(rows), "the backfill returns each label exactly once"
+    finally:
+        server.kill()
+        server.wait()
+        broker.redis.flushdb()
+        drop()
