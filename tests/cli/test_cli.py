@@ -133,3 +133,15 @@ def test_db_upgrade_on_postgres_and_a_clear_error_when_unreachable():
         drop()
     bad = run("db", "upgrade", "--database-url", "postgresql+psycopg://nobody@127.0.0.1:1/x")
     assert bad.exit_code == 2 and "cannot migrate" in bad.output
+
+
+def test_serve_refuses_default_secrets(monkeypatch):
+    from server.settings import get_settings
+
+    for name in ("HUGE_ENV", "HUGE_SECRET_KEY", "HUGE_ADMIN_TOKEN"):
+        monkeypatch.delenv(name, raising=False)
+    get_settings.cache_clear()
+    result = run("serve", "--port", "8799")
+    get_settings.cache_clear()
+    assert result.exit_code == 2
+    assert "HUGE_SECRET_KEY is the default" in " ".join(result.output.split())

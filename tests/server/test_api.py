@@ -242,3 +242,34 @@ def test_dashboard_login_with_the_token(service):
     assert ok.status_code == 303 and "HttpOnly" in ok.headers["set-cookie"]
     assert client.get("/admin").status_code == 200
     assert client.get("/api/v1/admin/stats").status_code == 200  # the session cookie works for the API too
+
+
+def test_rate_limit_per_ip(service):
+    from server.app import create_app
+
+    settings = service.settings.model_copy(update={"rate_limit_per_ip": 5})
+    from fastapi.testclient import TestClient
+
+    with TestClient(create_app(settings, broker=service.broker), base_url="http://testserver") as client:
+        codes = [client.get("/api/v1/experiments").status_code for _ in range(7)]
+    assert codes[:5] == [200] * 5 and codes[-1] == 429
+
+
+def test_completion_code_after_the_target(service):
+    service.settings.labels_target = 2
+    service.seed(n=2)
+    annotator = service.new_annotator()
+    assert annotator.get("/api/v1/annotators/me").json()["completion_code"] is None
+    answer_all(service, annotator, ["left", "right"])
+    me = annotator.get("/api/v1/annotators/me").json()
+    assert me["done"] == 2 and me["target"] == 2 and len(me["completion_code"]) == 10
+
+
+def test_pages_render(service):
+    service.seed(experiment="only-one")
+    landing = service.client.get("/", follow_redirects=False)
+    assert landing.status_code == 303 and landing.headers["location"] == "/e/only-one"
+    page = service.client.get("/e/only-one")
+    assert page.status_code == 200 and "Which picture is" in page.text and "Prefer not to say" in page.text
+    assert service.client.get("/e/unknown-experiment").status_code == 404
+    assert service.client.get("/static/label.js").status_code == 200
