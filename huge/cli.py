@@ -58,7 +58,7 @@ def _parse_overrides(pairs: list[str]) -> dict[str, object]:
 def train(
     env: Annotated[EnvName, typer.Option("--env", "-e", help="Environment.")] = EnvName.four_rooms,
     mode: Annotated[ModeName, typer.Option("--mode", "-m", help="Breadcrumb selection.")] = ModeName.huge,
-    feedback: Annotated[str, typer.Option(help="oracle, or replay:FILE (labels JSONL).")] = "oracle",
+    feedback: Annotated[str, typer.Option(help="oracle, replay:FILE (labels JSONL) or crowd.")] = "oracle",
     seed: Annotated[int, typer.Option("--seed", "-s")] = 0,
     max_env_steps: Annotated[int, typer.Option("--max-env-steps", "--steps", "-n", min=1,
                                                help="Budget of real env steps.")] = 40_000,
@@ -73,6 +73,11 @@ def train(
     config: Annotated[Path | None, typer.Option(help="YAML file of TrainConfig fields.")] = None,
     set_: Annotated[list[str] | None, typer.Option("--set", help="Override a TrainConfig field: KEY=VALUE.")] = None,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from its checkpoint.")] = False,
+    experiment: Annotated[str | None, typer.Option(help="crowd: experiment name (URL-safe slug).")] = None,
+    redis_url: Annotated[str, typer.Option(envvar="HUGE_REDIS_URL", help="crowd: the broker.")] =
+        "redis://127.0.0.1:6379/0",
+    server_url: Annotated[str | None, typer.Option(help="crowd: the server (label backfill).")] = None,
+    label_timeout: Annotated[float, typer.Option(min=0.0, help="crowd: max wait per label batch (s).")] = 30.0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Train a goal-conditioned policy with HuGE (or a baseline mode) and write DIR/summary.json."""
@@ -100,7 +105,8 @@ def train(
         layout_text = layout.read_text()
     overrides.update(mode=str(mode), feedback=feedback, seed=seed, max_env_steps=max_env_steps,
                      stop_on_success=stop_on_success, layout=layout_text, noise_std=noise,
-                     mistake_prob=mistake_prob, skip_prob=skip_prob)
+                     mistake_prob=mistake_prob, skip_prob=skip_prob, experiment=experiment, redis_url=redis_url,
+                     server_url=server_url, label_timeout_s=label_timeout)
     try:
         if resume:
             saved = checkpoint_config(out_dir)

@@ -20,7 +20,16 @@ class TrainConfig:
     mode: Mode = Mode.HUGE
     """huge (learned goal selector), oracle (true distance), uniform (least visited), gcsl (true goal)."""
     feedback: str = "oracle"
-    """oracle (synthetic human) or replay:FILE (a labels JSONL file). Used in mode huge only."""
+    """oracle (synthetic human), replay:FILE (a labels JSONL file) or crowd (people through the
+    server and Redis). Used in mode huge only."""
+    experiment: str | None = None
+    """crowd: the experiment's name (a URL-safe slug); default ENV-SEED."""
+    redis_url: str = "redis://127.0.0.1:6379/0"
+    key_prefix: str = "huge"
+    server_url: str | None = None
+    """crowd: the server, for the label backfill after --resume (needs admin_token)."""
+    label_timeout_s: float = 30.0
+    """crowd: the longest wait for a batch's answers before training goes on without them."""
     seed: int = 0
     max_env_steps: int = 50_000
     """Budget of real environment steps for exploration (evaluation steps are not counted)."""

@@ -7,6 +7,7 @@ Every source answers ``request(queries)`` with the labels that have arrived sinc
 from __future__ import annotations
 
 import json
+import logging
 from abc import ABC, abstractmethod
 from pathlib import Path
 
@@ -15,6 +16,8 @@ from pydantic import ValidationError
 
 from huge.wire import Choice, RecordedLabel
 from trainer.types import Label, Query
+
+log = logging.getLogger(__name__)
 
 
 class LabelFileError(ValueError):
@@ -121,3 +124,82 @@ def load_label_file(path: Path, *, state_dim: int, goal_dim: int) -> list[Record
     if not rows:
         raise LabelFileError(f"labels file {path} has no labels")
     return rows
+
+
+class CrowdFeedback(FeedbackSource):
+    """Real people through the server: queries go out through the broker, labels come back on the
+    experiment's label stream. Each request waits at most ``timeout_s`` for the new queries' answers,
+    then returns whatever arrived (late answers to older queries included). "I don't know" answers
+    are returned too (the goal selector counts them and does not train on them). Label events are
+    deduplicated by label id and acknowledged once ingested. If the broker is unreachable, training
+    goes on without labels: a warning is logged once and the next request tries again."""
+
+    def __init__(self, broker, env, *, experiment: str, env_name: str | None = None, timeout_s: float = 30.0,
+                 consumer: str = "trainer"):
+        self.broker = broker
+        self.env = env
+        self.experiment = experiment
+        self.env_name = env_name
+        self.timeout_s = timeout_s
+        self.consumer = consumer
+        self.pending: dict[str, Query] = {}
+        self.seen: set[str] = set()
+        self.unmatched = 0
+        self._announced = False
+        self._warned = False
+
+    def request(self, queries: list[Query]) -> list[Label]:
+        import time
+
+        from trainer.queries import publish
+
+        try:
+            if not self._announced:
+                self.broker.announce_experiment(self.experiment, self.env_name)
+                self._announced = True
+            for q in queries:
+                publish(self.broker, self.env, q, experiment=self.experiment)
+                self.pending[q.query_id] = q
+            waiting = {q.query_id for q in queries}
+            labels: list[Label] = []
+            deadline = time.monotonic() + self.timeout_s
+            while True:
+                remaining = deadline - time.monotonic()
+                events = self.broker.read_labels(self.experiment, self.consumer, count=500,
+                                                 block_seconds=max(0.0, min(remaining, 1.0)) if waiting else 0.0)
+                labels += self._ingest(events, waiting)
+                if not waiting or remaining <= 0 or (not events and not queries):
+                    break
+            self._warned = False
+            return labels
+        except Exception as exc:  # noqa: BLE001 - the broker is down: train on, warn once
+            if not self._warned:
+                log.warning("label broker unreachable (%s); training goes on without labels", exc)
+                self._warned = True
+            return []
+
+    def _ingest(self, events, waiting: set[str]) -> list[Label]:
+        labels = []
+        for event in events:
+            wire = event.label
+            if wire.label_id in self.seen:
+                continue
+            self.seen.add(wire.label_id)
+            query = self.pending.pop(wire.query_id, None)
+            waiting.discard(wire.query_id)
+            if query is None:
+                self.unmatched += 1  # an answer to a query this trainer no longer knows
+                continue
+            labels.append(Label(query.query_id, query.left_state, query.right_state, query.goal, wire.choice))
+        if events:
+            self.broker.ack_labels(self.experiment, [e.entry_id for e in events])
+        return labels
+
+    def state_dict(self) -> dict:
+        return {"seen": sorted(self.seen), "unmatched": self.unmatched,
+                "pending": {k: (q.left_state, q.right_state, q.goal) for k, q in self.pending.items()}}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.seen = set(state["seen"])
+        self.unmatched = state["unmatched"]
+        self.pending = {k: Query(k, *v) for k, v in state["pending"].items()}

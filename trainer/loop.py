@@ -74,7 +74,7 @@ def resolve_device(name: str) -> torch.device:
 class HuGE:
     """Owns the env, the components and the counters of one training run."""
 
-    def __init__(self, config: TrainConfig, out_dir: Path):
+    def __init__(self, config: TrainConfig, out_dir: Path, *, broker=None):
         self.cfg = cfg = config
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -107,6 +107,7 @@ class HuGE:
         self.explorer = Explorer(env, explore_steps=cfg.explore_steps, sticky_prob=cfg.sticky_prob,
                                  stuck_window=cfg.stuck_window, stuck_threshold=stuck_threshold,
                                  reach_threshold=env.success_threshold)
+        self._broker = broker
         self.feedback = self._make_feedback() if cfg.mode == Mode.HUGE else None
         self.counters = Counters()
         self.history: list[dict[str, Any]] = []
@@ -125,7 +126,14 @@ class HuGE:
             space = env.observation_space
             return ReplayFeedback(cfg.feedback.removeprefix("replay:"), state_dim=space["observation"].shape[0],
                                   goal_dim=space["desired_goal"].shape[0])
-        raise ConfigError(f"unknown feedback {cfg.feedback!r}; expected 'oracle' or 'replay:FILE'")
+        if cfg.feedback == "crowd":
+            from huge.broker import RedisBroker
+            from trainer.feedback import CrowdFeedback
+
+            broker = self._broker or RedisBroker(cfg.redis_url, prefix=cfg.key_prefix)
+            return CrowdFeedback(broker, env, experiment=cfg.experiment or f"{cfg.env.replace('_', '-')}-s{cfg.seed}",
+                                 env_name=cfg.env, timeout_s=cfg.label_timeout_s)
+        raise ConfigError(f"unknown feedback {cfg.feedback!r}; expected 'oracle', 'replay:FILE' or 'crowd'")
 
     # =============================================================================================
     def train(self, on_progress: Callable[[Progress], None] | None = None) -> dict[str, Any]:
@@ -312,6 +320,7 @@ class HuGE:
             "env_steps_to_success": c.env_steps_to_success, "labels_to_success": c.labels_to_success,
             "seconds_to_success": c.seconds_to_success,
             "labels_used": c.labels_used, "labels_answered": self.goal_selector.num_labels,
+            "labels_received": self.goal_selector.num_labels,
             "labels_skipped": self.goal_selector.skipped, "labels_requested": c.labels_requested,
             "wall_seconds": round(c.wall_seconds, 2),
             "time_breakdown_seconds": {k: round(v, 2) for k, v in sorted(c.timings.items())},
