@@ -260,6 +260,36 @@ def queries_seed(
                   f"{broker.queue_depth(experiment)}")
 
 
+@app.command()
+def crowd(
+    url: Annotated[str, typer.Option(help="The server, e.g. http://127.0.0.1:8000 (loopback only).")],
+    experiment: Annotated[str, typer.Option(help="Experiment to label.")],
+    annotators: Annotated[int, typer.Option(min=1, max=500)] = 20,
+    env: Annotated[EnvName, typer.Option("--env", "-e", help="Env whose shaped distance answers.")] =
+        EnvName.four_rooms,
+    admin_token: Annotated[str, typer.Option(envvar="HUGE_ADMIN_TOKEN", help="To read query states.")] = "",
+    noise: Annotated[float, typer.Option(min=0.0)] = 0.3,
+    skip_prob: Annotated[float, typer.Option(min=0.0, max=1.0)] = 0.1,
+    think_s: Annotated[float, typer.Option(min=0.0, help="Mean seconds per answer.")] = 0.0,
+    seconds: Annotated[float, typer.Option(min=1.0, max=24 * 3600)] = 600.0,
+    max_labels: Annotated[int, typer.Option(min=1)] = 100_000,
+) -> None:
+    """Simulated annotators answering through the public HTTP API (stop after --seconds or --max-labels)."""
+    from urllib.parse import urlparse
+
+    from huge.crowd import run_crowd
+
+    if urlparse(url).hostname not in ("127.0.0.1", "localhost", "::1"):
+        fail(f"huge crowd only targets this machine (127.0.0.1 / localhost), got {url}")
+    if not admin_token:
+        fail("pass --admin-token (or set HUGE_ADMIN_TOKEN): the simulated annotators read query states through "
+             "the admin query endpoint")
+    stats = run_crowd(url=url, experiment=experiment, env_name=str(env), annotators=annotators, admin_token=admin_token,
+                      noise=noise, skip_prob=skip_prob, think_s=think_s, seconds=seconds, max_labels=max_labels)
+    console.print(f"{stats.labels} labels ({stats.skipped} 'I don't know'), {stats.empty_polls} empty polls, "
+                  f"errors {stats.errors or 0}")
+
+
 DatabaseUrl = Annotated[str, typer.Option("--database-url", envvar="HUGE_DATABASE_URL",
                                          help="SQLAlchemy URL (postgresql+psycopg://... or sqlite:///FILE).")]
 

@@ -6,6 +6,7 @@ frozen dataclasses (``trainer.types``).
 
 from __future__ import annotations
 
+import datetime as dt
 from enum import StrEnum
 
 from pydantic import BaseModel, Field
@@ -38,6 +39,7 @@ class LabelPublic(BaseModel):
     choice: Choice
     response_ms: int | None = None
     annotator_id: str | None = None
+    created_at: dt.datetime | None = Field(default=None, description="when the label was committed to SQL")
 
 
 class RecordedLabel(BaseModel):

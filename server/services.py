@@ -130,7 +130,8 @@ def record_label(session: Session, broker: Broker, *, query_id: str, annotator_i
     expires = _aware(query.lease_expires_at)
     if query.leased_to != annotator_id or expires is None or expires < now():
         raise Gone("the lease on this query has expired; ask for the next query")
-    label = Label(query_id=query_id, annotator_id=annotator_id, choice=choice.value, response_ms=response_ms)
+    label = Label(query_id=query_id, annotator_id=annotator_id, choice=choice.value, response_ms=response_ms,
+                  created_at=now())
     session.add(label)
     query.leased_to = None
     entry_id = query.lease_entry_id
@@ -156,7 +157,7 @@ def record_label(session: Session, broker: Broker, *, query_id: str, annotator_i
 def _publish(session: Session, broker: Broker, label: Label, experiment: str) -> None:
     broker.publish_label(experiment, LabelPublic(label_id=label.id, query_id=label.query_id,
                                                  choice=Choice(label.choice), response_ms=label.response_ms,
-                                                 annotator_id=label.annotator_id))
+                                                 annotator_id=label.annotator_id, created_at=_aware(label.created_at)))
     label.published_at = now()
     session.commit()
 

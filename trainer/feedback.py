@@ -145,6 +145,7 @@ class CrowdFeedback(FeedbackSource):
         self.pending: dict[str, Query] = {}
         self.seen: set[str] = set()
         self.unmatched = 0
+        self.latencies_s: list[float] = []  # label committed to SQL -> ingested here
         self._announced = False
         self._warned = False
 
@@ -179,12 +180,16 @@ class CrowdFeedback(FeedbackSource):
             return []
 
     def _ingest(self, events, waiting: set[str]) -> list[Label]:
+        import datetime as dt
+
         labels = []
         for event in events:
             wire = event.label
             if wire.label_id in self.seen:
                 continue
             self.seen.add(wire.label_id)
+            if wire.created_at is not None:
+                self.latencies_s.append((dt.datetime.now(dt.UTC) - wire.created_at).total_seconds())
             query = self.pending.pop(wire.query_id, None)
             waiting.discard(wire.query_id)
             if query is None:

@@ -1,0 +1,83 @@
+"""``huge crowd``: simulated annotators that answer through the public HTTP API.
+
+Each one starts a session, leases queries like a person would, reads the query's states through
+the admin query endpoint and answers from the env's shaped distance, with Gaussian noise and a
+rate of "I don't know". Bounded: it stops after ``seconds`` or ``max_labels``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import random
+import time
+from dataclasses import dataclass, field
+
+import httpx
+import numpy as np
+
+
+@dataclass
+class CrowdStats:
+    labels: int = 0
+    skipped: int = 0
+    empty_polls: int = 0
+    errors: dict[str, int] = field(default_factory=dict)
+
+
+async def _person(index: int, *, url: str, experiment: str, env, admin_token: str, noise: float, skip_prob: float,
+                  think_s: float, stop_at: float, budget: list[int], stats: CrowdStats) -> None:
+    rng = random.Random(index)
+    admin = {"Authorization": f"Bearer {admin_token}"}
+    async with httpx.AsyncClient(base_url=url, timeout=30.0, headers={"Origin": url}) as client:
+        delay = 0.2
+        while time.monotonic() < stop_at and budget[0] > 0:
+            try:
+                if "huge_annotator" not in client.cookies:
+                    await client.post("/api/v1/annotators")
+                got = await client.get(f"/api/v1/experiments/{experiment}/queries/next")
+                if got.status_code == 204 or got.status_code == 404:
+                    stats.empty_polls += 1
+                    await asyncio.sleep(delay)
+                    delay = min(delay * 1.5, 2.0)
+                    continue
+                if got.status_code == 401:
+                    client.cookies.clear()
+                    continue
+                got.raise_for_status()
+                delay = 0.2
+                query_id = got.json()["query_id"]
+                q = (await client.get(f"/api/v1/admin/queries/{query_id}", headers=admin)).json()
+                d = env.goal_distances(np.array([q["left_state"], q["right_state"]]), np.array(q["goal"]))
+                d = d + np.array([rng.gauss(0, noise), rng.gauss(0, noise)]) if noise > 0 else d
+                choice = "unknown" if rng.random() < skip_prob else ("right" if d[1] < d[0] else "left")
+                if think_s > 0:
+                    await asyncio.sleep(rng.uniform(0.5, 1.5) * think_s)
+                posted = await client.post(f"/api/v1/queries/{query_id}/label",
+                                           json={"choice": choice, "response_ms": int(1000 * think_s)})
+                if posted.status_code == 201:
+                    budget[0] -= 1
+                    stats.labels += 1
+                    stats.skipped += choice == "unknown"
+                else:
+                    stats.errors[str(posted.status_code)] = stats.errors.get(str(posted.status_code), 0) + 1
+            except (httpx.HTTPError, KeyError, ValueError) as exc:
+                stats.errors[type(exc).__name__] = stats.errors.get(type(exc).__name__, 0) + 1
+                await asyncio.sleep(0.5)
+
+
+def run_crowd(*, url: str, experiment: str, env_name: str, annotators: int, admin_token: str, noise: float,
+              skip_prob: float, think_s: float, seconds: float, max_labels: int) -> CrowdStats:
+    from envs import make_env
+
+    env = make_env(env_name)
+    stats = CrowdStats()
+    budget = [max_labels]
+    stop_at = time.monotonic() + seconds
+
+    async def main() -> None:
+        await asyncio.gather(*(_person(i, url=url.rstrip("/"), experiment=experiment, env=env,
+                                       admin_token=admin_token, noise=noise, skip_prob=skip_prob, think_s=think_s,
+                                       stop_at=stop_at, budget=budget, stats=stats) for i in range(annotators)))
+
+    asyncio.run(main())
+    return stats

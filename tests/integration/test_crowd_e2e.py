@@ -1,0 +1,69 @@
+"""The loop closed for real: trainer -> Redis -> server -> simulated annotators over HTTP -> SQL ->
+Redis -> trainer, against the real PostgreSQL and Redis; FourRooms must be solved.
+
+The figures it measures are written to test-artifacts/crowd_e2e.json.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from huge.loadtest import _wait_ready
+from server import db
+from tests.utils.live_server import free_port
+from tests.utils.services import REDIS_URL, delete_prefix, fresh_postgres_database, redis_or_fail
+from trainer.config import TrainConfig
+from trainer.loop import HuGE
+
+TOKEN = "e2e-admin-token-0123456789abcdef"
+ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts"
+
+
+@pytest.mark.slow
+def test_four_rooms_is_solved_by_a_simulated_crowd_through_the_server(tmp_path):
+    client = redis_or_fail()
+    url, drop = fresh_postgres_database()
+    db.upgrade(url)
+    prefix = f"huge-e2e-{uuid.uuid4().hex[:8]}"
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    env = {**os.environ, "HUGE_ENV": "test", "HUGE_DATABASE_URL": url, "HUGE_REDIS_URL": REDIS_URL,
+           "HUGE_KEY_PREFIX": prefix, "HUGE_SECRET_KEY": "e2e-secret-0123456789abcdefghij", "HUGE_ADMIN_TOKEN": TOKEN,
+           "HUGE_RATE_LIMIT_PER_IP": "0", "OMP_NUM_THREADS": "1"}
+    server = subprocess.Popen([sys.executable, "-m", "huge.cli", "serve", "--port", str(port)], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    crowd = None
+    try:
+        _wait_ready(base)
+        crowd = subprocess.Popen([sys.executable, "-m", "huge.cli", "crowd", "--url", base, "--experiment", "e2e",
+                                  "--annotators", "20", "--noise", "0.3", "--skip-prob", "0.1", "--seconds", "400",
+                                  "--admin-token", TOKEN], env=env, stdout=subprocess.DEVNULL,
+                                 stderr=subprocess.STDOUT)
+        cfg = TrainConfig.for_env("four_rooms", feedback="crowd", experiment="e2e", redis_url=REDIS_URL,
+                                  key_prefix=prefix, server_url=base, seed=0, max_env_steps=40_000,
+                                  stop_on_success=True, label_timeout_s=30.0)
+        run = HuGE(cfg, tmp_path)
+        summary = run.train()
+        latencies = np.array(run.feedback.latencies_s) * 1000
+        result = {k: summary[k] for k in ("solved", "success_rate", "final_distance", "env_steps",
+                                           "env_steps_to_success", "labels_used", "labels_received",
+                                           "labels_skipped", "wall_seconds")}
+        result.update(label_latency_ms_p50=float(np.percentile(latencies, 50)),
+                      label_latency_ms_p99=float(np.percentile(latencies, 99)), latencies=len(latencies))
+        ARTIFACTS.mkdir(exist_ok=True)
+        (ARTIFACTS / "crowd_e2e.json").write_text(json.dumps(result, indent=2))
+        assert summary["solved"], result
+        assert summary["labels_received"] > 0 and summary["labels_skipped"] > 0
+    finally:
+        if crowd is not None:
+            crowd.kill()
+        server.kill()
+        server.wait()
+        delete_prefix(client, prefix)
+        drop()
