@@ -261,6 +261,42 @@ def queries_seed(
 
 
 @app.command()
+def up(
+    port: Annotated[int, typer.Option(min=1, max=65535)] = 8000,
+    host: Annotated[str, typer.Option(help="Address to bind (0.0.0.0 to label from a phone on your network).")] =
+        "127.0.0.1",
+    crowd: Annotated[int, typer.Option(min=0, max=200, help="Simulated annotators (0: people only).")] = 0,
+    noise: Annotated[float, typer.Option(min=0.0, help="Simulated annotators' noise sigma.")] = 0.3,
+    skip_prob: Annotated[float, typer.Option(min=0.0, max=1.0)] = 0.1,
+    max_env_steps: Annotated[int, typer.Option("--max-env-steps", "-n", min=1)] = 100_000,
+    seed: Annotated[int, typer.Option()] = 0,
+    label_timeout: Annotated[float, typer.Option(min=0.0)] = 30.0,
+    out: Annotated[Path, typer.Option("--out", "-o")] = Path("runs/up"),
+    exit_when_done: Annotated[bool, typer.Option(help="Stop the server when training ends.")] = False,
+) -> None:
+    """The embedded demo in one process: server + trainer on FourRooms (SQLite, in-process broker)."""
+    import time
+
+    from huge.embedded import start_embedded
+
+    try:
+        run = start_embedded(port=port, host=host, out=out, crowd=crowd, noise=noise, skip_prob=skip_prob,
+                             max_env_steps=max_env_steps, seed=seed, label_timeout_s=label_timeout, console=console)
+    except OSError as exc:
+        fail(f"cannot start the server on {host}:{port} ({exc.strerror or exc}); pick another --port")
+        return
+    summary = _train_with_progress(run, quiet=False)
+    _print_summary(summary, out / "run")
+    if not exit_when_done:
+        console.print("training finished; the server stays up for labelling and the dashboard (Ctrl-C to stop)")
+        try:
+            while True:
+                time.sleep(3600)
+        except KeyboardInterrupt:
+            pass
+
+
+@app.command()
 def crowd(
     url: Annotated[str, typer.Option(help="The server, e.g. http://127.0.0.1:8000 (loopback only).")],
     experiment: Annotated[str, typer.Option(help="Experiment to label.")],

@@ -34,6 +34,8 @@ class Settings(BaseSettings):
     """Mark cookies Secure (set when served over HTTPS)."""
     allowed_origins: list[str] = []
     """Extra origins allowed on unsafe methods besides the server's own (CSRF check)."""
+    run_dir: str | None = None
+    """A trainer's run folder (embedded mode): the dashboard shows its curves.png and heatmap.png."""
     labels_target: int = 30
     """Answers per annotator before the thank-you page (they may go on)."""
 

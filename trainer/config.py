@@ -101,6 +101,8 @@ class TrainConfig:
     eval_episodes: int = 10
     final_eval_episodes: int = 20
     checkpoint_every: int = 50
+    plot_every: int = 0
+    """Rewrite the PNG plots every this many evaluations (0: only at the end); huge up uses 1."""
     device: str = "auto"
     threads: int = 1
     extra: dict[str, Any] = field(default_factory=dict)

@@ -267,6 +267,10 @@ class HuGE:
         }
         self.history.append(row)
         self.metrics.eval_row(row)
+        if cfg.plot_every and len(self.history) % cfg.plot_every == 0:
+            from trainer import plots
+
+            plots.write_run_plots(self)
         for values in self._recent.values():
             values.clear()
 

@@ -5,8 +5,9 @@ from __future__ import annotations
 import csv
 import io
 import json
+from pathlib import Path
 
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import Response
 
 from huge.wire import Choice
@@ -64,3 +65,17 @@ def export_labels(experiment: str, fmt: str, _: AdminDep, session: SessionDep, b
     for r in rows:
         writer.writerow({k: json.dumps(v) if isinstance(v, list) else v for k, v in r.items()})
     return Response(out.getvalue(), media_type="text/csv", headers=headers)
+
+
+@router.get("/run/{name}.png", response_class=Response,
+            responses={200: {"content": {"image/png": {}}}, 401: {"model": ErrorPublic}, 403: {"model": ErrorPublic},
+                       404: {"model": ErrorPublic}})
+def run_plot(name: str, request: Request, _: AdminDep) -> Response:
+    """The embedded trainer's live plots (curves or heatmap), when this server runs beside it."""
+    run_dir = request.app.state.settings.run_dir
+    if name not in ("curves", "heatmap") or not run_dir:
+        raise HTTPException(404, "no trainer plots on this server")
+    path = Path(run_dir) / "run" / f"{name}.png"
+    if not path.exists():
+        raise HTTPException(404, f"{name}.png is not written yet (after the first evaluations)")
+    return Response(path.read_bytes(), media_type="image/png", headers={"Cache-Control": "no-store"})

@@ -17,7 +17,8 @@ router = APIRouter(tags=["pages"])
 def dashboard(request: Request) -> Response:
     if not request.app.state.signer.is_admin_cookie(request.cookies.get(ADMIN_COOKIE)):
         return RedirectResponse("/admin/login", status_code=303)
-    return templates.TemplateResponse(request, "admin.html", {})
+    return templates.TemplateResponse(request, "admin.html",
+                                      {"run_plots": bool(request.app.state.settings.run_dir)})
 
 
 @router.get("/admin/login", response_class=HTMLResponse)

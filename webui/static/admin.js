@@ -71,6 +71,7 @@
       box.append(h, table);
       return box;
     }));
+    for (const img of document.querySelectorAll("img.plot")) img.src = `${img.dataset.src}?t=${Date.now()}`;
     text($("updated"), new Date(stats.generated_at).toLocaleTimeString());
   }
 

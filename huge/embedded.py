@@ -1,0 +1,65 @@
+"""``huge up``: the whole system in one process with no external services.
+
+SQLite + the in-process broker; the server (uvicorn) in a thread, the trainer on FourRooms in the
+main thread, and optionally simulated annotators (``--crowd N``) answering through the same public
+HTTP API as people do.
+"""
+
+from __future__ import annotations
+
+import secrets
+import threading
+import time
+from pathlib import Path
+
+from huge.broker import InProcessBroker
+
+
+def start_embedded(*, port: int, host: str, out: Path, crowd: int, noise: float, skip_prob: float,
+                   max_env_steps: int, seed: int, label_timeout_s: float, console):
+    """Start the server (and the crowd); return the trainer, ready to ``train()``."""
+    import uvicorn
+
+    from server import db
+    from server.app import create_app
+    from server.settings import Settings
+    from trainer.config import TrainConfig
+    from trainer.loop import HuGE
+
+    out.mkdir(parents=True, exist_ok=True)
+    database_url = f"sqlite:///{(out / 'huge.db').resolve()}"
+    db.upgrade(database_url)
+    admin_token = secrets.token_urlsafe(24)
+    settings = Settings(_env_file=None, env="development", database_url=database_url, redis_url=None,
+                        admin_token=admin_token, secret_key=secrets.token_urlsafe(32), run_dir=str(out.resolve()),
+                        rate_limit_per_ip=0)
+    broker = InProcessBroker(lease_seconds=settings.lease_seconds)
+    app = create_app(settings, broker=broker)
+    server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, name="server", daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 15
+    while not server.started:
+        if not thread.is_alive() or time.monotonic() > deadline:
+            raise OSError(f"the server could not listen on {host}:{port} (is the port in use?)")
+        time.sleep(0.05)
+    experiment = "four-rooms"
+    base = f"http://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{port}"
+    console.print(f"[bold]labelling page:[/] {base}/e/{experiment}")
+    console.print(f"[bold]admin dashboard:[/] {base}/admin   (admin token: {admin_token})")
+
+    if crowd:
+        from huge.crowd import run_crowd
+
+        threading.Thread(target=run_crowd, name="crowd", daemon=True, kwargs=dict(
+            url=base, experiment=experiment, env_name="four_rooms", annotators=crowd, admin_token=admin_token,
+            noise=noise, skip_prob=skip_prob, think_s=0.5, seconds=24 * 3600, max_labels=10**9)).start()
+        console.print(f"{crowd} simulated annotators are labelling (noise {noise}, 'I don't know' {skip_prob:.0%})")
+    else:
+        console.print("waiting for people to label: open the labelling page on a phone or a laptop")
+
+    cfg = TrainConfig.for_env("four_rooms", feedback="crowd", experiment=experiment, seed=seed,
+                              max_env_steps=max_env_steps, stop_on_success=True, label_timeout_s=label_timeout_s,
+                              plot_every=1)
+    run = HuGE(cfg, out / "run", broker=broker)
+    return run
