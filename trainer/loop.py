@@ -274,6 +274,11 @@ class HuGE:
         for values in self._recent.values():
             values.clear()
 
+    def _solved(self, result: EvalResult) -> bool:
+        """The issue's bar: success rate >= target and mean final distance within the success threshold."""
+        return (result.success_rate >= self.cfg.success_rate_target
+                and result.final_distance <= self.env.success_threshold)
+
     def _should_stop(self) -> bool:
         """With stop_on_success: after a streak of passing evaluations, confirm on a larger set of
         fresh episodes (a greedy policy can pass 10 episodes by luck and still loop on others)."""
@@ -285,7 +290,7 @@ class HuGE:
                                seed=30_000_001 * (cfg.seed + 1) + 1_000 * len(self.history),
                                reach_threshold=self.env.success_threshold)
         c.eval_env_steps += confirm.env_steps
-        if confirm.success_rate >= cfg.success_rate_target:
+        if self._solved(confirm):
             return True
         c.success_streak = 0
         return False
@@ -319,7 +324,7 @@ class HuGE:
             "noise_std": cfg.noise_std,
             "success_rate": final.success_rate, "final_distance": final.final_distance,
             "final_distance_median": final.final_distance_median,
-            "solved": final.success_rate >= cfg.success_rate_target,
+            "solved": self._solved(final),
             "env_steps": c.env_steps, "episodes": c.episode, "eval_env_steps": c.eval_env_steps,
             "env_steps_to_success": c.env_steps_to_success, "labels_to_success": c.labels_to_success,
             "seconds_to_success": c.seconds_to_success,

@@ -57,6 +57,7 @@ def test_baseline_modes_run_without_labels(tmp_path, mode):
 
 def test_stop_on_success_needs_a_streak(tmp_path):
     run = HuGE(tiny_config(max_env_steps=100_000, stop_on_success=True, success_rate_target=0.0), tmp_path)
+    run.env.success_threshold = 1e9  # every evaluation passes (rate and distance)
     summary = run.train()
     # target 0 passes every evaluation: stops after `success_patience` evaluations
     assert summary["episodes"] == run.cfg.eval_every * run.cfg.success_patience
