@@ -280,13 +280,13 @@ class HuGE:
                 and result.final_distance <= self.env.success_threshold)
 
     def _should_stop(self) -> bool:
-        """With stop_on_success: after a streak of passing evaluations, confirm on a larger set of
-        fresh episodes (a greedy policy can pass 10 episodes by luck and still loop on others)."""
+        """With stop_on_success: after a streak of passing evaluations, confirm on 2x final_eval_episodes
+        fresh episodes (a greedy policy can pass 10 episodes by luck and still loop on a few goals)."""
         cfg, c = self.cfg, self.counters
         if not cfg.stop_on_success or c.success_streak < cfg.success_patience:
             return False
         with self._timed("eval"):
-            confirm = evaluate(self.env, self.policy, episodes=cfg.final_eval_episodes, horizon=self.horizon,
+            confirm = evaluate(self.env, self.policy, episodes=2 * cfg.final_eval_episodes, horizon=self.horizon,
                                seed=30_000_001 * (cfg.seed + 1) + 1_000 * len(self.history),
                                reach_threshold=self.env.success_threshold)
         c.eval_env_steps += confirm.env_steps
