@@ -190,6 +190,7 @@ def bench_nav(
     out: Annotated[Path, typer.Option("--out", "-o")] = Path("runs/bench"),
     benchmarks_file: Annotated[Path, typer.Option(help="Markdown file to record the table in.")] = Path("BENCHMARKS.md"),
     set_: Annotated[list[str] | None, typer.Option("--set", help="TrainConfig override KEY=VALUE for every run.")] = None,
+    reuse: Annotated[bool, typer.Option(help="Rebuild the table from runs already in --out (no training).")] = False,
 ) -> None:
     """Run modes x seeds side by side; write the paper-style table to BENCHMARKS.md and a PNG of the curves."""
     from trainer.bench import run_nav_bench
@@ -202,7 +203,7 @@ def bench_nav(
         return
     run_nav_bench(env=str(env), modes=mode_list, seeds=seed_list, max_env_steps=max_env_steps, noise=noise,
                   jobs=jobs, stop_on_success=stop_on_success, out=out, benchmarks_file=benchmarks_file,
-                  overrides=_parse_overrides(set_ or []), console=console)
+                  overrides=_parse_overrides(set_ or []), console=console, reuse=reuse)
 
 
 @app.command()

@@ -38,7 +38,8 @@ def _run_one(cmd: list[str], log_path: Path) -> int:
 
 
 def run_nav_bench(*, env: str, modes: list[str], seeds: list[int], max_env_steps: int, noise: float, jobs: int,
-                  stop_on_success: bool, out: Path, benchmarks_file: Path, overrides: dict, console) -> None:
+                  stop_on_success: bool, out: Path, benchmarks_file: Path, overrides: dict, console,
+                  reuse: bool = False) -> None:
     out.mkdir(parents=True, exist_ok=True)
     tag = f"{env}-noise{noise:g}"
     runs = []
@@ -58,8 +59,8 @@ def run_nav_bench(*, env: str, modes: list[str], seeds: list[int], max_env_steps
     def launch(item):
         mode, seed, run_dir, cmd = item
         run_dir.mkdir(parents=True, exist_ok=True)
-        code = _run_one(cmd, run_dir / "train.log")
         summary_path = run_dir / "summary.json"
+        code = 0 if reuse and summary_path.exists() else _run_one(cmd, run_dir / "train.log")
         if code != 0 or not summary_path.exists():
             console.print(f"[red]{mode} seed {seed} failed (exit {code}); see {run_dir / 'train.log'}[/]")
             return None
@@ -88,6 +89,8 @@ def run_nav_bench(*, env: str, modes: list[str], seeds: list[int], max_env_steps
                f"--max-env-steps {max_env_steps} --noise {noise:g} --jobs {jobs}"
                + ("" if stop_on_success else " --no-stop-on-success")
                + "".join(f" --set {k}={json.dumps(v)}" for k, v in overrides.items()))
+    if reuse:  # the table was rebuilt from earlier runs: their own wall-clock figures stand, not this one's
+        elapsed = sum(r["wall_seconds"] for rs in results.values() for r in rs) / max(jobs, 1)
     section = format_section(env=env, noise=noise, results=results, command=command, png=png,
                              elapsed=elapsed, jobs=jobs, max_env_steps=max_env_steps)
     update_benchmarks(benchmarks_file, f"nav:{tag}:{','.join(modes)}", section)
@@ -112,31 +115,37 @@ def format_section(*, env, noise, results, command, png, elapsed, jobs, max_env_
         "",
         f"- command: `{command}`",
         f"- date: {dt.date.today().isoformat()}; machine: {machine_description()}; {jobs} runs side by side, "
-        f"1 torch thread each; whole benchmark {elapsed:.0f} s",
-        f"- budget {max_env_steps:,} env steps per run; success = final greedy evaluation (20 episodes) "
-        "success rate >= 0.9; medians over the seeds that succeeded; curves: "
-        f"`{png}`",
+        f"1 torch thread each; whole benchmark about {elapsed:.0f} s",
+        f"- budget {max_env_steps:,} env steps per run; 'to success' = at the first evaluation with success rate "
+        ">= 0.9 (medians over the seeds that got there); solved = the final 20-episode greedy evaluation has "
+        f"success rate >= 0.9 and mean final distance <= the success threshold; curves: `{png}`",
         "",
-        "| mode | solved | final distance (mean +- std) | env steps to success (median, max) "
-        "| labels to success (median, max) | wall-clock to success s (median, max) | wall-clock per run s (median) |",
-        "|---|---|---|---|---|---|---|",
+        "| mode | reached eval success >= 0.9 | solved (final eval) | final distance (mean +- std) "
+        "| env steps to success (median, max) | labels to success (median, max) "
+        "| wall-clock to success s (median, max) | wall-clock per run s (median) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for mode, runs in results.items():
         if not runs:
-            lines.append(f"| {mode} | 0/0 | - | - | - | - | - |")
+            lines.append(f"| {mode} | 0/0 | 0/0 | - | - | - | - | - |")
             continue
         dist = np.array([r["final_distance"] for r in runs])
-        solved = [r for r in runs if r["solved"] and r["env_steps_to_success"] is not None]
-        steps = [r["env_steps_to_success"] for r in solved]
-        labels = [r["labels_to_success"] for r in solved]
-        secs = [r["seconds_to_success"] for r in solved]
+        reached = [r for r in runs if r["env_steps_to_success"] is not None]
+        solved = [r for r in runs if r["solved"]]
+        steps = [r["env_steps_to_success"] for r in reached]
+        labels = [r["labels_to_success"] for r in reached]
+        secs = [r["seconds_to_success"] for r in reached]
         walls = [r["wall_seconds"] for r in runs]
         labels_cell = "-" if mode != "huge" else f"{_fmt(_median(labels))}, {_fmt(max(labels) if labels else None)}"
         lines.append(
-            f"| {mode} | {len(solved)}/{len(runs)} | {dist.mean():.3f} +- {dist.std():.3f} "
+            f"| {mode} | {len(reached)}/{len(runs)} | {len(solved)}/{len(runs)} | {dist.mean():.3f} +- {dist.std():.3f} "
             f"| {_fmt(_median(steps))}, {_fmt(max(steps) if steps else None)} | {labels_cell} "
             f"| {_fmt(_median(secs), 1)}, {_fmt(max(secs) if secs else None, 1)} | {_fmt(_median(walls), 1)} |"
         )
+    lines += ["", "Per seed (final success rate / mean final distance / env steps to success / labels / wall s): "
+              + "; ".join(f"{m} s{r['seed']}: {r['success_rate']:.2f} / {r['final_distance']:.3f} / "
+                          f"{_fmt(r['env_steps_to_success'])} / {r['labels_used']} / {r['wall_seconds']:.0f}"
+                          for m, rs in results.items() for r in rs)]
     # where the time goes (huge mode, median seconds per part)
     huge_runs = results.get("huge") or next((r for r in results.values() if r), [])
     if huge_runs:
