@@ -151,7 +151,7 @@ def _print_summary(s: dict, out_dir: Path) -> None:
     table = Table(title="HuGE run", show_header=False)
     rows = [
         ("env / mode / seed", f"{s['env']} / {s['mode']} / {s['seed']}"),
-        ("solved (final eval >= 0.9)", "yes" if s["solved"] else "no"),
+        ("solved (final eval: success >= 0.9, mean distance <= threshold)", "yes" if s["solved"] else "no"),
         ("final success rate", f"{s['success_rate']:.2f}"),
         ("final distance (mean)", f"{s['final_distance']:.3f}  (threshold {s['success_threshold']})"),
         ("env steps", f"{s['env_steps']:,}"),
