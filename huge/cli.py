@@ -376,7 +376,7 @@ def bench_server(
     levels: Annotated[str, typer.Option(help="Concurrent annotators per level, comma-separated.")] = "50,200,500",
     seconds: Annotated[float, typer.Option(min=1, max=300, help="Duration of each level.")] = 20,
     workers: Annotated[int, typer.Option(min=1, max=8, help="uvicorn worker processes.")] = 2,
-    port: Annotated[int, typer.Option(min=1024, max=65535)] = 8011,
+    port: Annotated[int, typer.Option(min=0, max=65535, help="0 picks a free port.")] = 0,
     database_admin_url: Annotated[str, typer.Option(help="PostgreSQL DSN used to create a fresh database.")] =
         "postgresql://postgres@127.0.0.1:5432/postgres",
     redis_url: Annotated[str, typer.Option()] = "redis://127.0.0.1:6379/0",

@@ -141,6 +141,12 @@ def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: i
     from server import db
     from trainer.bench import machine_description, update_benchmarks
 
+    if port == 0:
+        import socket
+
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
     name = f"huge_bench_{uuid.uuid4().hex[:8]}"
     with psycopg.connect(database_admin_url, autocommit=True) as conn:
         conn.execute(f'CREATE DATABASE "{name}"')
@@ -165,15 +171,18 @@ def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: i
             console.print(f"  {level} concurrent annotators for {seconds:.0f} s ...")
             result = asyncio.run(run_level(url, experiment, level, seconds))
             results.append(result)
-            lat = result.latency_ms
-            console.print(f"    {result.labels / result.seconds:.0f} labels/s, p99 next {_pct(lat['next'], .99):.0f} ms, "
-                          f"image {_pct(lat['image'], .99):.0f} ms, label {_pct(lat['label'], .99):.0f} ms, "
-                          f"errors {sum(result.errors.values())}")
+            lat = {k: _pct(v, .99) or 0.0 for k, v in result.latency_ms.items()}
+            console.print(f"    {result.labels / result.seconds:.0f} labels/s, p99 next {lat['next']:.0f} ms, "
+                          f"image {lat['image']:.0f} ms, label {lat['label']:.0f} ms, errors {result.errors or 0}")
         time.sleep(3)  # let the outbox flush anything a failed publish left behind
         counts = _count_check(database_url, broker, prefix, experiment, results)
     finally:
         server.terminate()
-        server.wait(timeout=20)
+        try:
+            server.wait(timeout=20)
+        except subprocess.TimeoutExpired:  # connections of the last level still draining
+            server.kill()
+            server.wait()
         for key in broker.redis.scan_iter(match=f"{prefix}:*", count=1000):
             broker.redis.delete(key)
         with psycopg.connect(database_admin_url, autocommit=True) as conn:

@@ -75,7 +75,7 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
     stop = threading.Event()
 
     def flush_outbox() -> None:  # labels whose publish failed go out once the broker is back
-        while not stop.wait(2.0):
+        while not stop.wait(settings.outbox_interval_seconds):
             try:
                 with sessions() as session:
                     sent = services.publish_pending(session, broker)

@@ -162,13 +162,21 @@ def _publish(session: Session, broker: Broker, label: Label, experiment: str) ->
     session.commit()
 
 
-def publish_pending(session: Session, broker: Broker, *, limit: int = 500) -> int:
-    """Publish labels whose publish failed (the outbox). Returns how many went out."""
-    rows = session.execute(
+def publish_pending(session: Session, broker: Broker, *, limit: int = 500, grace_seconds: float = 10.0) -> int:
+    """Publish labels whose publish failed (the outbox). Returns how many went out.
+
+    Only labels older than ``grace_seconds`` are taken, so a request still publishing its own label
+    is never raced; on PostgreSQL the rows are locked (SKIP LOCKED), so two server processes never
+    publish the same label twice."""
+    stmt = (
         select(Label, Experiment.name).join(Query, Label.query_id == Query.id)
         .join(Experiment, Query.experiment_id == Experiment.id)
-        .where(Label.published_at.is_(None)).order_by(Label.seq).limit(limit)
-    ).all()
+        .where(Label.published_at.is_(None), Label.created_at < now() - dt.timedelta(seconds=grace_seconds))
+        .order_by(Label.seq).limit(limit)
+    )
+    if session.get_bind().dialect.name == "postgresql":
+        stmt = stmt.with_for_update(of=Label, skip_locked=True)
+    rows = session.execute(stmt).all()
     for label, experiment in rows:
         _publish(session, broker, label, experiment)
     return len(rows)

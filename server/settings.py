@@ -30,6 +30,8 @@ class Settings(BaseSettings):
     rate_limit_per_annotator: int = 240
     """Requests per minute from one annotator."""
     max_body_bytes: int = 4096
+    outbox_interval_seconds: float = 2.0
+    """How often each server process publishes labels whose first publish failed."""
     cookie_secure: bool = False
     """Mark cookies Secure (set when served over HTTPS)."""
     allowed_origins: list[str] = []

@@ -168,7 +168,7 @@ def test_a_label_survives_a_broker_failure_and_is_published_later(service, monke
     with service.app.state.sessions() as session:
         assert session.scalar(select(Label)).published_at is None
     monkeypatch.undo()
-    deadline = time.time() + 10
+    deadline = time.time() + 25
     while time.time() < deadline and not service.broker.read_labels("exp-a", "trainer"):
         time.sleep(0.3)
     events = service.broker.read_labels("exp-a", "trainer")
