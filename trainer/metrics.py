@@ -22,9 +22,9 @@ class MetricsLogger:
         self._tb_dir = out_dir / "tb"
         self._use_tb = tensorboard
         self._writer = None
-        if not self.csv_path.exists():
-            with self.csv_path.open("w", newline="") as f:
-                csv.writer(f).writerow(EVAL_COLUMNS)
+        # a new run starts a new file; a resumed run rewrites it from its checkpoint's history
+        with self.csv_path.open("w", newline="") as f:
+            csv.writer(f).writerow(EVAL_COLUMNS)
 
     def _tb(self):
         if self._writer is None and self._use_tb:
@@ -59,5 +59,11 @@ class MetricsLogger:
 
 
 def read_metrics(path: Path) -> list[dict[str, float]]:
+    """The rows of metrics.csv; if an older file holds several runs, only the last one."""
     with path.open() as f:
-        return [{k: float(v) for k, v in row.items() if v != ""} for row in csv.DictReader(f)]
+        rows = [{k: float(v) for k, v in row.items() if v != ""} for row in csv.DictReader(f)]
+    start = 0
+    for i in range(1, len(rows)):
+        if rows[i]["time/env_steps"] < rows[i - 1]["time/env_steps"]:
+            start = i
+    return rows[start:]

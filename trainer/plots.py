@@ -27,17 +27,25 @@ def write_run_plots(run: HuGE) -> None:
 def plot_curves(runs: dict[str, list[dict]], path: Path, *, title: str, threshold: float | None = None) -> None:
     """Success rate and final distance against env steps, one line per run."""
     fig, (ax_s, ax_d) = plt.subplots(1, 2, figsize=(11, 4))
+    groups = list(dict.fromkeys(name.split(" ")[0] for name in runs))  # runs named "MODE sSEED" share a colour
+    colours = {g: f"C{i}" for i, g in enumerate(groups)}
+    labelled: set[str] = set()
     for name, rows in runs.items():
         if not rows:
             continue
+        group = name.split(" ")[0] if len(groups) < len(runs) else name
+        label = group if group not in labelled else None
+        labelled.add(group)
+        colour = colours.get(group)
         steps = [r["time/env_steps"] for r in rows]
-        ax_s.plot(steps, [r["eval/success_rate"] for r in rows], label=name, lw=1.4)
-        ax_d.plot(steps, [r["eval/final_distance"] for r in rows], label=name, lw=1.4)
+        ax_s.plot(steps, [r["eval/success_rate"] for r in rows], label=label, lw=1.1, color=colour, alpha=0.8)
+        ax_d.plot(steps, [max(r["eval/final_distance"], 1e-3) for r in rows], label=label, lw=1.1, color=colour,
+                  alpha=0.8)
     ax_s.set(xlabel="env steps", ylabel="eval success rate", ylim=(-0.03, 1.03), title=f"{title}: success")
     ax_d.set(xlabel="env steps", ylabel="final distance to goal (mean)", title=f"{title}: distance")
     if threshold is not None:
         ax_d.axhline(threshold, color="gray", ls="--", lw=1, label="success threshold")
-    ax_d.set_yscale("symlog", linthresh=0.05)
+    ax_d.set_yscale("log")
     for ax in (ax_s, ax_d):
         ax.grid(alpha=0.3)
     handles, labels = ax_s.get_legend_handles_labels()
