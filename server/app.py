@@ -49,6 +49,30 @@ class BodyLimit:
             await _reject(send, 413, f"request body over {self.max_bytes} bytes")
 
 
+class Guard:
+    """Per-IP rate limit and the CSRF origin check, as plain ASGI (cheaper than BaseHTTPMiddleware)."""
+
+    def __init__(self, app: ASGIApp, ip_limiter: RateLimiter, allowed_origins: list[str]):
+        self.app, self.ip_limiter, self.allowed_origins = app, ip_limiter, allowed_origins
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        client = scope.get("client")
+        if not self.ip_limiter.allow(client[0] if client else "unknown"):
+            return await _reject(send, 429, "too many requests from this address; retry in a minute")
+        if scope["method"] in UNSAFE:
+            headers = dict(scope["headers"])
+            origin = headers.get(b"origin", b"").decode("latin-1") or None
+            host = headers.get(b"host", b"").decode("latin-1")
+            own = f"{scope.get('scheme', 'http')}://{host}"
+            if origin is not None and origin != own and origin not in self.allowed_origins:
+                return await _reject(send, 403, f"cross-site request from {origin} refused")
+            if headers.get(b"sec-fetch-site") == b"cross-site":
+                return await _reject(send, 403, "cross-site request refused")
+        return await self.app(scope, receive, send)
+
+
 class _TooLarge(Exception):
     pass
 
@@ -101,20 +125,6 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
     app.state.annotator_limiter = RateLimiter(settings.rate_limit_per_annotator)
     ip_limiter = RateLimiter(settings.rate_limit_per_ip)
 
-    @app.middleware("http")
-    async def guard(request: Request, call_next):
-        client = request.client.host if request.client else "unknown"
-        if not ip_limiter.allow(client):
-            return JSONResponse({"detail": "too many requests from this address; retry in a minute"}, status_code=429)
-        if request.method in UNSAFE:
-            origin = request.headers.get("origin")
-            own = f"{request.url.scheme}://{request.url.netloc}"
-            if origin is not None and origin != own and origin not in settings.allowed_origins:
-                return JSONResponse({"detail": f"cross-site request from {origin} refused"}, status_code=403)
-            if request.headers.get("sec-fetch-site") == "cross-site":
-                return JSONResponse({"detail": "cross-site request refused"}, status_code=403)
-        return await call_next(request)
-
     @app.exception_handler(services.ServiceError)
     async def service_error(_: Request, exc: services.ServiceError):
         return JSONResponse({"detail": exc.detail}, status_code=exc.status_code)
@@ -122,5 +132,6 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
     for module in (health, annotators, experiments, queries, admin, pages, dashboard):
         app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=str(pages.WEBUI / "static")), name="static")
+    app.add_middleware(Guard, ip_limiter=ip_limiter, allowed_origins=settings.allowed_origins)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     return app

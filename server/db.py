@@ -22,7 +22,8 @@ def make_engine(url: str) -> Engine:
             cursor.close()
 
         return engine
-    return create_engine(url, pool_size=10, max_overflow=20, pool_pre_ping=True)
+    # as many connections as the threadpool has threads (40), so no request waits for one
+    return create_engine(url, pool_size=20, max_overflow=20, pool_pre_ping=True)
 
 
 def session_factory(engine: Engine) -> sessionmaker:

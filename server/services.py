@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 import logging
 
-from sqlalchemy import func, select, update
+from sqlalchemy import func, select, text, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -158,6 +158,10 @@ def _publish(session: Session, broker: Broker, label: Label, experiment: str) ->
     broker.publish_label(experiment, LabelPublic(label_id=label.id, query_id=label.query_id,
                                                  choice=Choice(label.choice), response_ms=label.response_ms,
                                                  annotator_id=label.annotator_id, created_at=_aware(label.created_at)))
+    if session.get_bind().dialect.name == "postgresql":
+        # losing this mark in a crash only means one more publish (readers dedupe), so it need not
+        # wait for the WAL flush that the label row itself waited for
+        session.execute(text("SET LOCAL synchronous_commit TO OFF"))
     label.published_at = now()
     session.commit()
 
