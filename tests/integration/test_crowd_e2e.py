@@ -5,7 +5,6 @@ The figures it measures are written to test-artifacts/crowd_e2e.json.
 """
 
 import json
-import os
 import subprocess
 import sys
 import uuid
@@ -16,7 +15,7 @@ import pytest
 
 from huge.loadtest import _wait_ready
 from server import db
-from tests.utils.live_server import free_port
+from tests.utils.live_server import free_port, server_env, start_serve
 from tests.utils.services import REDIS_URL, delete_prefix, fresh_postgres_database, redis_or_fail
 from trainer.config import TrainConfig
 from trainer.loop import HuGE
@@ -33,11 +32,8 @@ def test_four_rooms_is_solved_by_a_simulated_crowd_through_the_server(tmp_path):
     prefix = f"huge-e2e-{uuid.uuid4().hex[:8]}"
     port = free_port()
     base = f"http://127.0.0.1:{port}"
-    env = {**os.environ, "HUGE_ENV": "test", "HUGE_DATABASE_URL": url, "HUGE_REDIS_URL": REDIS_URL,
-           "HUGE_KEY_PREFIX": prefix, "HUGE_SECRET_KEY": "e2e-secret-0123456789abcdefghij", "HUGE_ADMIN_TOKEN": TOKEN,
-           "HUGE_RATE_LIMIT_PER_IP": "0", "OMP_NUM_THREADS": "1"}
-    server = subprocess.Popen([sys.executable, "-m", "huge.cli", "serve", "--port", str(port)], env=env,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    env = server_env(database_url=url, redis_url=REDIS_URL, prefix=prefix, admin_token=TOKEN)
+    server = start_serve(env, port)
     crowd = None
     try:
         _wait_ready(base)

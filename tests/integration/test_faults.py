@@ -5,9 +5,6 @@ backfill API exactly once after deduplication by label id.
 """
 
 import asyncio
-import os
-import subprocess
-import sys
 import time
 import uuid
 
@@ -17,16 +14,11 @@ import pytest
 from huge.broker import RedisBroker
 from huge.loadtest import LevelResult, _annotator, _seed, _wait_ready
 from server import db
-from tests.utils.live_server import free_port
+from tests.utils.live_server import free_port, server_env, start_serve
 from tests.utils.services import fresh_postgres_database, redis_or_fail
 
 FAULT_REDIS = "redis://127.0.0.1:6379/13"  # a database of its own: this test flushes it
 TOKEN = "fault-test-admin-token-0123456789"
-
-
-def start_server(env, port):
-    return subprocess.Popen([sys.executable, "-m", "huge.cli", "serve", "--port", str(port)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
 
 
 @pytest.mark.slow
@@ -37,12 +29,10 @@ def test_labels_survive_a_server_restart_and_a_redis_flush():
     prefix = f"huge-fault-{uuid.uuid4().hex[:8]}"
     port = free_port()
     base = f"http://127.0.0.1:{port}"
-    env = {**os.environ, "HUGE_ENV": "test", "HUGE_DATABASE_URL": url, "HUGE_REDIS_URL": FAULT_REDIS,
-           "HUGE_KEY_PREFIX": prefix, "HUGE_RATE_LIMIT_PER_IP": "0", "HUGE_RATE_LIMIT_PER_ANNOTATOR": "0",
-           "HUGE_SECRET_KEY": "fault-test-secret-0123456789abcdef", "HUGE_ADMIN_TOKEN": TOKEN}
+    env = server_env(database_url=url, redis_url=FAULT_REDIS, prefix=prefix, admin_token=TOKEN)
     broker = RedisBroker(FAULT_REDIS, prefix=prefix)
     broker.redis.flushdb()
-    server = start_server(env, port)
+    server = start_serve(env, port)
     try:
         _wait_ready(base)
         broker.announce_experiment("faults", "four_rooms")
@@ -67,7 +57,7 @@ def test_labels_survive_a_server_restart_and_a_redis_flush():
             server.kill()  # the server dies mid-run ...
             server.wait()
             time.sleep(1)
-            server = start_server(env, port)  # ... and comes back
+            server = start_serve(env, port)  # ... and comes back
             _wait_ready(base)
             time.sleep(2)
             broker.redis.flushdb()  # Redis loses everything: queries, images, label events

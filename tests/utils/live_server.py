@@ -34,3 +34,22 @@ class LiveServer:
     def __exit__(self, *exc) -> None:
         self.server.should_exit = True
         self.thread.join(timeout=10)
+
+
+def server_env(*, database_url: str, redis_url: str, prefix: str, admin_token: str) -> dict[str, str]:
+    """Environment for a `huge serve` process of a test: its own database and key prefix, no rate limits."""
+    import os
+
+    return {**os.environ, "HUGE_ENV": "test", "HUGE_DATABASE_URL": database_url, "HUGE_REDIS_URL": redis_url,
+            "HUGE_KEY_PREFIX": prefix, "HUGE_RATE_LIMIT_PER_IP": "0", "HUGE_RATE_LIMIT_PER_ANNOTATOR": "0",
+            "HUGE_SECRET_KEY": "test-secret-0123456789abcdefghij", "HUGE_ADMIN_TOKEN": admin_token,
+            "OMP_NUM_THREADS": "1"}
+
+
+def start_serve(env: dict[str, str], port: int):
+    """`huge serve` as a separate process (it can be killed and restarted like a real server)."""
+    import subprocess
+    import sys
+
+    return subprocess.Popen([sys.executable, "-m", "huge.cli", "serve", "--port", str(port)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
