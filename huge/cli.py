@@ -76,7 +76,9 @@ def train(
     experiment: Annotated[str | None, typer.Option(help="crowd: experiment name (URL-safe slug).")] = None,
     redis_url: Annotated[str, typer.Option(envvar="HUGE_REDIS_URL", help="crowd: the broker.")] =
         "redis://127.0.0.1:6379/0",
-    server_url: Annotated[str | None, typer.Option(help="crowd: the server (label backfill).")] = None,
+    server_url: Annotated[str | None, typer.Option(help="crowd: the server, for the label backfill.")] = None,
+    server_token: Annotated[str | None, typer.Option(envvar="HUGE_TRAINER_TOKEN", show_default=False,
+                                                     help="crowd: the server's trainer (or admin) token.")] = None,
     label_timeout: Annotated[float, typer.Option(min=0.0, help="crowd: max wait per label batch (s).")] = 30.0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
@@ -115,7 +117,7 @@ def train(
             cfg = TrainConfig.from_dict({**saved, "max_env_steps": max_env_steps, "stop_on_success": stop_on_success})
         else:
             cfg = TrainConfig.for_env(str(env), **overrides)
-        run = HuGE(cfg, out_dir)
+        run = HuGE(cfg, out_dir, server_token=server_token)
         if resume:
             run.load_checkpoint()
     except (LayoutError, LabelFileError, ConfigError, KeyError, TypeError, ValueError) as exc:

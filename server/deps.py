@@ -49,8 +49,19 @@ def require_admin(request: Request) -> None:
     raise HTTPException(401, "admin only: send Authorization: Bearer <HUGE_ADMIN_TOKEN>")
 
 
+def require_trainer(request: Request) -> None:
+    """The label backfill: the trainer token (HUGE_TRAINER_TOKEN) or anything the admin may use."""
+    settings: Settings = request.app.state.settings
+    header = request.headers.get("authorization") or ""
+    scheme, _, token = header.partition(" ")
+    if settings.trainer_token and scheme.lower() == "bearer" and token_matches(token, settings.trainer_token):
+        return
+    require_admin(request)
+
+
 SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
 SessionDep = Annotated[Session, Depends(get_session)]
 BrokerDep = Annotated[Broker, Depends(get_broker)]
 AnnotatorDep = Annotated[str, Depends(current_annotator)]
 AdminDep = Annotated[None, Depends(require_admin)]
+TrainerDep = Annotated[None, Depends(require_trainer)]

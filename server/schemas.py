@@ -88,6 +88,9 @@ class LabelRecord(BaseModel):
     choice: Choice
     response_ms: int | None
     created_at: dt.datetime
+    left_state: list[float]
+    right_state: list[float]
+    goal: list[float]
 
 
 class LabelsPublic(BaseModel):
@@ -95,6 +98,8 @@ class LabelsPublic(BaseModel):
     count: int
     next_after: int
     """Pass as ?after= to get the labels that follow."""
+    latest_seq: int
+    """The experiment's newest label sequence number (a new trainer starts its backfill there)."""
 
 
 class AdminQueryPublic(BaseModel):

@@ -186,8 +186,13 @@ def publish_pending(session: Session, broker: Broker, *, limit: int = 500, grace
     return len(rows)
 
 
-def labels_after(session: Session, *, experiment: Experiment, after: int, limit: int) -> list[Label]:
-    return list(session.scalars(
-        select(Label).join(Query, Label.query_id == Query.id)
+def labels_after(session: Session, *, experiment: Experiment, after: int, limit: int) -> list[tuple[Label, Query]]:
+    return [(label, query) for label, query in session.execute(
+        select(Label, Query).join(Query, Label.query_id == Query.id)
         .where(Query.experiment_id == experiment.id, Label.seq > after).order_by(Label.seq).limit(limit)
-    ))
+    )]
+
+
+def latest_label_seq(session: Session, *, experiment: Experiment) -> int:
+    return int(session.scalar(select(func.max(Label.seq)).join(Query, Label.query_id == Query.id)
+                              .where(Query.experiment_id == experiment.id)) or 0)

@@ -23,6 +23,9 @@ class Settings(BaseSettings):
     key_prefix: str = "huge"
     admin_token: str = DEFAULT_ADMIN_TOKEN
     secret_key: str = DEFAULT_SECRET
+    trainer_token: str | None = None
+    """A second bearer token that may read the label backfill only (give it to trainers); unset =
+    the trainer uses the admin token."""
     lease_seconds: float = 30.0
     image_ttl_seconds: float = 24 * 3600
     rate_limit_per_ip: int = 600
@@ -52,6 +55,8 @@ class Settings(BaseSettings):
                         f"(python -c 'import secrets; print(secrets.token_urlsafe(32))'), "
                         "or set HUGE_ENV=development for local experiments"
                     )
+            if self.trainer_token is not None and len(self.trainer_token) < 16:
+                raise ValueError("HUGE_TRAINER_TOKEN is shorter than 16 characters; set a random value or unset it")
         return self
 
 

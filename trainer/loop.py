@@ -74,7 +74,7 @@ def resolve_device(name: str) -> torch.device:
 class HuGE:
     """Owns the env, the components and the counters of one training run."""
 
-    def __init__(self, config: TrainConfig, out_dir: Path, *, broker=None):
+    def __init__(self, config: TrainConfig, out_dir: Path, *, broker=None, server_token: str | None = None):
         self.cfg = cfg = config
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -108,6 +108,7 @@ class HuGE:
                                  stuck_window=cfg.stuck_window, stuck_threshold=stuck_threshold,
                                  reach_threshold=env.success_threshold)
         self._broker = broker
+        self._server_token = server_token
         self.feedback = self._make_feedback() if cfg.mode == Mode.HUGE else None
         self.counters = Counters()
         self.history: list[dict[str, Any]] = []
@@ -127,12 +128,22 @@ class HuGE:
             return ReplayFeedback(cfg.feedback.removeprefix("replay:"), state_dim=space["observation"].shape[0],
                                   goal_dim=space["desired_goal"].shape[0])
         if cfg.feedback == "crowd":
-            from huge.broker import RedisBroker
-            from trainer.feedback import CrowdFeedback
+            import os
 
+            from huge.broker import RedisBroker
+            from trainer.feedback import CrowdFeedback, LabelBackfill
+
+            experiment = cfg.experiment or f"{cfg.env.replace('_', '-')}-s{cfg.seed}"
+            backfill = None
+            if cfg.server_url:
+                token = self._server_token or os.environ.get("HUGE_TRAINER_TOKEN") or os.environ.get("HUGE_ADMIN_TOKEN")
+                if not token:
+                    raise ConfigError(f"--server-url {cfg.server_url} needs a token for the label backfill: set "
+                                      "HUGE_TRAINER_TOKEN (or HUGE_ADMIN_TOKEN) to the server's token")
+                backfill = LabelBackfill(cfg.server_url, token, experiment)
             broker = self._broker or RedisBroker(cfg.redis_url, prefix=cfg.key_prefix)
-            return CrowdFeedback(broker, env, experiment=cfg.experiment or f"{cfg.env.replace('_', '-')}-s{cfg.seed}",
-                                 env_name=cfg.env, timeout_s=cfg.label_timeout_s)
+            return CrowdFeedback(broker, env, experiment=experiment, env_name=cfg.env, timeout_s=cfg.label_timeout_s,
+                                 backfill=backfill)
         raise ConfigError(f"unknown feedback {cfg.feedback!r}; expected 'oracle', 'replay:FILE' or 'crowd'")
 
     # =============================================================================================
@@ -331,6 +342,8 @@ class HuGE:
             "labels_used": c.labels_used, "labels_answered": self.goal_selector.num_labels,
             "labels_received": self.goal_selector.num_labels,
             "labels_skipped": self.goal_selector.skipped, "labels_requested": c.labels_requested,
+            **({"labels_backfilled": self.feedback.backfilled, "labels_unmatched": self.feedback.unmatched}
+               if hasattr(self.feedback, "backfilled") else {}),
             "wall_seconds": round(c.wall_seconds, 2),
             "time_breakdown_seconds": {k: round(v, 2) for k, v in sorted(c.timings.items())},
             "success_threshold": self.env.success_threshold, "max_env_steps": cfg.max_env_steps,
@@ -376,6 +389,8 @@ class HuGE:
         self._selector_metrics = state["selector_metrics"]
         self._recent = state["recent"]
         self.metrics.rewrite(self.history)  # drop rows logged after this checkpoint
+        if self.feedback is not None:
+            self._ingest(self.feedback.catch_up())  # labels answered while this trainer was down
 
 
 def checkpoint_config(out_dir: Path) -> dict[str, Any] | None:

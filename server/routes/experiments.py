@@ -8,7 +8,7 @@ from fastapi import APIRouter, Query
 
 from huge.wire import Choice
 from server import services
-from server.deps import AdminDep, BrokerDep, SessionDep
+from server.deps import BrokerDep, SessionDep, TrainerDep
 from server.routes.queries import Slug
 from server.schemas import (
     ErrorPublic,
@@ -31,12 +31,16 @@ def list_experiments(session: SessionDep, broker: BrokerDep) -> ExperimentsPubli
 
 @router.get("/{experiment}/labels", response_model=LabelsPublic,
             responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 404: {"model": ErrorPublic}})
-def backfill_labels(experiment: Slug, _: AdminDep, session: SessionDep, broker: BrokerDep,
+def backfill_labels(experiment: Slug, _: TrainerDep, session: SessionDep, broker: BrokerDep,
                     after: Annotated[int, Query(ge=0)] = 0,
                     limit: Annotated[int, Query(ge=1, le=5000)] = 1000) -> LabelsPublic:
-    """Labels with sequence number > after, oldest first (the trainer's backfill after a restart)."""
+    """Labels with sequence number > after, oldest first, each with its query's states and goal:
+    the trainer's backfill after a restart or a broker outage (admin or trainer token)."""
     exp = services.get_experiment(session, broker, name=experiment)
     rows = services.labels_after(session, experiment=exp, after=after, limit=limit)
-    data = [LabelRecord(seq=r.seq, label_id=r.id, query_id=r.query_id, annotator_id=r.annotator_id,
-                        choice=Choice(r.choice), response_ms=r.response_ms, created_at=r.created_at) for r in rows]
-    return LabelsPublic(data=data, count=len(data), next_after=data[-1].seq if data else after)
+    data = [LabelRecord(seq=label.seq, label_id=label.id, query_id=label.query_id, annotator_id=label.annotator_id,
+                        choice=Choice(label.choice), response_ms=label.response_ms,
+                        created_at=services.utc(label.created_at), left_state=query.left_state,
+                        right_state=query.right_state, goal=query.goal) for label, query in rows]
+    return LabelsPublic(data=data, count=len(data), next_after=data[-1].seq if data else after,
+                        latest_seq=services.latest_label_seq(session, experiment=exp))

@@ -44,7 +44,7 @@ def test_four_rooms_is_solved_by_a_simulated_crowd_through_the_server(tmp_path):
         cfg = TrainConfig.for_env("four_rooms", feedback="crowd", experiment="e2e", redis_url=REDIS_URL,
                                   key_prefix=prefix, server_url=base, seed=0, max_env_steps=40_000,
                                   stop_on_success=True, label_timeout_s=30.0)
-        run = HuGE(cfg, tmp_path)
+        run = HuGE(cfg, tmp_path, server_token=TOKEN)
         summary = run.train()
         latencies = np.array(run.feedback.latencies_s) * 1000
         result = {k: summary[k] for k in ("solved", "success_rate", "final_distance", "env_steps",

@@ -1,0 +1,135 @@
+"""A trainer learning from a simulated crowd through the real server, PostgreSQL and Redis while
+things break: the server is killed and restarted, Redis is flushed, the trainer is killed and
+resumed from its checkpoint. Afterwards the labels the trainer has used are exactly the labels in
+SQL for its experiment (none lost, none counted twice), and training went on after each fault.
+"""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+import uuid
+
+import pytest
+import torch
+from sqlalchemy import create_engine, text
+
+from huge.broker import RedisBroker
+from huge.loadtest import _wait_ready
+from server import db
+from tests.utils.live_server import free_port, server_env, start_serve
+from tests.utils.services import fresh_postgres_database, redis_or_fail
+
+FAULT_REDIS = "redis://127.0.0.1:6379/12"  # a database of its own: this test flushes it
+ADMIN_TOKEN = "trainer-fault-admin-token-0123456789"
+TRAINER_TOKEN = "trainer-fault-trainer-token-0123456789"
+EXPERIMENT = "trainer-faults"
+
+
+def sql_labels(url: str) -> tuple[int, int]:
+    """(labels, of which "I don't know") in SQL for the experiment."""
+    engine = create_engine(url)
+    with engine.connect() as conn:
+        total, unknown = conn.execute(text(
+            "SELECT count(*), count(*) FILTER (WHERE l.choice = 'unknown') FROM labels l "
+            "JOIN queries q ON q.id = l.query_id JOIN experiments e ON e.id = q.experiment_id "
+            "WHERE e.name = :name"), {"name": EXPERIMENT}).one()
+    engine.dispose()
+    return int(total), int(unknown)
+
+
+def wait_until(predicate, *, seconds: float, what: str) -> None:
+    deadline = time.monotonic() + seconds
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {seconds:.0f} s waiting for {what}")
+        time.sleep(0.5)
+
+
+def checkpoint_steps(out) -> int:
+    return torch.load(out / "checkpoint.pt", weights_only=False)["counters"]["env_steps"]
+
+
+@pytest.mark.slow
+def test_trainer_uses_every_sql_label_exactly_once_through_server_redis_and_trainer_faults(tmp_path):
+    redis_or_fail()
+    url, drop = fresh_postgres_database()
+    db.upgrade(url)
+    prefix = f"huge-tfault-{uuid.uuid4().hex[:8]}"
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    env = {**server_env(database_url=url, redis_url=FAULT_REDIS, prefix=prefix, admin_token=ADMIN_TOKEN),
+           "HUGE_TRAINER_TOKEN": TRAINER_TOKEN}
+    broker = RedisBroker(FAULT_REDIS, prefix=prefix)
+    broker.redis.flushdb()
+    out = tmp_path / "run"
+    cli = [sys.executable, "-m", "huge.cli"]
+    train = cli + ["train", "--env", "four_rooms", "--feedback", "crowd", "--experiment", EXPERIMENT,
+                   "--redis-url", FAULT_REDIS, "--server-url", base, "--seed", "0", "--max-env-steps", "100000",
+                   "--label-timeout", "1", "--out", str(out), "--quiet",
+                   "--set", f"key_prefix={prefix}", "--set", "checkpoint_every=7"]
+    log = open(tmp_path / "trainer.log", "w")  # noqa: SIM115 - closed in finally
+    server = start_serve(env, port)
+    crowd = trainer = None
+    try:
+        _wait_ready(base)
+        crowd = subprocess.Popen(cli + ["crowd", "--url", base, "--experiment", EXPERIMENT, "--annotators", "10",
+                                        "--noise", "0.3", "--skip-prob", "0.1", "--seconds", "900",
+                                        "--think-s", "1.5",  # slower than the trainer waits: labels queue up
+                                        "--admin-token", ADMIN_TOKEN], env=env,
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+        trainer = subprocess.Popen(train, env=env, stdout=log, stderr=subprocess.STDOUT)
+        count = lambda: sql_labels(url)[0]  # noqa: E731
+        wait_until(lambda: count() >= 20, seconds=180, what="the first 20 labels")
+
+        # 1. the server dies mid-run and comes back: labels flow again
+        server.kill()
+        server.wait()
+        time.sleep(3)
+        server = start_serve(env, port)
+        _wait_ready(base)
+        before = count()
+        wait_until(lambda: count() >= before + 20, seconds=120, what="labels after the server restart")
+
+        # 2. Redis loses everything (queries, images, label events, consumer groups)
+        broker.redis.flushdb()
+        before = count()
+        wait_until(lambda: count() >= before + 20, seconds=120, what="labels after the Redis flush")
+
+        # 3. the trainer is killed (no clean shutdown) after a checkpoint, with labels acked since
+        stamp = (out / "checkpoint.pt").stat().st_mtime
+        wait_until(lambda: (out / "checkpoint.pt").stat().st_mtime > stamp, seconds=120, what="a new checkpoint")
+        time.sleep(3)
+        trainer.send_signal(signal.SIGKILL)
+        trainer.wait()
+        killed_at = checkpoint_steps(out)
+        budget = killed_at + 3000
+        resumed = subprocess.run(cli + ["train", "--resume", "--out", str(out), "--max-env-steps", str(budget),
+                                        "--quiet"], env=env, stdout=log, stderr=subprocess.STDOUT, timeout=400)
+        assert resumed.returncode == 0, (tmp_path / "trainer.log").read_text()[-3000:]
+        after_resume = json.loads((out / "summary.json").read_text())
+        assert after_resume["env_steps"] >= budget > killed_at  # training went on
+
+        # the crowd stops; one more resume catches up on the labels answered after the trainer ended
+        crowd.send_signal(signal.SIGKILL)
+        crowd.wait()
+        time.sleep(2)  # requests in flight when the crowd died finish on the server
+        final = subprocess.run(cli + ["train", "--resume", "--out", str(out), "--max-env-steps", str(budget),
+                                      "--quiet"], env=env, stdout=log, stderr=subprocess.STDOUT, timeout=200)
+        assert final.returncode == 0
+        summary = json.loads((out / "summary.json").read_text())
+        total, unknown = sql_labels(url)
+        assert total > 60
+        assert summary["labels_used"] == total, (summary, total)
+        assert summary["labels_received"] == total - unknown
+        assert summary["labels_skipped"] == unknown
+        assert summary["labels_backfilled"] > 0  # the kill and the flush lost events; SQL had them
+    finally:
+        for process in (trainer, crowd, server):
+            if process is not None and process.poll() is None:
+                process.kill()
+                process.wait()
+        log.close()
+        broker.redis.flushdb()
+        drop()
