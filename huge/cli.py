@@ -83,6 +83,11 @@ def train(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Train a goal-conditioned policy with HuGE (or a baseline mode) and write DIR/summary.json."""
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        fail("huge train needs the trainer's packages (torch, matplotlib, tensorboard), which this install "
+             "lacks: pip install 'torch==2.13.0' and then pip install -e '.[trainer]' (see the README)")
     from envs import LayoutError
     from trainer.config import TrainConfig
     from trainer.feedback import LabelFileError

@@ -2,12 +2,16 @@
 # One-time (idempotent) setup of a fresh machine: a virtualenv in .venv with the project installed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# System packages: Chromium for the browser tests (Debian's package; Playwright never downloads one).
-if ! command -v chromium >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1; then
+# System packages (Debian's): Chromium for the browser tests (Playwright never downloads one) and
+# docker-compose, which validates docker-compose.yml (no Docker engine is needed for that).
+missing=""
+command -v chromium >/dev/null 2>&1 || missing="$missing chromium"
+command -v docker-compose >/dev/null 2>&1 || missing="$missing docker-compose"
+if [ -n "$missing" ] && command -v apt-get >/dev/null 2>&1; then
     SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
-    $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null \
-        || { $SUDO apt-get update -q >/dev/null && $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null; } \
-        || echo "warning: could not install chromium; the browser tests will fail" >&2
+    $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -q $missing >/dev/null \
+        || { $SUDO apt-get update -q >/dev/null && $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -q $missing >/dev/null; } \
+        || echo "warning: could not install$missing; the tests that need them will fail" >&2
 fi
 PY=${PYTHON:-python3.11}
 command -v "$PY" >/dev/null 2>&1 || PY=python3
@@ -21,6 +25,6 @@ fi
 .venv/bin/python -m pip install --quiet --upgrade pip
 # torch first and pinned: the CPU wheel of 2.13.0 lies on disk; anything else pulls a CUDA build.
 .venv/bin/python -m pip install --quiet "torch==2.13.0"
-.venv/bin/python -m pip install --quiet -e ".[dev]"
+.venv/bin/python -m pip install --quiet -e ".[trainer,dev]"
 touch "$stamp"
 echo "setup done: .venv ready (activate with 'source .venv/bin/activate')"

@@ -1,0 +1,117 @@
+# HuGE Crowd, distributed: PostgreSQL + Redis + migrations + server + trainer (+ an optional
+# simulated crowd). Settings come from .env (copy .env.example). Usage:
+#   docker compose up                   # people label at http://localhost:${HUGE_PORT}
+#   docker compose --profile crowd up   # plus 20 simulated annotators
+x-server-env: &server-env
+  HUGE_ENV: production
+  HUGE_DATABASE_URL: postgresql+psycopg://huge:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD in .env (see .env.example)}@postgres:5432/huge
+  HUGE_REDIS_URL: redis://redis:6379/0
+  HUGE_SECRET_KEY: ${HUGE_SECRET_KEY:?set HUGE_SECRET_KEY in .env (see .env.example)}
+  HUGE_ADMIN_TOKEN: ${HUGE_ADMIN_TOKEN:?set HUGE_ADMIN_TOKEN in .env (see .env.example)}
+  HUGE_TRAINER_TOKEN: ${HUGE_TRAINER_TOKEN:?set HUGE_TRAINER_TOKEN in .env (see .env.example)}
+  HUGE_LEASE_SECONDS: ${HUGE_LEASE_SECONDS:-30}
+  HUGE_RATE_LIMIT_PER_IP: ${HUGE_RATE_LIMIT_PER_IP:-600}
+  HUGE_RATE_LIMIT_PER_ANNOTATOR: ${HUGE_RATE_LIMIT_PER_ANNOTATOR:-240}
+  HUGE_COOKIE_SECURE: ${HUGE_COOKIE_SECURE:-false}
+  HUGE_RUN_DIR: /runs/${HUGE_EXPERIMENT:-four-rooms}
+
+services:
+  postgres:
+    image: postgres:16
+    environment:
+      POSTGRES_USER: huge
+      POSTGRES_DB: huge
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD in .env (see .env.example)}
+    volumes:
+      - pgdata:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U huge -d huge"]
+      interval: 5s
+      timeout: 3s
+      retries: 30
+    restart: unless-stopped
+
+  redis:
+    image: redis:7
+    command: ["redis-server", "--appendonly", "yes"]
+    volumes:
+      - redisdata:/data
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      timeout: 3s
+      retries: 30
+    restart: unless-stopped
+
+  migrate:  # one-shot: alembic upgrade head, then exits
+    build:
+      context: .
+      dockerfile: docker/server.Dockerfile
+    image: huge-crowd-server
+    command: ["huge", "db", "upgrade", "head"]
+    environment: *server-env
+    depends_on:
+      postgres:
+        condition: service_healthy
+    restart: "no"
+
+  server:
+    image: huge-crowd-server
+    command: ["huge", "serve", "--host", "0.0.0.0", "--port", "8000", "--workers", "${HUGE_SERVER_WORKERS:-2}"]
+    environment: *server-env
+    ports:
+      - "${HUGE_PORT:-8000}:8000"
+    volumes:
+      - runs:/runs:ro  # the trainer's curves and heat map, for the admin dashboard
+    depends_on:
+      migrate:
+        condition: service_completed_successfully
+      redis:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz')"]
+      interval: 5s
+      timeout: 3s
+      retries: 30
+    restart: unless-stopped
+
+  trainer:
+    build:
+      context: .
+      dockerfile: docker/trainer.Dockerfile
+      args:
+        TORCH_INDEX_URL: ${TORCH_INDEX_URL:-}
+    image: huge-crowd-trainer
+    command: ["huge", "train", "--env", "${HUGE_TRAIN_ENV:-four_rooms}", "--mode", "huge", "--feedback", "crowd",
+              "--experiment", "${HUGE_EXPERIMENT:-four-rooms}", "--redis-url", "redis://redis:6379/0",
+              "--server-url", "http://server:8000", "--max-env-steps", "${HUGE_MAX_ENV_STEPS:-100000}",
+              "--label-timeout", "${HUGE_LABEL_TIMEOUT:-30}", "--stop-on-success",
+              "--out", "/runs/${HUGE_EXPERIMENT:-four-rooms}"]
+    environment:
+      HUGE_TRAINER_TOKEN: ${HUGE_TRAINER_TOKEN:?set HUGE_TRAINER_TOKEN in .env (see .env.example)}
+    volumes:
+      - runs:/runs
+    depends_on:
+      server:
+        condition: service_healthy
+    restart: "no"
+
+  crowd:  # optional: docker compose --profile crowd up
+    profiles: ["crowd"]
+    image: huge-crowd-server
+    # shares the server's network namespace, so it reaches the server at 127.0.0.1 like a load test
+    network_mode: "service:server"
+    command: ["huge", "crowd", "--url", "http://127.0.0.1:8000", "--experiment", "${HUGE_EXPERIMENT:-four-rooms}",
+              "--env", "${HUGE_TRAIN_ENV:-four_rooms}", "--annotators", "${HUGE_CROWD_ANNOTATORS:-20}",
+              "--noise", "${HUGE_CROWD_NOISE:-0.3}", "--skip-prob", "${HUGE_CROWD_SKIP_PROB:-0.1}",
+              "--think-s", "1.0", "--seconds", "86400"]
+    environment:
+      HUGE_ADMIN_TOKEN: ${HUGE_ADMIN_TOKEN:?set HUGE_ADMIN_TOKEN in .env (see .env.example)}
+    depends_on:
+      server:
+        condition: service_healthy
+
+volumes:
+  pgdata:
+  redisdata:
+  runs:

@@ -1,0 +1,90 @@
+"""What the deployment files declare: docker-compose.yml (validated by docker-compose itself),
+the images, and a server side that runs without torch."""
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def compose() -> dict:
+    if shutil.which("docker-compose") is None:
+        pytest.fail("docker-compose is not installed; scripts/setup.sh installs Debian's docker-compose package")
+    done = subprocess.run(["docker-compose", "-f", "docker-compose.yml", "--env-file", ".env.example", "config"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    return yaml.safe_load(done.stdout)
+
+
+def test_compose_declares_the_services_with_healthchecks(compose):
+    services = compose["services"]
+    assert set(services) == {"postgres", "redis", "migrate", "server", "trainer", "crowd"}
+    for name in ("postgres", "redis", "server"):
+        assert services[name]["healthcheck"]["test"], name
+    assert "pg_isready" in " ".join(services["postgres"]["healthcheck"]["test"])
+    assert services["redis"]["healthcheck"]["test"][-1] == "ping"
+    assert "/readyz" in " ".join(services["server"]["healthcheck"]["test"])
+    assert {v["target"] if isinstance(v, dict) else v.split(":")[1]
+            for v in services["postgres"]["volumes"]} == {"/var/lib/postgresql/data"}
+    assert services["crowd"]["profiles"] == ["crowd"]
+
+
+def test_compose_orders_startup_and_runs_the_right_commands(compose):
+    s = compose["services"]
+    assert s["migrate"]["command"] == ["huge", "db", "upgrade", "head"]
+    assert s["migrate"]["depends_on"]["postgres"]["condition"] == "service_healthy"
+    assert s["server"]["depends_on"]["migrate"]["condition"] == "service_completed_successfully"
+    assert s["trainer"]["depends_on"]["server"]["condition"] == "service_healthy"
+    assert s["server"]["command"][:2] == ["huge", "serve"] and "0.0.0.0" in s["server"]["command"]
+    assert s["server"]["ports"] == [{"published": 8000, "target": 8000}]
+    train = s["trainer"]["command"]
+    for flag, value in (("--feedback", "crowd"), ("--experiment", "four-rooms"), ("--redis-url", "redis://redis:6379/0"),
+                        ("--server-url", "http://server:8000")):
+        assert train[train.index(flag) + 1] == value
+    assert s["server"]["environment"]["HUGE_DATABASE_URL"].startswith("postgresql+psycopg://")
+    assert s["trainer"]["environment"]["HUGE_TRAINER_TOKEN"] == s["server"]["environment"]["HUGE_TRAINER_TOKEN"]
+
+
+def test_compose_refuses_to_run_without_the_secrets(tmp_path):
+    if shutil.which("docker-compose") is None:
+        pytest.fail("docker-compose is not installed")
+    empty = tmp_path / "empty.env"
+    empty.write_text("")
+    done = subprocess.run(["docker-compose", "-f", str(ROOT / "docker-compose.yml"), "--env-file", str(empty),
+                           "--project-directory", str(tmp_path), "config"], capture_output=True, text=True, timeout=60)
+    assert done.returncode != 0
+    assert ".env.example" in done.stderr
+
+
+def test_torch_is_installed_only_in_the_trainer_image():
+    server = (ROOT / "docker" / "server.Dockerfile").read_text()
+    trainer = (ROOT / "docker" / "trainer.Dockerfile").read_text()
+    assert "torch" not in server.replace("No torch here", "") and "[trainer]" not in server
+    assert "torch==2.13.0" in trainer and ".[trainer]" in trainer
+
+
+def test_the_server_side_runs_without_torch(tmp_path):
+    code = f"""
+import sys
+sys.modules['torch'] = None  # any import of torch now fails
+from server import db
+from server.app import create_app
+from server.settings import Settings
+import huge.crowd, huge.cli, huge.broker
+url = 'sqlite:///{tmp_path / "t.db"}'
+db.upgrade(url)
+app = create_app(Settings(_env_file=None, env='development', database_url=url))
+from fastapi.testclient import TestClient
+with TestClient(app) as client:
+    assert client.get('/readyz').status_code == 200
+    assert client.post('/api/v1/annotators', headers={{'Origin': 'http://testserver'}}).status_code == 201
+print('ok')
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert done.returncode == 0 and done.stdout.strip().endswith("ok"), done.stderr[-2000:]
