@@ -1,8 +1,11 @@
 # The two entry points of the README. Both run the (idempotent) setup first.
-.PHONY: setup demo test lint
+.PHONY: setup up demo test lint
 
 setup:
 	./scripts/setup.sh
+
+up: setup
+	.venv/bin/huge up --crowd 20
 
 demo: setup
 	.venv/bin/huge train --env four_rooms --mode huge --feedback oracle --seed 0 \

@@ -33,6 +33,10 @@ class FeedbackSource(ABC):
         """Labels that arrived while the trainer was not asking (after a restart); most sources have none."""
         return []
 
+    def summary(self) -> dict:
+        """Figures for summary.json beyond the label counts."""
+        return {}
+
     def state_dict(self) -> dict:
         return {}
 
@@ -291,6 +295,12 @@ class CrowdFeedback(FeedbackSource):
             created_at = dt.datetime.fromisoformat(created_at)
         if created_at is not None:
             self.latencies_s.append((dt.datetime.now(dt.UTC) - created_at).total_seconds())
+
+    def summary(self) -> dict:
+        ms = np.asarray(self.latencies_s) * 1000.0
+        latency = ({"label_latency_ms_p50": round(float(np.percentile(ms, 50)), 1),
+                    "label_latency_ms_p99": round(float(np.percentile(ms, 99)), 1)} if len(ms) else {})
+        return {"labels_backfilled": self.backfilled, "labels_unmatched": self.unmatched, **latency}
 
     def _warn_once(self, what: str, message: str, *args) -> None:
         if what not in self._warned:

@@ -332,7 +332,7 @@ class HuGE:
                          seed=20_000_003 * (cfg.seed + 1), reach_threshold=self.env.success_threshold)
         summary = {
             "env": cfg.env, "mode": str(cfg.mode), "seed": cfg.seed, "feedback": cfg.feedback if self.feedback else None,
-            "noise_std": cfg.noise_std,
+            "noise_std": cfg.noise_std if cfg.feedback == "oracle" else None,  # a crowd's noise is its own
             "success_rate": final.success_rate, "final_distance": final.final_distance,
             "final_distance_median": final.final_distance_median,
             "solved": self._solved(final),
@@ -342,8 +342,7 @@ class HuGE:
             "labels_used": c.labels_used, "labels_answered": self.goal_selector.num_labels,
             "labels_received": self.goal_selector.num_labels,
             "labels_skipped": self.goal_selector.skipped, "labels_requested": c.labels_requested,
-            **({"labels_backfilled": self.feedback.backfilled, "labels_unmatched": self.feedback.unmatched}
-               if hasattr(self.feedback, "backfilled") else {}),
+            **(self.feedback.summary() if self.feedback else {}),
             "wall_seconds": round(c.wall_seconds, 2),
             "time_breakdown_seconds": {k: round(v, 2) for k, v in sorted(c.timings.items())},
             "success_threshold": self.env.success_threshold, "max_env_steps": cfg.max_env_steps,
