@@ -404,6 +404,37 @@ def bench_server(
                      console=console)
 
 
+@bench_app.command("crowd")
+def bench_crowd(
+    modes: Annotated[str, typer.Option(help="distributed and/or embedded, comma-separated.")] = "distributed,embedded",
+    seeds: Annotated[str, typer.Option(help="e.g. 0-2 or 0,3.")] = "0-2",
+    annotators: Annotated[int, typer.Option(min=1, max=200)] = 20,
+    noise: Annotated[float, typer.Option(min=0.0)] = 0.3,
+    skip_prob: Annotated[float, typer.Option(min=0.0, max=1.0)] = 0.1,
+    max_env_steps: Annotated[int, typer.Option("--max-env-steps", min=1)] = 60_000,
+    workers: Annotated[int, typer.Option(min=1, max=8, help="distributed: server processes.")] = 1,
+    database_admin_url: Annotated[str, typer.Option(help="PostgreSQL DSN used to create a fresh database.")] =
+        "postgresql://postgres@127.0.0.1:5432/postgres",
+    redis_url: Annotated[str, typer.Option()] = "redis://127.0.0.1:6379/0",
+    out: Annotated[Path, typer.Option("--out", "-o")] = Path("runs/bench-crowd"),
+    benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
+) -> None:
+    """FourRooms end to end with simulated annotators over HTTP (distributed and embedded); record in BENCHMARKS.md."""
+    from huge.crowdbench import run_crowd_bench
+
+    mode_list = [m.strip() for m in modes.split(",") if m.strip()]
+    if not mode_list or any(m not in ("distributed", "embedded") for m in mode_list):
+        fail(f"--modes expects distributed and/or embedded, got {modes!r}")
+    try:
+        seed_list = _parse_seeds(seeds)
+    except ValueError:
+        fail(f"--seeds expects 0-2 or 0,3, got {seeds!r}")
+        return
+    run_crowd_bench(modes=mode_list, seeds=seed_list, annotators=annotators, noise=noise, skip_prob=skip_prob,
+                    max_env_steps=max_env_steps, database_admin_url=database_admin_url, redis_url=redis_url,
+                    workers=workers, out=out, benchmarks_file=benchmarks_file, console=console)
+
+
 def _parse_seeds(text: str) -> list[int]:
     if "-" in text and "," not in text:
         lo, hi = text.split("-")

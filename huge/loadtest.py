@@ -134,10 +134,23 @@ def _wait_ready(url: str, timeout: float = 60.0) -> None:
     raise RuntimeError(f"the server at {url} did not become ready")
 
 
-def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: int, database_admin_url: str,
-                     redis_url: str, benchmarks_file: Path, console) -> list[LevelResult]:
+def fresh_database(admin_url: str):
+    """A new, empty PostgreSQL database for one benchmark run: (SQLAlchemy URL, drop callback)."""
     import psycopg
 
+    name = f"huge_bench_{uuid.uuid4().hex[:8]}"
+    with psycopg.connect(admin_url, autocommit=True) as conn:
+        conn.execute(f'CREATE DATABASE "{name}"')
+
+    def drop() -> None:
+        with psycopg.connect(admin_url, autocommit=True) as conn:
+            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+    return admin_url.rsplit("/", 1)[0].replace("postgresql://", "postgresql+psycopg://", 1) + "/" + name, drop
+
+
+def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: int, database_admin_url: str,
+                     redis_url: str, benchmarks_file: Path, console) -> list[LevelResult]:
     from server import db
     from trainer.bench import machine_description, update_benchmarks
 
@@ -147,10 +160,7 @@ def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: i
         with socket.socket() as sock:
             sock.bind(("127.0.0.1", 0))
             port = sock.getsockname()[1]
-    name = f"huge_bench_{uuid.uuid4().hex[:8]}"
-    with psycopg.connect(database_admin_url, autocommit=True) as conn:
-        conn.execute(f'CREATE DATABASE "{name}"')
-    database_url = database_admin_url.rsplit("/", 1)[0].replace("postgresql://", "postgresql+psycopg://", 1) + "/" + name
+    database_url, drop_database = fresh_database(database_admin_url)
     db.upgrade(database_url)
     prefix = f"huge-bench-{uuid.uuid4().hex[:8]}"
     experiment = "loadtest"
@@ -185,8 +195,7 @@ def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: i
             server.wait()
         for key in broker.redis.scan_iter(match=f"{prefix}:*", count=1000):
             broker.redis.delete(key)
-        with psycopg.connect(database_admin_url, autocommit=True) as conn:
-            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+        drop_database()
     section = _format(results, counts, workers=workers, seconds=seconds, levels=levels, machine=machine_description())
     update_benchmarks(benchmarks_file, "server", section)
     console.print(section)
