@@ -32,6 +32,7 @@ class LevelResult:
     errors: dict[str, int] = field(default_factory=dict)
     latency_ms: dict[str, list[float]] = field(default_factory=lambda: {"next": [], "image": [], "label": []})
     label_ids: list[str] = field(default_factory=list)
+    leased: list[str] = field(default_factory=list)  # query ids in the order they were handed out
 
     def error(self, kind: str) -> None:
         self.errors[kind] = self.errors.get(kind, 0) + 1
@@ -70,6 +71,7 @@ async def _annotator(client: httpx.AsyncClient, experiment: str, stop_at: float,
                 await asyncio.sleep(0.1)
                 continue
             query = got.json()
+            result.leased.append(query["query_id"])
             for key in ("goal_image_url", "left_image_url", "right_image_url"):
                 t0 = time.perf_counter()
                 image = await client.get(query[key])
