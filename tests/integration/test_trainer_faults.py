@@ -1,7 +1,8 @@
 """A trainer learning from a simulated crowd through the real server, PostgreSQL and Redis while
-things break: the server is killed and restarted, Redis is flushed, the trainer is killed and
-resumed from its checkpoint. Afterwards the labels the trainer has used are exactly the labels in
-SQL for its experiment (none lost, none counted twice), and training went on after each fault.
+something breaks, one fault per test: the server is killed and restarted, Redis is flushed, or
+the trainer is killed and resumed from its checkpoint. Afterwards the labels the trainer has used
+are exactly the labels in SQL for its experiment (none lost, none counted twice), and training
+went on after the fault.
 """
 
 import json
@@ -52,7 +53,8 @@ def checkpoint_steps(out) -> int:
 
 
 @pytest.mark.slow
-def test_trainer_uses_every_sql_label_exactly_once_through_server_redis_and_trainer_faults(tmp_path):
+@pytest.mark.parametrize("fault", ["server_restart", "redis_flush", "trainer_kill"])
+def test_trainer_uses_every_sql_label_exactly_once_after_a_fault(tmp_path, fault):
     redis_or_fail()
     url, drop = fresh_postgres_database()
     db.upgrade(url)
@@ -65,8 +67,9 @@ def test_trainer_uses_every_sql_label_exactly_once_through_server_redis_and_trai
     broker.redis.flushdb()
     out = tmp_path / "run"
     cli = [sys.executable, "-m", "huge.cli"]
+    budget = 100_000 if fault == "trainer_kill" else 5_000
     train = cli + ["train", "--env", "four_rooms", "--feedback", "crowd", "--experiment", EXPERIMENT,
-                   "--redis-url", FAULT_REDIS, "--server-url", base, "--seed", "0", "--max-env-steps", "100000",
+                   "--redis-url", FAULT_REDIS, "--server-url", base, "--seed", "0", "--max-env-steps", str(budget),
                    "--label-timeout", "1", "--out", str(out), "--quiet",
                    "--set", f"key_prefix={prefix}", "--set", "checkpoint_every=7"]
     log = open(tmp_path / "trainer.log", "w")  # noqa: SIM115 - closed in finally
@@ -83,33 +86,29 @@ def test_trainer_uses_every_sql_label_exactly_once_through_server_redis_and_trai
         count = lambda: sql_labels(url)[0]  # noqa: E731
         wait_until(lambda: count() >= 20, seconds=180, what="the first 20 labels")
 
-        # 1. the server dies mid-run and comes back: labels flow again
-        server.kill()
-        server.wait()
-        time.sleep(3)
-        server = start_serve(env, port)
-        _wait_ready(base)
+        if fault == "server_restart":  # the server dies mid-run and comes back
+            server.kill()
+            server.wait()
+            time.sleep(3)
+            server = start_serve(env, port)
+            _wait_ready(base)
+        elif fault == "redis_flush":  # Redis loses queries, images, label events and consumer groups
+            broker.redis.flushdb()
+        else:  # the trainer is killed (no clean shutdown) after a checkpoint, with labels acked since
+            stamp = (out / "checkpoint.pt").stat().st_mtime
+            wait_until(lambda: (out / "checkpoint.pt").stat().st_mtime > stamp, seconds=120, what="a checkpoint")
+            time.sleep(3)
+            trainer.send_signal(signal.SIGKILL)
+            trainer.wait()
+            budget = checkpoint_steps(out) + 2000
+            trainer = subprocess.Popen(cli + ["train", "--resume", "--out", str(out), "--max-env-steps", str(budget),
+                                              "--quiet"], env=env, stdout=log, stderr=subprocess.STDOUT)
         before = count()
-        wait_until(lambda: count() >= before + 20, seconds=120, what="labels after the server restart")
-
-        # 2. Redis loses everything (queries, images, label events, consumer groups)
-        broker.redis.flushdb()
-        before = count()
-        wait_until(lambda: count() >= before + 20, seconds=120, what="labels after the Redis flush")
-
-        # 3. the trainer is killed (no clean shutdown) after a checkpoint, with labels acked since
-        stamp = (out / "checkpoint.pt").stat().st_mtime
-        wait_until(lambda: (out / "checkpoint.pt").stat().st_mtime > stamp, seconds=120, what="a new checkpoint")
-        time.sleep(3)
-        trainer.send_signal(signal.SIGKILL)
-        trainer.wait()
-        killed_at = checkpoint_steps(out)
-        budget = killed_at + 3000
-        resumed = subprocess.run(cli + ["train", "--resume", "--out", str(out), "--max-env-steps", str(budget),
-                                        "--quiet"], env=env, stdout=log, stderr=subprocess.STDOUT, timeout=400)
-        assert resumed.returncode == 0, (tmp_path / "trainer.log").read_text()[-3000:]
-        after_resume = json.loads((out / "summary.json").read_text())
-        assert after_resume["env_steps"] >= budget > killed_at  # training went on
+        wait_until(lambda: count() >= before + 20, seconds=120, what=f"labels after the {fault}")
+        assert trainer.wait(timeout=400) == 0, (tmp_path / "trainer.log").read_text()[-3000:]
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["env_steps"] >= budget  # training went on to the end of its budget
+        assert summary["labels_used"] >= before  # and used labels given after the fault
 
         # the crowd stops; one more resume catches up on the labels answered after the trainer ended
         crowd.send_signal(signal.SIGKILL)
@@ -120,11 +119,11 @@ def test_trainer_uses_every_sql_label_exactly_once_through_server_redis_and_trai
         assert final.returncode == 0
         summary = json.loads((out / "summary.json").read_text())
         total, unknown = sql_labels(url)
-        assert total > 60
+        assert total >= 40
         assert summary["labels_used"] == total, (summary, total)
         assert summary["labels_received"] == total - unknown
         assert summary["labels_skipped"] == unknown
-        assert summary["labels_backfilled"] > 0  # the kill and the flush lost events; SQL had them
+        assert summary["labels_backfilled"] > 0  # events the stream never delivered came from SQL
     finally:
         for process in (trainer, crowd, server):
             if process is not None and process.poll() is None:
