@@ -40,6 +40,10 @@ ENVS: dict[str, EnvSpec] = {
             "label_every": 5,
             "labels_per_batch": 5,
             "label_last_steps": 10,
+            # half the generic rate: at 5e-4 the greedy policy of a noisy-label run (sigma 0.5) could
+            # learn the route and then lose it again (seed 3 flipped between success 0 and 1 for 60k
+            # steps); at 2.5e-4 all 5 seeds are solved (BENCHMARKS.md, noise table)
+            "policy_lr": 2.5e-4,
         },
     ),
     "maze": EnvSpec(
