@@ -1,5 +1,11 @@
 """Goal-conditioned environments (Gymnasium API); importing this package registers them all."""
 
+import os
+
+# MuJoCo picks its GL backend when first imported: offscreen EGL unless the user chose one
+# (MUJOCO_GL=osmesa works too, with Debian's libosmesa6)
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 from envs.layout import LayoutError
 from envs.registry import ENVS, make_env, register_all
 

@@ -63,6 +63,24 @@ ENVS: dict[str, EnvSpec] = {
             "eval_every": 25,
         },
     ),
+    "pusher": EnvSpec(
+        name="pusher",
+        gym_id="huge/PusherWalls-v0",
+        description="MuJoCo: a finger pushes a puck around two walls to a goal (horizon 150)",
+        train_defaults={
+            # the reference settings for the pusher: 20 random steps, a goal-selector update every
+            # episode, pairs from the last steps of recent trajectories
+            "explore_steps": 20,
+            "label_every": 1,
+            "labels_per_batch": 5,
+            "label_last_steps": 20,
+            "label_last_trajectories": 50,
+            "policy_updates_per_episode": 100,
+            "eval_every": 20,
+            "eval_episodes": 5,
+            "true_goal_prob": 0.1,
+        },
+    ),
     "nav2d": EnvSpec(
         name="nav2d",
         gym_id="huge/Nav2D-v0",
@@ -87,6 +105,7 @@ def register_all() -> None:
     gym.register(id="huge/Nav2D-v0", entry_point="envs.nav2d:Nav2DEnv")
     gym.register(id="huge/FourRooms-v0", entry_point=_make_named("four_rooms", FOUR_ROOMS_KWARGS))
     gym.register(id="huge/Maze-v0", entry_point=_make_named("maze", MAZE_KWARGS))
+    gym.register(id="huge/PusherWalls-v0", entry_point="envs.pusher:PusherWallsEnv")
 
 
 def make_env(name: str, *, layout: str | None = None, **kwargs) -> gym.Env:

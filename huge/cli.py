@@ -25,6 +25,7 @@ err_console = Console(stderr=True)
 class EnvName(StrEnum):
     four_rooms = "four_rooms"
     maze = "maze"
+    pusher = "pusher"
     nav2d = "nav2d"
 
 
@@ -402,6 +403,27 @@ def bench_server(
     run_server_bench(levels=level_list, seconds=seconds, workers=workers, port=port,
                      database_admin_url=database_admin_url, redis_url=redis_url, benchmarks_file=benchmarks_file,
                      console=console)
+
+
+@bench_app.command("envs")
+def bench_envs(
+    envs: Annotated[str, typer.Option(help="Comma-separated env names.")] = "four_rooms,maze,pusher",
+    steps: Annotated[int, typer.Option(min=10)] = 3000,
+    renders: Annotated[int, typer.Option(min=10)] = 300,
+    repeats: Annotated[int, typer.Option(min=1, max=20)] = 5,
+    benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
+) -> None:
+    """Env steps/s and images/s (render_state) per env; record in BENCHMARKS.md."""
+    from envs import ENVS
+    from huge.envbench import run_env_bench
+
+    names = [e.strip() for e in envs.split(",") if e.strip()]
+    unknown = [n for n in names if n not in ENVS or n == "nav2d"]
+    if unknown:
+        fail(f"unknown env(s) {', '.join(unknown)}; expected some of: "
+             f"{', '.join(n for n in ENVS if n != 'nav2d')}")
+    run_env_bench(envs=names, steps=steps, renders=renders, repeats=repeats, benchmarks_file=benchmarks_file,
+                  console=console)
 
 
 @bench_app.command("crowd")

@@ -2,11 +2,15 @@
 # One-time (idempotent) setup of a fresh machine: a virtualenv in .venv with the project installed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# System packages (Debian's): Chromium for the browser tests (Playwright never downloads one) and
-# docker-compose, which validates docker-compose.yml (no Docker engine is needed for that).
+# System packages (Debian's): Chromium for the browser tests (Playwright never downloads one),
+# docker-compose, which validates docker-compose.yml (no Docker engine is needed for that), and
+# the offscreen GL libraries MuJoCo renders with.
 missing=""
 command -v chromium >/dev/null 2>&1 || missing="$missing chromium"
 command -v docker-compose >/dev/null 2>&1 || missing="$missing docker-compose"
+# offscreen OpenGL for the MuJoCo envs' images: EGL (Mesa), with OSMesa as the fallback
+ldconfig -p 2>/dev/null | grep -q "libEGL.so.1" || missing="$missing libegl1"
+ldconfig -p 2>/dev/null | grep -q "libOSMesa.so" || missing="$missing libosmesa6"
 if [ -n "$missing" ] && command -v apt-get >/dev/null 2>&1; then
     SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
     $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -q $missing >/dev/null \

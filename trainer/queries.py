@@ -43,7 +43,8 @@ def publish(broker: Broker, env, query: Query, *, experiment: str) -> None:
 
 
 def seed_queries(broker: Broker, *, experiment: str, env_name: str, count: int, seed: int = 0) -> int:
-    """COUNT queries from pairs of states visited by random rollouts of the real env."""
+    """COUNT queries from pairs of states visited by random rollouts of the real env (mixed with
+    the env's scripted expert where it has one, so that manipulated objects move too)."""
     env = make_env(env_name)
     rng = np.random.default_rng(seed)
     broker.announce_experiment(experiment, env_name)
@@ -52,8 +53,10 @@ def seed_queries(broker: Broker, *, experiment: str, env_name: str, count: int, 
     goal = obs["desired_goal"]
     while len(states) < max(2 * count, 200):
         obs, _ = env.reset(seed=int(rng.integers(2**31)))
+        expert = getattr(env, "expert_action", None)  # robot envs: a noisy expert moves the objects
         for _ in range(int(env.max_episode_steps)):
-            obs, *_ = env.step(int(rng.integers(env.action_space.n)))
+            act = expert(obs) if expert is not None and rng.random() < 0.6 else int(rng.integers(env.action_space.n))
+            obs, *_ = env.step(act)
             states.append(obs["observation"].copy())
     pool = np.asarray(states)
     for _ in range(count):

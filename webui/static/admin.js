@@ -17,7 +17,7 @@
       const h = (100 * p.count) / max;
       const bar = document.createElementNS("http://www.w3.org/2000/svg", "rect");
       bar.setAttribute("x", String(i * w + 1)); bar.setAttribute("width", String(w - 2));
-      bar.setAttribute("y", String(105 - h)); bar.setAttribute("height", String(Math.max(h, 0.5)));
+      bar.setAttribute("y", String(117 - h)); bar.setAttribute("height", String(Math.max(h, 0.5)));
       bar.setAttribute("fill", "#2864dc");
       const title = document.createElementNS("http://www.w3.org/2000/svg", "title");
       title.textContent = `${p.hour}: ${p.count}`;
@@ -25,7 +25,7 @@
       svg.appendChild(bar);
     });
     const label = document.createElementNS("http://www.w3.org/2000/svg", "text");
-    label.setAttribute("x", "2"); label.setAttribute("y", "118"); label.setAttribute("font-size", "10");
+    label.setAttribute("x", "3"); label.setAttribute("y", "11"); label.setAttribute("font-size", "9");
     label.textContent = `max ${max}/h`;
     svg.appendChild(label);
   }

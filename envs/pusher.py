@@ -1,0 +1,293 @@
+"""PusherWalls (MuJoCo): a round finger pushes a puck around two walls to a goal on a table.
+
+World units are metres; the table is 0.6 x 0.6 m centred at the origin, seen from above
+(x to the right, y up in images). Two walls cut it into three bands the puck must cross in turn:
+wall A along y = -0.05 from the left edge to x = 0.1 (gap on the right), wall B along y = 0.10
+from x = -0.1 to the right edge (gap on the left). The puck starts in the bottom band, the goal
+is in the top band, so the puck goes right, up through gap A, left, up through gap B, right.
+
+State (``observation``): finger x, y and puck x, y. The finger is driven by position actuators
+on two slide joints; each of the 9 discrete actions (8 directions and stay) moves its target
+``step_size`` along the axes it uses, and the physics runs until the step ends; velocities are
+then zeroed, so the pushing is quasi-static and the four positions are the whole state
+(``render_state`` of a stored state is exactly the image seen live). Success: the puck within
+0.03 of the goal. Shaped distance (the paper's, shifted to be 0 at the goal):
+max(|puck - finger|, 0.05) - 0.05 + the puck-to-goal length along the waypoints through the gaps.
+"""
+
+from __future__ import annotations
+
+import atexit
+import os
+import weakref
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen on CPU; osmesa also works (libosmesa6)
+
+HALF = 0.3  # the table is [-HALF, HALF]^2
+WALL_A_Y, WALL_A_X = -0.05, (-HALF, 0.10)
+WALL_B_Y, WALL_B_X = 0.10, (-0.10, HALF)
+WALL_HALF_THICKNESS = 0.012
+GAPS = np.array([[0.20, WALL_A_Y], [-0.20, WALL_B_Y]])  # waypoints: the middle of each gap
+FINGER_RADIUS, PUCK_RADIUS = 0.02, 0.03
+ACTIONS = np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1], [1, 1], [1, -1], [-1, 1], [-1, -1]], dtype=np.float64)
+START_FINGER = np.array([-0.15, -0.25])
+START_PUCK = np.array([-0.10, -0.17])
+GOAL = np.array([0.15, 0.22])
+
+
+def _mjcf(image_size: int) -> str:
+    def wall(name, x0, x1, y):
+        return (f'<geom name="{name}" type="box" pos="{(x0 + x1) / 2} {y} 0.03" '
+                f'size="{(x1 - x0) / 2} {WALL_HALF_THICKNESS} 0.03" rgba="0.18 0.19 0.24 1"/>')
+
+    border = "".join(
+        f'<geom name="border{i}" type="box" pos="{x} {y} 0.03" size="{sx} {sy} 0.03" rgba="0.18 0.19 0.24 1"/>'
+        for i, (x, y, sx, sy) in enumerate([(0, HALF + 0.01, HALF + 0.02, 0.01), (0, -HALF - 0.01, HALF + 0.02, 0.01),
+                                            (HALF + 0.01, 0, 0.01, HALF + 0.02), (-HALF - 0.01, 0, 0.01, HALF + 0.02)]))
+    return f"""
+<mujoco model="pusher_walls">
+  <option timestep="0.005" gravity="0 0 0"/>
+  <visual><quality shadowsize="0" offsamples="0"/><global offwidth="{image_size}" offheight="{image_size}"/>
+    <headlight ambient="0.6 0.6 0.6" diffuse="0.4 0.4 0.4" specular="0 0 0"/></visual>
+  <default><geom friction="0.3 0.005 0.0001" solref="0.005 1"/></default>
+  <worldbody>
+    <geom name="table" type="plane" size="{HALF + 0.02} {HALF + 0.02} 0.01" rgba="0.95 0.94 0.91 1"
+          contype="0" conaffinity="0"/>
+    {border}
+    {wall("wall_a", *WALL_A_X, WALL_A_Y)}
+    {wall("wall_b", *WALL_B_X, WALL_B_Y)}
+    <site name="goal" type="cylinder" pos="{GOAL[0]} {GOAL[1]} 0.001" size="{PUCK_RADIUS} 0.001"
+          rgba="0.18 0.67 0.27 0.9"/>
+    <body name="puck" pos="0 0 0.02">
+      <joint name="puck_x" type="slide" axis="1 0 0" damping="8"/>
+      <joint name="puck_y" type="slide" axis="0 1 0" damping="8"/>
+      <geom name="puck" type="cylinder" size="{PUCK_RADIUS} 0.02" mass="0.2" rgba="0.90 0.50 0.10 1"/>
+    </body>
+    <body name="finger" pos="0 0 0.03">
+      <joint name="finger_x" type="slide" axis="1 0 0" damping="20"/>
+      <joint name="finger_y" type="slide" axis="0 1 0" damping="20"/>
+      <geom name="finger" type="cylinder" size="{FINGER_RADIUS} 0.03" mass="0.5" rgba="0.16 0.39 0.86 1"/>
+    </body>
+    <camera name="top" pos="0 0 1.25" xyaxes="1 0 0 0 1 0" fovy="30"/>
+  </worldbody>
+  <actuator>
+    <position name="finger_x" joint="finger_x" kp="300" ctrlrange="-{HALF} {HALF}" ctrllimited="true"/>
+    <position name="finger_y" joint="finger_y" kp="300" ctrlrange="-{HALF} {HALF}" ctrllimited="true"/>
+  </actuator>
+</mujoco>
+"""
+
+
+def band(y: np.ndarray) -> np.ndarray:
+    """0 below wall A, 1 between the walls, 2 above wall B."""
+    return (y >= WALL_A_Y).astype(int) + (y >= WALL_B_Y).astype(int)
+
+
+def route_length(points: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """Length of the way from each point (N, 2) to the goal through the gaps between the bands."""
+    points = np.atleast_2d(points)
+    goal = np.asarray(goal, dtype=np.float64)
+    bp, bg = band(points[:, 1]), int(band(np.array([goal[1]]))[0])
+    out = np.empty(len(points))
+    for i, (p, b) in enumerate(zip(points, bp, strict=True)):
+        if b == bg:
+            out[i] = np.linalg.norm(p - goal)
+            continue
+        gaps = GAPS[b:bg] if b < bg else GAPS[bg:b][::-1]
+        way = np.vstack([p, gaps, goal])
+        out[i] = np.linalg.norm(np.diff(way, axis=0), axis=1).sum()
+    return out
+
+
+def _direction_action(vector: np.ndarray) -> int:
+    """The discrete action whose direction is closest to ``vector`` (0 = stay for a zero vector)."""
+    if np.linalg.norm(vector) < 1e-9:
+        return 0
+    dirs = ACTIONS[1:] / np.linalg.norm(ACTIONS[1:], axis=1, keepdims=True)
+    return 1 + int(np.argmax(dirs @ (vector / np.linalg.norm(vector))))
+
+
+def scripted_action(state: np.ndarray, goal: np.ndarray) -> int:
+    """A scripted expert: get behind the puck (as seen from its next waypoint), then push.
+
+    The puck's next waypoint is a point just past the next gap, or the goal in the goal's band.
+    The finger goes round the puck (never through it) to the pushing spot, then pushes along the
+    line to the waypoint, correcting sideways drift by re-aiming every step."""
+    finger, puck = np.asarray(state[0:2], np.float64), np.asarray(state[2:4], np.float64)
+    goal = np.asarray(goal, np.float64)[:2]
+    b, bg = int(band(np.array([puck[1]]))[0]), int(band(np.array([goal[1]]))[0])
+    if b < bg:
+        target = GAPS[b] + np.array([0.0, 0.05])
+    elif b > bg:
+        target = GAPS[b - 1] - np.array([0.0, 0.05])
+    else:
+        target = goal
+    to_target = target - puck
+    if np.linalg.norm(to_target) < 0.01:
+        return 0
+    u = to_target / np.linalg.norm(to_target)
+    contact = PUCK_RADIUS + FINGER_RADIUS
+    spot = puck - u * (contact + 0.004)
+    offset = finger - spot
+    if np.linalg.norm(offset) < 0.012:  # in place: push (aim the finger's line through the puck's centre)
+        aim = u + 2.0 * ((puck - finger) / np.linalg.norm(puck - finger) - u)
+        return _direction_action(aim)
+    # go to the pushing spot; if the puck is in the way, go round it on the nearer side
+    rel = finger - puck
+    ahead = float(rel @ u)
+    if ahead > -0.5 * contact and np.linalg.norm(rel) < contact + 0.03:
+        perp = np.array([-u[1], u[0]])
+        side = perp if rel @ perp >= 0 else -perp
+        waypoint = puck + side * (contact + 0.02) - u * 0.5 * contact
+        return _direction_action(waypoint - finger)
+    return _direction_action(spot - finger)
+
+
+class PusherWallsEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, *, max_episode_steps: int = 150, step_size: float = 0.02, image_size: int = 160,
+                 start_noise: float = 0.01, goal_noise: float = 0.01, render_mode: str | None = None):
+        import mujoco
+
+        self._mj = mujoco
+        self.model = mujoco.MjModel.from_xml_string(_mjcf(image_size))
+        self.data = mujoco.MjData(self.model)
+        self.step_size = float(step_size)
+        self.max_episode_steps = int(max_episode_steps)
+        self.image_size = int(image_size)
+        self.render_mode = render_mode
+        self.start_noise, self.goal_noise = float(start_noise), float(goal_noise)
+        self.success_threshold = 0.03
+        self.stuck_threshold = 0.5 * self.step_size
+        self.substeps = 20  # 0.1 s of physics per env step
+        self._goal_site = self.model.site("goal").id
+        low = np.full(4, -HALF, np.float32)
+        state_box = spaces.Box(low, -low, dtype=np.float32)
+        goal_box = spaces.Box(low[:2], -low[:2], dtype=np.float32)
+        self.observation_space = spaces.Dict({"observation": state_box, "achieved_goal": goal_box,
+                                              "desired_goal": goal_box})
+        self.action_space = spaces.Discrete(len(ACTIONS))
+        self._goal = GOAL.copy()
+        self._t = 0
+        self._renderer = None
+        self._set_state(np.concatenate([START_FINGER, START_PUCK]))
+
+    # ---- Gymnasium API ----------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        rng = self.np_random
+        finger = START_FINGER + rng.uniform(-self.start_noise, self.start_noise, 2)
+        puck = START_PUCK + rng.uniform(-self.start_noise, self.start_noise, 2)
+        self._goal = GOAL + rng.uniform(-self.goal_noise, self.goal_noise, 2)
+        self._set_state(np.concatenate([finger, puck]))
+        self._t = 0
+        return self._obs(), self._info()
+
+    def step(self, action):
+        if not self.action_space.contains(action):
+            raise ValueError(f"action must be an int in [0, {self.action_space.n}), got {action!r}")
+        finger = self.data.qpos[2:4]
+        self.data.ctrl[:] = np.clip(finger + ACTIONS[int(action)] * self.step_size, -HALF, HALF)
+        self._mj.mj_step(self.model, self.data, nstep=self.substeps)
+        self.data.qvel[:] = 0.0  # quasi-static: the positions are the state
+        self._mj.mj_forward(self.model, self.data)
+        self._t += 1
+        state = self.state
+        terminated = False
+        truncated = self._t >= self.max_episode_steps
+        reward = float(self.is_success(state, self._goal))
+        return self._obs(), reward, terminated, truncated, self._info()
+
+    def expert_action(self, obs: dict[str, np.ndarray]) -> int:
+        """The scripted expert's action for an observation of this env."""
+        return scripted_action(obs["observation"], obs["desired_goal"])
+
+    def render(self):
+        return self.render_state(self.state, self._goal)
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # ---- the HuGE extras ----------------------------------------------------------------------------
+    @property
+    def state(self) -> np.ndarray:
+        q = self.data.qpos  # puck_x, puck_y, finger_x, finger_y (body order in the model)
+        return np.array([q[2], q[3], q[0], q[1]], dtype=np.float32)
+
+    @property
+    def goal(self) -> np.ndarray:
+        return self._goal.astype(np.float32)
+
+    @staticmethod
+    def achieved_goal(states: np.ndarray) -> np.ndarray:
+        return np.asarray(states)[..., 2:4]
+
+    def goal_distances(self, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        states = np.atleast_2d(np.asarray(states, dtype=np.float64))
+        # the paper's max(|puck - finger|, 0.05), less the 0.05, so that the goal itself is at 0
+        reach = np.maximum(np.linalg.norm(states[:, 2:4] - states[:, 0:2], axis=1), 0.05) - 0.05
+        return reach + route_length(states[:, 2:4], np.asarray(goal, dtype=np.float64)[:2])
+
+    def goal_distance(self, state: np.ndarray, goal: np.ndarray) -> float:
+        return float(self.goal_distances(state, goal)[0])
+
+    def is_success(self, state: np.ndarray, goal: np.ndarray) -> bool:
+        return bool(np.linalg.norm(np.asarray(state, np.float64)[2:4] - np.asarray(goal, np.float64)[:2])
+                    < self.success_threshold)
+
+    def render_state(self, state: np.ndarray, goal: np.ndarray | None = None) -> np.ndarray:
+        """Top-down RGB image (image_size square) of any stored state; the live env is not disturbed."""
+        saved_qpos, saved_ctrl = self.data.qpos.copy(), self.data.ctrl.copy()
+        saved_site = self.model.site_pos[self._goal_site].copy()
+        try:
+            self._write_positions(np.asarray(state, dtype=np.float64))
+            goal = self._goal if goal is None else np.asarray(goal, dtype=np.float64)
+            self.model.site_pos[self._goal_site][:2] = goal[:2]
+            self._mj.mj_forward(self.model, self.data)
+            renderer = self._get_renderer()
+            renderer.update_scene(self.data, camera="top")
+            return renderer.render().copy()
+        finally:
+            self.data.qpos[:] = saved_qpos
+            self.data.ctrl[:] = saved_ctrl
+            self.model.site_pos[self._goal_site] = saved_site
+            self._mj.mj_forward(self.model, self.data)
+
+    # ---- internals ----------------------------------------------------------------------------------
+    def _get_renderer(self):
+        if self._renderer is None:
+            self._renderer = self._mj.Renderer(self.model, self.image_size, self.image_size)
+            atexit.register(_close_renderer, weakref.ref(self))  # before the GL library goes away
+        return self._renderer
+
+    def _write_positions(self, state: np.ndarray) -> None:
+        self.data.qpos[:] = [state[2], state[3], state[0], state[1]]
+        self.data.qvel[:] = 0.0
+
+    def _set_state(self, state: np.ndarray) -> None:
+        self._write_positions(state)
+        self.data.ctrl[:] = state[0:2]
+        self.model.site_pos[self._goal_site][:2] = self._goal
+        self._mj.mj_forward(self.model, self.data)
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        state = self.state
+        return {"observation": state, "achieved_goal": state[2:4].copy(), "desired_goal": self.goal}
+
+    def _info(self) -> dict[str, Any]:
+        state = self.state
+        return {"distance": self.goal_distance(state, self._goal), "is_success": self.is_success(state, self._goal)}
+
+
+def _close_renderer(ref) -> None:
+    env = ref()
+    if env is not None:
+        env.close()

@@ -1,0 +1,65 @@
+"""``huge bench envs``: env steps per second and images per second (``render_state``), per env."""
+
+from __future__ import annotations
+
+import statistics
+import time
+from pathlib import Path
+
+
+def measure(env_name: str, *, steps: int, renders: int, repeats: int) -> dict:
+    import numpy as np
+
+    from envs import make_env
+
+    env = make_env(env_name)
+    rng = np.random.default_rng(0)
+    step_rates, render_rates = [], []
+    try:
+        for r in range(repeats):
+            obs, _ = env.reset(seed=r)
+            states = []
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                obs, _, terminated, truncated, _ = env.step(int(rng.integers(env.action_space.n)))
+                states.append(obs["observation"])
+                if terminated or truncated:
+                    obs, _ = env.reset()
+            step_rates.append(steps / (time.perf_counter() - t0))
+            goal = obs["desired_goal"]
+            env.render_state(states[0], goal)  # the first image builds the renderer
+            t0 = time.perf_counter()
+            for i in range(renders):
+                env.render_state(states[i % len(states)], goal)
+            render_rates.append(renders / (time.perf_counter() - t0))
+        size = env.render_state(states[0], goal).shape
+    finally:
+        env.close()
+    return {"env": env_name, "steps_per_s": statistics.median(step_rates),
+            "renders_per_s": statistics.median(render_rates), "image": f"{size[1]}x{size[0]}"}
+
+
+def run_env_bench(*, envs: list[str], steps: int, renders: int, repeats: int, benchmarks_file: Path, console) -> list:
+    from trainer.bench import machine_description, update_benchmarks
+
+    rows = []
+    for name in envs:
+        rows.append(measure(name, steps=steps, renders=renders, repeats=repeats))
+        r = rows[-1]
+        console.print(f"  {name}: {r['steps_per_s']:,.0f} steps/s, {r['renders_per_s']:,.0f} images/s ({r['image']})")
+    lines = [
+        "### envs: step and render speed",
+        "",
+        f"`huge bench envs --envs {','.join(envs)} --steps {steps} --renders {renders} --repeats {repeats}` "
+        f"({time.strftime('%Y-%m-%d')}, {machine_description()}; one process, medians over {repeats} repeats). "
+        "Steps take random actions (no rendering); images are `render_state` of stored states "
+        "(MuJoCo: offscreen EGL, shadows and multisampling off).",
+        "",
+        "| env | env steps/s | images/s | image size |",
+        "|---|---|---|---|",
+        *[f"| {r['env']} | {r['steps_per_s']:,.0f} | {r['renders_per_s']:,.0f} | {r['image']} |" for r in rows],
+    ]
+    section = "\n".join(lines) + "\n"
+    update_benchmarks(benchmarks_file, "envs", section)
+    console.print(section)
+    return rows
