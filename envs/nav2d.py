@@ -105,6 +105,14 @@ class Nav2DEnv(gym.Env):
         """Geodesic (wall-avoiding shortest path) distance in world units."""
         return float(self.goal_distances(np.asarray(state)[None], goal)[0])
 
+    def goal_state(self, goal: np.ndarray) -> np.ndarray:
+        """A state that achieves ``goal`` (for the goal picture of a query)."""
+        return np.asarray(goal, np.float32)
+
+    def achieved_distance(self, achieved: np.ndarray, goal: np.ndarray) -> float:
+        """Distance between two points of the goal space (here the goal space is the state space)."""
+        return self.goal_distance(achieved, goal)
+
     def goal_distances(self, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """Batched goal_distance: states (N, 2) -> (N,)."""
         return self.world.geodesics(np.asarray(states, np.float64)[:, :2], np.asarray(goal, np.float64)[:2])

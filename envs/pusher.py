@@ -239,6 +239,15 @@ class PusherWallsEnv(gym.Env):
     def goal_distance(self, state: np.ndarray, goal: np.ndarray) -> float:
         return float(self.goal_distances(state, goal)[0])
 
+    def goal_state(self, goal: np.ndarray) -> np.ndarray:
+        """The puck on the goal with the finger just below it (for the goal picture of a query)."""
+        goal = np.asarray(goal, np.float64)[:2]
+        return np.concatenate([goal - [0.0, PUCK_RADIUS + FINGER_RADIUS + 0.005], goal]).astype(np.float32)
+
+    def achieved_distance(self, achieved: np.ndarray, goal: np.ndarray) -> float:
+        """Distance between two puck positions (goal space) along the gaps."""
+        return float(route_length(np.asarray(achieved, np.float64)[:2], np.asarray(goal, np.float64)[:2])[0])
+
     def is_success(self, state: np.ndarray, goal: np.ndarray) -> bool:
         return bool(np.linalg.norm(np.asarray(state, np.float64)[2:4] - np.asarray(goal, np.float64)[:2])
                     < self.success_threshold)

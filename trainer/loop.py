@@ -249,7 +249,7 @@ class HuGE:
         r = self._recent
         r["reached"].append(float(trajectory.reached_breadcrumb))
         r["stuck"].append(float(trajectory.stuck))
-        r["crumb_dist"].append(self.env.goal_distance(trajectory.breadcrumb, goal))
+        r["crumb_dist"].append(self.env.achieved_distance(trajectory.breadcrumb, goal))  # both in goal space
 
     def _evaluate(self) -> None:
         cfg, c = self.cfg, self.counters

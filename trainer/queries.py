@@ -31,7 +31,7 @@ def oracle_choice(env, query: Query) -> Choice | None:
 def publish(broker: Broker, env, query: Query, *, experiment: str) -> None:
     """Render goal, left and right with the env's own renderer and push the query."""
     images = {
-        "goal": png(env.render_state(query.goal, query.goal)),  # the robot at its goal
+        "goal": png(env.render_state(env.goal_state(query.goal), query.goal)),  # the task done
         "left": png(env.render_state(query.left_state, query.goal)),
         "right": png(env.render_state(query.right_state, query.goal)),
     }

@@ -108,3 +108,29 @@ def test_the_admin_page_shows_labels_and_escapes_what_annotators_typed(service, 
         assert page.locator("#labels-unknown").text_content() == "1"
         assert page.locator("#experiments tr").count() == 1
         page.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env_name", ["pusher"])
+def test_robot_env_queries_show_on_the_labelling_page(service, browser, env_name):
+    """`huge queries seed` for a robot env: the pair a person sees (kept as a screenshot)."""
+    from tests.utils.live_server import LiveServer
+
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    seed_queries(service.broker, experiment=env_name, env_name=env_name, count=2)
+    with LiveServer(service.app) as live:
+        page = browser.new_page(viewport=VIEWPORTS["desktop"])
+        page.goto(f"{live.url}/e/{env_name}")
+        page.get_by_role("button", name="I agree, start").click()
+        page.locator("#demographics-skip").click()
+        page.locator("#screen-label").wait_for(state="visible")
+        for which in ("goal", "left", "right"):
+            page.wait_for_function(f"document.getElementById('img-{which}').complete "
+                                   f"&& document.getElementById('img-{which}').naturalWidth >= 128")
+        page.screenshot(path=str(ARTIFACTS / f"query-{env_name}.png"), full_page=True)
+        page.locator("#app[data-state=ready]").wait_for()
+        page.keyboard.press("ArrowLeft")
+        page.wait_for_function("document.getElementById('progress').textContent.startsWith('1 /')")
+        page.close()
+    with service.app.state.sessions() as session:
+        assert list(session.scalars(select(Label.choice))) == ["left"]
