@@ -6,7 +6,10 @@ wall A along y = -0.05 from the left edge to x = 0.1 (gap on the right), wall B 
 from x = -0.1 to the right edge (gap on the left). The puck starts in the bottom band, the goal
 is in the top band, so the puck goes right, up through gap A, left, up through gap B, right.
 
-State (``observation``): finger x, y and puck x, y. The finger is driven by position actuators
+State (``observation``): finger x, y and puck x, y. Goals live in the same space (as in GCSL's
+pusher): the desired goal is the puck on its target with the finger just below it, so hindsight
+goals and breadcrumbs can ask for finger positions too (that is what lets exploration reach the
+puck); success and the shaped distance look at the puck only. The finger is driven by position actuators
 on two slide joints; each of the 9 discrete actions (8 directions and stay) moves its target
 ``step_size`` along the axes it uses, and the physics runs until the step ends; velocities are
 then zeroed, so the pushing is quasi-static and the four positions are the whole state
@@ -83,6 +86,12 @@ def _mjcf(image_size: int) -> str:
 """
 
 
+def puck_target(goal: np.ndarray) -> np.ndarray:
+    """The puck position a goal asks for: the last two numbers of a 4-d goal, or a 2-d point."""
+    goal = np.asarray(goal, dtype=np.float64)
+    return goal[2:4] if goal.shape[-1] == 4 else goal[:2]
+
+
 def band(y: np.ndarray) -> np.ndarray:
     """0 below wall A, 1 between the walls, 2 above wall B."""
     return (y >= WALL_A_Y).astype(int) + (y >= WALL_B_Y).astype(int)
@@ -119,7 +128,7 @@ def scripted_action(state: np.ndarray, goal: np.ndarray) -> int:
     The finger goes round the puck (never through it) to the pushing spot, then pushes along the
     line to the waypoint, correcting sideways drift by re-aiming every step."""
     finger, puck = np.asarray(state[0:2], np.float64), np.asarray(state[2:4], np.float64)
-    goal = np.asarray(goal, np.float64)[:2]
+    goal = puck_target(goal)
     b, bg = int(band(np.array([puck[1]]))[0]), int(band(np.array([goal[1]]))[0])
     if b < bg:
         target = GAPS[b] + np.array([0.0, 0.05])
@@ -169,11 +178,10 @@ class PusherWallsEnv(gym.Env):
         self._goal_site = self.model.site("goal").id
         low = np.full(4, -HALF, np.float32)
         state_box = spaces.Box(low, -low, dtype=np.float32)
-        goal_box = spaces.Box(low[:2], -low[:2], dtype=np.float32)
-        self.observation_space = spaces.Dict({"observation": state_box, "achieved_goal": goal_box,
-                                              "desired_goal": goal_box})
+        self.observation_space = spaces.Dict({"observation": state_box, "achieved_goal": state_box,
+                                              "desired_goal": state_box})
         self.action_space = spaces.Discrete(len(ACTIONS))
-        self._goal = GOAL.copy()
+        self._goal = self.goal_state(GOAL).astype(np.float64)
         self._t = 0
         self._renderer = None
         self._set_state(np.concatenate([START_FINGER, START_PUCK]))
@@ -184,7 +192,7 @@ class PusherWallsEnv(gym.Env):
         rng = self.np_random
         finger = START_FINGER + rng.uniform(-self.start_noise, self.start_noise, 2)
         puck = START_PUCK + rng.uniform(-self.start_noise, self.start_noise, 2)
-        self._goal = GOAL + rng.uniform(-self.goal_noise, self.goal_noise, 2)
+        self._goal = self.goal_state(GOAL + rng.uniform(-self.goal_noise, self.goal_noise, 2)).astype(np.float64)
         self._set_state(np.concatenate([finger, puck]))
         self._t = 0
         return self._obs(), self._info()
@@ -228,29 +236,30 @@ class PusherWallsEnv(gym.Env):
 
     @staticmethod
     def achieved_goal(states: np.ndarray) -> np.ndarray:
-        return np.asarray(states)[..., 2:4]
+        return np.asarray(states)
 
     def goal_distances(self, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
         states = np.atleast_2d(np.asarray(states, dtype=np.float64))
         # the paper's max(|puck - finger|, 0.05), less the 0.05, so that the goal itself is at 0
         reach = np.maximum(np.linalg.norm(states[:, 2:4] - states[:, 0:2], axis=1), 0.05) - 0.05
-        return reach + route_length(states[:, 2:4], np.asarray(goal, dtype=np.float64)[:2])
+        return reach + route_length(states[:, 2:4], puck_target(goal))
 
     def goal_distance(self, state: np.ndarray, goal: np.ndarray) -> float:
         return float(self.goal_distances(state, goal)[0])
 
     def goal_state(self, goal: np.ndarray) -> np.ndarray:
-        """The puck on the goal with the finger just below it (for the goal picture of a query)."""
-        goal = np.asarray(goal, np.float64)[:2]
+        """A full goal from a puck target (x, y): the finger just below the puck; a 4-d goal as it is."""
+        goal = np.asarray(goal, np.float64)
+        if len(goal) == 4:
+            return goal.astype(np.float32)
         return np.concatenate([goal - [0.0, PUCK_RADIUS + FINGER_RADIUS + 0.005], goal]).astype(np.float32)
 
     def achieved_distance(self, achieved: np.ndarray, goal: np.ndarray) -> float:
-        """Distance between two puck positions (goal space) along the gaps."""
-        return float(route_length(np.asarray(achieved, np.float64)[:2], np.asarray(goal, np.float64)[:2])[0])
+        """Distance between the pucks of two goal-space points, along the gaps."""
+        return float(route_length(puck_target(achieved), puck_target(goal))[0])
 
     def is_success(self, state: np.ndarray, goal: np.ndarray) -> bool:
-        return bool(np.linalg.norm(np.asarray(state, np.float64)[2:4] - np.asarray(goal, np.float64)[:2])
-                    < self.success_threshold)
+        return bool(np.linalg.norm(np.asarray(state, np.float64)[2:4] - puck_target(goal)) < self.success_threshold)
 
     def render_state(self, state: np.ndarray, goal: np.ndarray | None = None) -> np.ndarray:
         """Top-down RGB image (image_size square) of any stored state; the live env is not disturbed."""
@@ -259,7 +268,7 @@ class PusherWallsEnv(gym.Env):
         try:
             self._write_positions(np.asarray(state, dtype=np.float64))
             goal = self._goal if goal is None else np.asarray(goal, dtype=np.float64)
-            self.model.site_pos[self._goal_site][:2] = goal[:2]
+            self.model.site_pos[self._goal_site][:2] = puck_target(goal)
             self._mj.mj_forward(self.model, self.data)
             renderer = self._get_renderer()
             renderer.update_scene(self.data, camera="top")
@@ -284,12 +293,12 @@ class PusherWallsEnv(gym.Env):
     def _set_state(self, state: np.ndarray) -> None:
         self._write_positions(state)
         self.data.ctrl[:] = state[0:2]
-        self.model.site_pos[self._goal_site][:2] = self._goal
+        self.model.site_pos[self._goal_site][:2] = puck_target(self._goal)
         self._mj.mj_forward(self.model, self.data)
 
     def _obs(self) -> dict[str, np.ndarray]:
         state = self.state
-        return {"observation": state, "achieved_goal": state[2:4].copy(), "desired_goal": self.goal}
+        return {"observation": state, "achieved_goal": state.copy(), "desired_goal": self.goal}
 
     def _info(self) -> dict[str, Any]:
         state = self.state
