@@ -320,3 +320,23 @@ class CrowdFeedback(FeedbackSource):
             saved = state.get("backfill_after")
             self.backfill.after = 0 if saved is None else saved  # never read before the checkpoint: read all
         self.pending = {k: Query(k, *v) for k, v in state["pending"].items()}
+
+
+def make_crowd_feedback(cfg, env, *, broker=None, server_token: str | None = None) -> CrowdFeedback:
+    """The crowd source of a TrainConfig: its broker (Redis unless one is given), and the label
+    backfill when ``cfg.server_url`` is set (token: argument, HUGE_TRAINER_TOKEN or HUGE_ADMIN_TOKEN)."""
+    import os
+
+    from huge.broker import RedisBroker
+
+    experiment = cfg.experiment or f"{cfg.env.replace('_', '-')}-s{cfg.seed}"
+    backfill = None
+    if cfg.server_url:
+        token = server_token or os.environ.get("HUGE_TRAINER_TOKEN") or os.environ.get("HUGE_ADMIN_TOKEN")
+        if not token:
+            raise ValueError(f"--server-url {cfg.server_url} needs a token for the label backfill: set "
+                             "HUGE_TRAINER_TOKEN (or HUGE_ADMIN_TOKEN) to the server's token")
+        backfill = LabelBackfill(cfg.server_url, token, experiment)
+    broker = broker or RedisBroker(cfg.redis_url, prefix=cfg.key_prefix)
+    return CrowdFeedback(broker, env, experiment=experiment, env_name=cfg.env, timeout_s=cfg.label_timeout_s,
+                         backfill=backfill)

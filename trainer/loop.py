@@ -128,22 +128,12 @@ class HuGE:
             return ReplayFeedback(cfg.feedback.removeprefix("replay:"), state_dim=space["observation"].shape[0],
                                   goal_dim=space["desired_goal"].shape[0])
         if cfg.feedback == "crowd":
-            import os
+            from trainer.feedback import make_crowd_feedback
 
-            from huge.broker import RedisBroker
-            from trainer.feedback import CrowdFeedback, LabelBackfill
-
-            experiment = cfg.experiment or f"{cfg.env.replace('_', '-')}-s{cfg.seed}"
-            backfill = None
-            if cfg.server_url:
-                token = self._server_token or os.environ.get("HUGE_TRAINER_TOKEN") or os.environ.get("HUGE_ADMIN_TOKEN")
-                if not token:
-                    raise ConfigError(f"--server-url {cfg.server_url} needs a token for the label backfill: set "
-                                      "HUGE_TRAINER_TOKEN (or HUGE_ADMIN_TOKEN) to the server's token")
-                backfill = LabelBackfill(cfg.server_url, token, experiment)
-            broker = self._broker or RedisBroker(cfg.redis_url, prefix=cfg.key_prefix)
-            return CrowdFeedback(broker, env, experiment=experiment, env_name=cfg.env, timeout_s=cfg.label_timeout_s,
-                                 backfill=backfill)
+            try:
+                return make_crowd_feedback(cfg, env, broker=self._broker, server_token=self._server_token)
+            except ValueError as exc:
+                raise ConfigError(str(exc)) from None
         raise ConfigError(f"unknown feedback {cfg.feedback!r}; expected 'oracle', 'replay:FILE' or 'crowd'")
 
     # =============================================================================================

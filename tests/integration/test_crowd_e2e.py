@@ -7,16 +7,14 @@ The figures it measures are written to test-artifacts/crowd_e2e.json.
 import json
 import subprocess
 import sys
-import uuid
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from huge.loadtest import _wait_ready
-from server import db
-from tests.utils.live_server import free_port, server_env, start_serve
-from tests.utils.services import REDIS_URL, delete_prefix, fresh_postgres_database, redis_or_fail
+from tests.utils.live_server import prepare_service, start_serve
+from tests.utils.services import REDIS_URL, delete_prefix, redis_or_fail
 from trainer.config import TrainConfig
 from trainer.loop import HuGE
 
@@ -27,12 +25,8 @@ ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts"
 @pytest.mark.slow
 def test_four_rooms_is_solved_by_a_simulated_crowd_through_the_server(tmp_path):
     client = redis_or_fail()
-    url, drop = fresh_postgres_database()
-    db.upgrade(url)
-    prefix = f"huge-e2e-{uuid.uuid4().hex[:8]}"
-    port = free_port()
-    base = f"http://127.0.0.1:{port}"
-    env = server_env(database_url=url, redis_url=REDIS_URL, prefix=prefix, admin_token=TOKEN)
+    setup = prepare_service("e2e", redis_url=REDIS_URL, admin_token=TOKEN)
+    prefix, port, base, env, drop = setup.prefix, setup.port, setup.base, setup.env, setup.drop
     server = start_serve(env, port)
     crowd = None
     try:

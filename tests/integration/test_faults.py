@@ -6,16 +6,14 @@ backfill API exactly once after deduplication by label id.
 
 import asyncio
 import time
-import uuid
 
 import httpx
 import pytest
 
 from huge.broker import RedisBroker
 from huge.loadtest import LevelResult, _annotator, _seed, _wait_ready
-from server import db
-from tests.utils.live_server import free_port, server_env, start_serve
-from tests.utils.services import fresh_postgres_database, redis_or_fail
+from tests.utils.live_server import prepare_service, start_serve
+from tests.utils.services import redis_or_fail
 
 FAULT_REDIS = "redis://127.0.0.1:6379/13"  # a database of its own: this test flushes it
 TOKEN = "fault-test-admin-token-0123456789"
@@ -24,12 +22,8 @@ TOKEN = "fault-test-admin-token-0123456789"
 @pytest.mark.slow
 def test_labels_survive_a_server_restart_and_a_redis_flush():
     redis_or_fail()
-    url, drop = fresh_postgres_database()
-    db.upgrade(url)
-    prefix = f"huge-fault-{uuid.uuid4().hex[:8]}"
-    port = free_port()
-    base = f"http://127.0.0.1:{port}"
-    env = server_env(database_url=url, redis_url=FAULT_REDIS, prefix=prefix, admin_token=TOKEN)
+    setup = prepare_service("fault", redis_url=FAULT_REDIS, admin_token=TOKEN)
+    url, prefix, port, base, env, drop = setup.database_url, setup.prefix, setup.port, setup.base, setup.env, setup.drop
     broker = RedisBroker(FAULT_REDIS, prefix=prefix)
     broker.redis.flushdb()
     server = start_serve(env, port)

@@ -3,16 +3,14 @@ no query is leased to two annotators, and no label is lost or delivered twice.""
 
 import asyncio
 import time
-import uuid
 
 import pytest
 from sqlalchemy import create_engine, text
 
 from huge.broker import RedisBroker
 from huge.loadtest import _seed, _wait_ready, run_level
-from server import db
-from tests.utils.live_server import free_port, server_env
-from tests.utils.services import REDIS_URL, delete_prefix, fresh_postgres_database, redis_or_fail
+from tests.utils.live_server import prepare_service
+from tests.utils.services import REDIS_URL, delete_prefix, redis_or_fail
 
 
 @pytest.mark.slow
@@ -21,12 +19,8 @@ def test_two_server_processes_never_lease_a_query_twice_nor_lose_a_label():
     import sys
 
     client = redis_or_fail()
-    url, drop = fresh_postgres_database()
-    db.upgrade(url)
-    prefix = f"huge-mp-{uuid.uuid4().hex[:8]}"
-    port = free_port()
-    base = f"http://127.0.0.1:{port}"
-    env = server_env(database_url=url, redis_url=REDIS_URL, prefix=prefix, admin_token="mp-admin-token-0123456789abc")
+    setup = prepare_service("mp", redis_url=REDIS_URL, admin_token="mp-admin-token-0123456789abc")
+    url, prefix, port, base, env, drop = setup.database_url, setup.prefix, setup.port, setup.base, setup.env, setup.drop
     server = subprocess.Popen([sys.executable, "-m", "huge.cli", "serve", "--port", str(port), "--workers", "2"],
                               env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     broker = RedisBroker(REDIS_URL, prefix=prefix)

@@ -10,7 +10,6 @@ import signal
 import subprocess
 import sys
 import time
-import uuid
 
 import pytest
 import torch
@@ -18,9 +17,8 @@ from sqlalchemy import create_engine, text
 
 from huge.broker import RedisBroker
 from huge.loadtest import _wait_ready
-from server import db
-from tests.utils.live_server import free_port, server_env, start_serve
-from tests.utils.services import fresh_postgres_database, redis_or_fail
+from tests.utils.live_server import prepare_service, start_serve
+from tests.utils.services import redis_or_fail
 
 FAULT_REDIS = "redis://127.0.0.1:6379/12"  # a database of its own: this test flushes it
 ADMIN_TOKEN = "trainer-fault-admin-token-0123456789"
@@ -56,13 +54,9 @@ def checkpoint_steps(out) -> int:
 @pytest.mark.parametrize("fault", ["server_restart", "redis_flush", "trainer_kill"])
 def test_trainer_uses_every_sql_label_exactly_once_after_a_fault(tmp_path, fault):
     redis_or_fail()
-    url, drop = fresh_postgres_database()
-    db.upgrade(url)
-    prefix = f"huge-tfault-{uuid.uuid4().hex[:8]}"
-    port = free_port()
-    base = f"http://127.0.0.1:{port}"
-    env = {**server_env(database_url=url, redis_url=FAULT_REDIS, prefix=prefix, admin_token=ADMIN_TOKEN),
-           "HUGE_TRAINER_TOKEN": TRAINER_TOKEN}
+    setup = prepare_service("tfault", redis_url=FAULT_REDIS, admin_token=ADMIN_TOKEN)
+    url, prefix, port, base, drop = setup.database_url, setup.prefix, setup.port, setup.base, setup.drop
+    env = {**setup.env, "HUGE_TRAINER_TOKEN": TRAINER_TOKEN}
     broker = RedisBroker(FAULT_REDIS, prefix=prefix)
     broker.redis.flushdb()
     out = tmp_path / "run"

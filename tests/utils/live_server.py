@@ -5,6 +5,8 @@ from __future__ import annotations
 import socket
 import threading
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import uvicorn
 
@@ -44,6 +46,33 @@ def server_env(*, database_url: str, redis_url: str, prefix: str, admin_token: s
             "HUGE_KEY_PREFIX": prefix, "HUGE_RATE_LIMIT_PER_IP": "0", "HUGE_RATE_LIMIT_PER_ANNOTATOR": "0",
             "HUGE_SECRET_KEY": "test-secret-0123456789abcdefghij", "HUGE_ADMIN_TOKEN": admin_token,
             "OMP_NUM_THREADS": "1"}
+
+
+@dataclass
+class ServiceSetup:
+    """What a test needs to run `huge serve` on its own database and key prefix."""
+
+    database_url: str
+    drop: Callable[[], None]
+    prefix: str
+    port: int
+    base: str
+    env: dict[str, str]
+
+
+def prepare_service(tag: str, *, redis_url: str, admin_token: str) -> ServiceSetup:
+    """A fresh, migrated PostgreSQL database, a fresh key prefix, a free port and the server's environment."""
+    import uuid
+
+    from server import db
+    from tests.utils.services import fresh_postgres_database
+
+    url, drop = fresh_postgres_database()
+    db.upgrade(url)
+    prefix = f"huge-{tag}-{uuid.uuid4().hex[:8]}"
+    port = free_port()
+    env = server_env(database_url=url, redis_url=redis_url, prefix=prefix, admin_token=admin_token)
+    return ServiceSetup(url, drop, prefix, port, f"http://127.0.0.1:{port}", env)
 
 
 def start_serve(env: dict[str, str], port: int):
