@@ -30,6 +30,25 @@ FOUR_ROOMS_KWARGS = {"cell_size": 0.05, "step_size": 0.05, "success_threshold": 
                      "start_noise": 0.0}
 MAZE_KWARGS = {"cell_size": 1.0, "step_size": 0.25, "success_threshold": 0.5, "max_episode_steps": 250}
 
+# The reference settings of the block tasks: 2 random steps, a frontier from 4 (+2 every 200
+# episodes), a goal-selector update every episode, the true goal 10% of the time.
+PICK_PLACE_DEFAULTS: dict[str, Any] = {
+    "explore_steps": 2,
+    "frontier_start": 4,
+    "frontier_rate": 2,
+    "frontier_every": 200,
+    "label_every": 1,
+    "labels_per_batch": 5,
+    "label_last_steps": 5,
+    "label_last_trajectories": 50,
+    "policy_updates_per_episode": 20,
+    "stuck_window": 2,
+    "true_goal_prob": 0.1,
+    "eval_every": 50,
+    "eval_episodes": 10,
+    "checkpoint_every": 200,
+}
+
 ENVS: dict[str, EnvSpec] = {
     "four_rooms": EnvSpec(
         name="four_rooms",
@@ -81,6 +100,39 @@ ENVS: dict[str, EnvSpec] = {
             "true_goal_prob": 0.1,
         },
     ),
+    "kitchen": EnvSpec(
+        name="kitchen",
+        gym_id="huge/Kitchen-v0",
+        description="MuJoCo (FrankaKitchen-v1): a Franka opens the slide cabinet, the microwave, the hinge cabinet",
+        train_defaults={
+            # the reference settings for the kitchen: 20 random steps, a frontier from 40 (+5 every
+            # 10 episodes), a goal-selector update every 5 episodes
+            "explore_steps": 20,
+            "frontier_start": 40,
+            "frontier_rate": 5,
+            "frontier_every": 10,
+            "label_every": 5,
+            "labels_per_batch": 5,
+            "label_last_steps": 20,
+            "label_last_trajectories": 50,
+            "policy_updates_per_episode": 100,
+            "eval_every": 20,
+            "eval_episodes": 5,
+            "checkpoint_every": 20,
+        },
+    ),
+    "block_stacking": EnvSpec(
+        name="block_stacking",
+        gym_id="huge/BlockStacking-v0",
+        description="PyBullet: a UR5 with a suction cup stacks red, green, blue at a spot (horizon 10)",
+        train_defaults=PICK_PLACE_DEFAULTS,
+    ),
+    "bandu": EnvSpec(
+        name="bandu",
+        gym_id="huge/Bandu-v0",
+        description="PyBullet: the UR5 builds a tower of a block, a cylinder, a star and a roof (horizon 12)",
+        train_defaults=PICK_PLACE_DEFAULTS,
+    ),
     "nav2d": EnvSpec(
         name="nav2d",
         gym_id="huge/Nav2D-v0",
@@ -106,6 +158,9 @@ def register_all() -> None:
     gym.register(id="huge/FourRooms-v0", entry_point=_make_named("four_rooms", FOUR_ROOMS_KWARGS))
     gym.register(id="huge/Maze-v0", entry_point=_make_named("maze", MAZE_KWARGS))
     gym.register(id="huge/PusherWalls-v0", entry_point="envs.pusher:PusherWallsEnv")
+    gym.register(id="huge/Kitchen-v0", entry_point="envs.kitchen:KitchenEnv")
+    gym.register(id="huge/BlockStacking-v0", entry_point="envs.blocks:BlockStackingEnv")
+    gym.register(id="huge/Bandu-v0", entry_point="envs.blocks:BanduEnv", kwargs={"max_episode_steps": 12})
 
 
 def make_env(name: str, *, layout: str | None = None, **kwargs) -> gym.Env:

@@ -26,6 +26,9 @@ class EnvName(StrEnum):
     four_rooms = "four_rooms"
     maze = "maze"
     pusher = "pusher"
+    kitchen = "kitchen"
+    block_stacking = "block_stacking"
+    bandu = "bandu"
     nav2d = "nav2d"
 
 
@@ -63,6 +66,8 @@ def train(
     seed: Annotated[int, typer.Option("--seed", "-s")] = 0,
     max_env_steps: Annotated[int, typer.Option("--max-env-steps", "--steps", "-n", min=1,
                                                help="Budget of real env steps.")] = 40_000,
+    max_minutes: Annotated[float | None, typer.Option("--max-minutes", min=0.0,
+                                                      help="Wall-clock budget (minutes of training).")] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Run folder (default runs/ENV-MODE-sSEED).")] = None,
     stop_on_success: Annotated[bool, typer.Option("--stop-on-success/--no-stop-on-success",
                                                   help="Stop once eval success stays >= 0.9.")] = False,
@@ -111,7 +116,7 @@ def train(
         if not layout.exists():
             fail(f"layout file {layout} does not exist")
         layout_text = layout.read_text()
-    overrides.update(mode=str(mode), feedback=feedback, seed=seed, max_env_steps=max_env_steps,
+    overrides.update(mode=str(mode), feedback=feedback, seed=seed, max_env_steps=max_env_steps, max_minutes=max_minutes,
                      stop_on_success=stop_on_success, layout=layout_text, noise_std=noise,
                      mistake_prob=mistake_prob, skip_prob=skip_prob, experiment=experiment, redis_url=redis_url,
                      server_url=server_url, label_timeout_s=label_timeout)
@@ -120,7 +125,8 @@ def train(
             saved = checkpoint_config(out_dir)
             if saved is None:
                 fail(f"--resume: no checkpoint in {out_dir}; run without --resume first")
-            cfg = TrainConfig.from_dict({**saved, "max_env_steps": max_env_steps, "stop_on_success": stop_on_success})
+            cfg = TrainConfig.from_dict({**saved, "max_env_steps": max_env_steps, "max_minutes": max_minutes,
+                                        "stop_on_success": stop_on_success})
         else:
             cfg = TrainConfig.for_env(str(env), **overrides)
         run = HuGE(cfg, out_dir, server_token=server_token)

@@ -6,6 +6,8 @@ import statistics
 import time
 from pathlib import Path
 
+from envs.actions import random_action
+
 
 def measure(env_name: str, *, steps: int, renders: int, repeats: int) -> dict:
     import numpy as np
@@ -21,7 +23,7 @@ def measure(env_name: str, *, steps: int, renders: int, repeats: int) -> dict:
             states = []
             t0 = time.perf_counter()
             for _ in range(steps):
-                obs, _, terminated, truncated, _ = env.step(int(rng.integers(env.action_space.n)))
+                obs, _, terminated, truncated, _ = env.step(random_action(env.action_space, rng))
                 states.append(obs["observation"])
                 if terminated or truncated:
                     obs, _ = env.reset()

@@ -20,13 +20,15 @@ class ReplayBuffer:
         goal_dim: int,
         achieved_goal: Callable[[np.ndarray], np.ndarray],
         visit_bin: float,
+        action_shape: tuple[int, ...] = (),
+        action_dtype: type = np.int64,
     ):
         self.capacity = capacity
         self.max_length = max_length
         self.achieved_goal = achieved_goal
         self.states = np.zeros((capacity, max_length + 1, state_dim), np.float32)
         self.goals = np.zeros((capacity, max_length + 1, goal_dim), np.float32)
-        self.actions = np.zeros((capacity, max_length), np.int64)
+        self.actions = np.zeros((capacity, max_length, *action_shape), action_dtype)
         self.lengths = np.zeros(capacity, np.int64)
         self.size = 0
         self.next = 0

@@ -33,6 +33,8 @@ class TrainConfig:
     seed: int = 0
     max_env_steps: int = 50_000
     """Budget of real environment steps for exploration (evaluation steps are not counted)."""
+    max_minutes: float | None = None
+    """Optional wall-clock budget: stop (and finish normally) once training has run this long."""
     stop_on_success: bool = False
     """Stop once evaluation success stays >= success_rate_target for success_patience evaluations."""
     success_rate_target: float = 0.9

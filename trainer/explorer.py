@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+from gymnasium import spaces
 
+from envs.actions import random_action
 from trainer.policy import GoalConditionedPolicy
 from trainer.types import Trajectory
 
@@ -31,6 +33,7 @@ class Explorer:
         self.stuck_window = stuck_window
         self.stuck_threshold = stuck_threshold
         self.reach_threshold = reach_threshold
+        self.action_dtype = np.int64 if isinstance(env.action_space, spaces.Discrete) else np.float32
 
     def rollout(self, obs: dict, policy: GoalConditionedPolicy | None, breadcrumb: np.ndarray, *,
                 policy_budget: int, rng: np.random.Generator) -> Trajectory:
@@ -38,7 +41,7 @@ class Explorer:
         env = self.env
         goal = obs["desired_goal"]
         states = [obs["observation"]]
-        actions: list[int] = []
+        actions: list = []
         reached = stuck = False
         if policy is not None:
             while len(actions) < policy_budget:
@@ -57,16 +60,16 @@ class Explorer:
                     break
         policy_steps = len(actions)
         random_steps = self.explore_steps if policy is not None else policy_budget
-        action = int(rng.integers(env.action_space.n))
+        action = random_action(env.action_space, rng)
         for _ in range(random_steps):
             if rng.random() >= self.sticky_prob:
-                action = int(rng.integers(env.action_space.n))
+                action = random_action(env.action_space, rng)
             obs, *_ = env.step(action)
             actions.append(action)
             states.append(obs["observation"])
         return Trajectory(
             states=np.asarray(states, np.float32),
-            actions=np.asarray(actions, np.int64),
+            actions=np.asarray(actions, self.action_dtype).reshape(len(actions), *env.action_space.shape),
             breadcrumb=np.asarray(breadcrumb, np.float32),
             goal=np.asarray(goal, np.float32),
             policy_steps=policy_steps,

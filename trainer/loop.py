@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -28,7 +29,7 @@ from trainer.explorer import Explorer
 from trainer.feedback import FeedbackSource, OracleFeedback, ReplayFeedback
 from trainer.goal_selector import GoalSelector
 from trainer.metrics import MetricsLogger
-from trainer.policy import GoalConditionedPolicy
+from trainer.policy import make_policy
 from trainer.types import Label, Query
 
 log = logging.getLogger(__name__)
@@ -91,10 +92,12 @@ class HuGE:
         g_low, g_high = space["desired_goal"].low, space["desired_goal"].high
         stuck_threshold = cfg.stuck_threshold if cfg.stuck_threshold is not None else env.stuck_threshold
 
+        discrete = isinstance(env.action_space, gym.spaces.Discrete)
         self.buffer = ReplayBuffer(cfg.buffer_trajectories, self.horizon, len(s_low), len(g_low),
-                                   env.achieved_goal, visit_bin=2 * stuck_threshold)
-        self.policy = GoalConditionedPolicy(
-            s_low, s_high, g_low, g_high, env.action_space.n, hidden=cfg.policy_hidden,
+                                   env.achieved_goal, visit_bin=2 * stuck_threshold,
+                                   action_shape=env.action_space.shape, action_dtype=np.int64 if discrete else np.float32)
+        self.policy = make_policy(
+            env.action_space, s_low, s_high, g_low, g_high, hidden=cfg.policy_hidden,
             fourier=cfg.policy_fourier, fourier_scale=cfg.policy_fourier_scale, lr=cfg.policy_lr,
             grad_clip=cfg.grad_clip, device=self.device)
         self.goal_selector = GoalSelector(
@@ -141,7 +144,7 @@ class HuGE:
         """Run HuGE until the env-step budget is spent (or success, with stop_on_success)."""
         cfg, env, rng, c = self.cfg, self.env, self.rng, self.counters
         started = time.perf_counter() - c.wall_seconds
-        while c.env_steps < cfg.max_env_steps and not self._should_stop():
+        while c.env_steps < cfg.max_env_steps and not self._out_of_time(started) and not self._should_stop():
             # ---- Algorithm 1, line 4: sample the task's goal g ~ p(g) ----------------------------
             with self._timed("rollout"):
                 obs, _ = env.reset(seed=int(rng.integers(2**31)))
@@ -280,6 +283,9 @@ class HuGE:
         return (result.success_rate >= self.cfg.success_rate_target
                 and result.final_distance <= self.env.success_threshold)
 
+    def _out_of_time(self, started: float) -> bool:
+        return self.cfg.max_minutes is not None and time.perf_counter() - started >= 60 * self.cfg.max_minutes
+
     def _should_stop(self) -> bool:
         """With stop_on_success: after a streak of passing evaluations, confirm on 2x final_eval_episodes
         fresh episodes (a greedy policy can pass 10 episodes by luck and still loop on a few goals)."""
@@ -336,6 +342,7 @@ class HuGE:
             "wall_seconds": round(c.wall_seconds, 2),
             "time_breakdown_seconds": {k: round(v, 2) for k, v in sorted(c.timings.items())},
             "success_threshold": self.env.success_threshold, "max_env_steps": cfg.max_env_steps,
+            "max_minutes": cfg.max_minutes,
             "device": str(self.device),
         }
         (self.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

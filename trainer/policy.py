@@ -1,13 +1,29 @@
-"""The goal-conditioned policy pi(a | s, g), trained by GCSL (supervised on relabelled data)."""
+"""The goal-conditioned policy pi(a | s, g), trained by GCSL (supervised on relabelled data).
+
+Discrete action spaces get a softmax policy (cross-entropy on the relabelled actions); continuous
+boxes a tanh-squashed Gaussian (negative log-likelihood of the relabelled actions), as in the
+reference code's block tasks. ``make_policy`` picks one from the env's action space.
+"""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
+from gymnasium import spaces
 from torch import nn
 
 from trainer.networks import MLP, adam
 from trainer.types import PolicyBatch
+
+
+def make_policy(action_space: spaces.Space, state_low, state_high, goal_low, goal_high, **kwargs):
+    if isinstance(action_space, spaces.Discrete):
+        return GoalConditionedPolicy(state_low, state_high, goal_low, goal_high, int(action_space.n), **kwargs)
+    if isinstance(action_space, spaces.Box) and len(action_space.shape) == 1:
+        return GaussianPolicy(state_low, state_high, goal_low, goal_high, action_space.low, action_space.high, **kwargs)
+    raise ValueError(f"the trainer needs a Discrete or a 1-d Box action space, got {action_space}")
 
 
 class GoalConditionedPolicy:
@@ -46,6 +62,60 @@ class GoalConditionedPolicy:
         nn.utils.clip_grad_norm_(self.net.parameters(), self.grad_clip)
         self.optimizer.step()
         return float(loss.detach())
+
+    def state_dict(self) -> dict:
+        return {"net": self.net.state_dict(), "optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.net.load_state_dict(state["net"])
+        self.optimizer.load_state_dict(state["optimizer"])
+
+
+class GaussianPolicy:
+    """Continuous-action MLP policy: a tanh-squashed diagonal Gaussian over the action box.
+
+    ``update`` is one step of negative log-likelihood of the relabelled actions (mapped to (-1, 1)
+    and through atanh); greedy actions are tanh of the mean."""
+
+    LOG_STD_MIN, LOG_STD_MAX = -6.0, 1.0
+
+    def __init__(self, state_low, state_high, goal_low, goal_high, action_low, action_high, *,
+                 hidden=(256, 256), fourier=True, fourier_scale=1.0, lr=5e-4, grad_clip=5.0,
+                 device: torch.device):
+        low = np.concatenate([state_low, goal_low])
+        high = np.concatenate([state_high, goal_high])
+        self.dim = len(action_low)
+        self.net = MLP(low, high, 2 * self.dim, tuple(hidden), fourier, fourier_scale).to(device)
+        self.optimizer = adam(self.net.parameters(), lr=lr)
+        self.grad_clip = grad_clip
+        self.device = device
+        self.center = (np.asarray(action_high, np.float64) + np.asarray(action_low, np.float64)) / 2
+        self.half = (np.asarray(action_high, np.float64) - np.asarray(action_low, np.float64)) / 2
+
+    def _heads(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.net(x).chunk(2, dim=-1)
+        return mean, log_std.clamp(self.LOG_STD_MIN, self.LOG_STD_MAX)
+
+    def act(self, state: np.ndarray, goal: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        """Sample an action (the squashed mean when rng is None: greedy evaluation)."""
+        x = torch.as_tensor(np.concatenate([state, goal])[None], dtype=torch.float32, device=self.device)
+        with torch.inference_mode():
+            mean, log_std = (t[0].cpu().numpy().astype(np.float64) for t in self._heads(x))
+        pre = mean if rng is None else mean + np.exp(log_std) * rng.standard_normal(self.dim)
+        return (self.center + self.half * np.tanh(pre)).astype(np.float32)
+
+    def update(self, batch: PolicyBatch) -> float:
+        x = torch.as_tensor(np.concatenate([batch.observations, batch.goals], axis=1), device=self.device)
+        unit = (np.asarray(batch.actions, np.float64) - self.center) / self.half
+        pre = torch.as_tensor(np.arctanh(np.clip(unit, -0.995, 0.995)), dtype=torch.float32, device=self.device)
+        mean, log_std = self._heads(x)
+        # Gaussian log-density of atanh(a); the tanh Jacobian does not depend on the parameters
+        nll = (0.5 * ((pre - mean) / log_std.exp()) ** 2 + log_std + 0.5 * math.log(2 * math.pi)).sum(-1).mean()
+        self.optimizer.zero_grad(set_to_none=True)
+        nll.backward()
+        nn.utils.clip_grad_norm_(self.net.parameters(), self.grad_clip)
+        self.optimizer.step()
+        return float(nll.detach())
 
     def state_dict(self) -> dict:
         return {"net": self.net.state_dict(), "optimizer": self.optimizer.state_dict()}

@@ -9,6 +9,7 @@ import numpy as np
 from PIL import Image
 
 from envs import make_env
+from envs.actions import random_action
 from huge.broker import Broker
 from huge.wire import Choice, QueryCreate
 from trainer.types import Query
@@ -55,7 +56,7 @@ def seed_queries(broker: Broker, *, experiment: str, env_name: str, count: int, 
         obs, _ = env.reset(seed=int(rng.integers(2**31)))
         expert = getattr(env, "expert_action", None)  # robot envs: a noisy expert moves the objects
         for _ in range(int(env.max_episode_steps)):
-            act = expert(obs) if expert is not None and rng.random() < 0.6 else int(rng.integers(env.action_space.n))
+            act = expert(obs) if expert is not None and rng.random() < 0.6 else random_action(env.action_space, rng)
             obs, *_ = env.step(act)
             states.append(obs["observation"].copy())
     pool = np.asarray(states)

@@ -14,7 +14,7 @@ class Trajectory:
     """One exploration episode as it is stored."""
 
     states: np.ndarray  # (L + 1, state_dim) float32
-    actions: np.ndarray  # (L,) int64
+    actions: np.ndarray  # (L,) int64 indices, or (L, action_dim) float32 points
     breadcrumb: np.ndarray  # (goal_dim,) the goal the policy was commanded
     goal: np.ndarray  # (goal_dim,) the task's true goal
     policy_steps: int  # steps taken by the policy before random exploration
@@ -32,7 +32,7 @@ class PolicyBatch:
 
     observations: np.ndarray  # (B, state_dim)
     goals: np.ndarray  # (B, goal_dim)
-    actions: np.ndarray  # (B,)
+    actions: np.ndarray  # (B,) or (B, action_dim)
 
 
 @dataclass(frozen=True)

@@ -111,7 +111,7 @@ def test_the_admin_page_shows_labels_and_escapes_what_annotators_typed(service, 
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("env_name", ["pusher"])
+@pytest.mark.parametrize("env_name", ["pusher", "kitchen", "block_stacking", "bandu"])
 def test_robot_env_queries_show_on_the_labelling_page(service, browser, env_name):
     """`huge queries seed` for a robot env: the pair a person sees (kept as a screenshot)."""
     from tests.utils.live_server import LiveServer

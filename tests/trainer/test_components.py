@@ -135,3 +135,26 @@ def test_transitions_that_do_not_move_are_never_trained_on():
     assert not np.isin(batch.actions, [4, 8]).any()
     with_still = buffer.sample(4000, np.random.default_rng(0), skip_still=False)
     assert np.isin(with_still.actions, [4, 8]).any()
+
+
+def test_gaussian_policy_learns_a_continuous_mapping():
+    """The continuous head (tanh-Gaussian NLL) fits a(s, g) = (g - s) clipped, to a few mm."""
+    from trainer.policy import GaussianPolicy
+    from trainer.types import PolicyBatch
+
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    low, high = -np.ones(2), np.ones(2)
+    policy = GaussianPolicy(low, high, low, high, low, high, hidden=(64, 64), lr=2e-3, device=torch.device("cpu"))
+
+    def target(s, g):
+        return np.clip(0.8 * (g - s), -0.95, 0.95)
+
+    for _ in range(1500):
+        s, g = rng.uniform(-1, 1, (128, 2)), rng.uniform(-1, 1, (128, 2))
+        policy.update(PolicyBatch(s.astype(np.float32), g.astype(np.float32), target(s, g).astype(np.float32)))
+    s, g = rng.uniform(-1, 1, (50, 2)), rng.uniform(-1, 1, (50, 2))
+    greedy = np.array([policy.act(a.astype(np.float32), b.astype(np.float32), None) for a, b in zip(s, g, strict=True)])
+    assert np.abs(greedy - target(s, g)).mean() < 0.05
+    sampled = np.array([policy.act(s[0].astype(np.float32), g[0].astype(np.float32), rng) for _ in range(200)])
+    assert np.all(np.abs(sampled) <= 1.0) and sampled.std(axis=0).max() < 0.2  # narrow after training

@@ -69,3 +69,23 @@ def test_nav2d_trains_on_a_custom_map(tmp_path):
 
     summary = HuGE(tiny_config(env="nav2d", layout=TINY_MAP, max_env_steps=300), tmp_path).train()
     assert summary["env"] == "nav2d" and summary["env_steps"] >= 300
+
+
+@pytest.mark.parametrize("env", ["block_stacking", "pusher"])
+def test_robot_envs_train_and_resume(tmp_path, env):
+    """The loop runs on a continuous-action env (the block tasks) and a MuJoCo one, with labels,
+    and a resumed run ends where an uninterrupted one does."""
+    cfg = dict(env=env, max_env_steps=240 if env == "block_stacking" else 400, eval_every=10, checkpoint_every=10)
+    straight = HuGE(tiny_config(**cfg), tmp_path / "straight")
+    expected = straight.train()
+    assert expected["labels_used"] > 0 and expected["env_steps"] >= cfg["max_env_steps"]
+    if env == "block_stacking":
+        assert straight.buffer.actions.dtype == np.float32 and straight.buffer.actions.shape[2:] == (2,)
+    first = HuGE(tiny_config(**{**cfg, "max_env_steps": cfg["max_env_steps"] // 2}), tmp_path / "resumed")
+    first.train()
+    resumed = HuGE(tiny_config(**cfg), tmp_path / "resumed")
+    resumed.load_checkpoint()
+    got = resumed.train()
+    for key in ("env_steps", "episodes", "labels_used", "final_distance"):
+        assert got[key] == expected[key], key
+    assert torch.equal(weights(straight), weights(resumed))

@@ -1,0 +1,106 @@
+"""BlockStacking and Bandu (PyBullet, UR5 + suction): the Gymnasium contract, determinism,
+stored-state rendering, pick and place physics, and the staged distance along the scripted expert."""
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from envs import make_env
+from envs.blocks import STAGE_BONUS, WORKSPACE, BanduEnv, BlockStackingEnv, scripted_action
+
+ENVS = {"block_stacking": BlockStackingEnv, "bandu": BanduEnv}
+
+
+@pytest.fixture(params=sorted(ENVS))
+def env(request):
+    e = make_env(request.param)
+    yield e
+    e.close()
+
+
+def act(point):
+    return (np.asarray(point, np.float64) / WORKSPACE).astype(np.float32)
+
+
+def test_passes_gymnasium_check_env(env):
+    check_env(env, skip_render_check=True)
+
+
+@pytest.mark.parametrize("name", sorted(ENVS))
+def test_same_seed_same_trajectory(name):
+    a, b = ENVS[name](), ENVS[name]()
+    rng = np.random.default_rng(0)
+    oa, _ = a.reset(seed=3)
+    ob, _ = b.reset(seed=3)
+    for t in range(30):
+        # a mix of expert and random points, so objects are also dropped in odd places
+        action = a.expert_action(oa) if t % 3 else rng.uniform(-1, 1, 2).astype(np.float32)
+        oa = a.step(action)[0]
+        ob = b.step(action)[0]
+        np.testing.assert_array_equal(oa["observation"], ob["observation"])
+    a.close()
+    b.close()
+
+
+def test_render_state_of_a_stored_state_equals_the_live_image(env):
+    obs, _ = env.reset(seed=1)
+    stored, live = [], []
+    for _ in range(4):
+        obs = env.step(env.expert_action(obs))[0]
+        stored.append(obs["observation"].copy())
+        live.append(env.render())
+    before = env.state.copy()
+    for state, image in zip(stored, live, strict=True):
+        assert image.shape == (env.image_size, env.image_size, 3) and 128 <= image.shape[0] <= 256
+        np.testing.assert_array_equal(env.render_state(state), image)
+    np.testing.assert_array_equal(env.state, before)  # rendering a stored state leaves the live env alone
+    assert len({im.tobytes() for im in live}) == len(live)  # the images show the objects moving
+
+
+def test_pick_takes_the_nearest_object_only_when_close_and_place_lets_physics_decide():
+    env = BlockStackingEnv(start_noise=0.0)
+    obs, _ = env.reset(seed=0)
+    red = env.positions(obs["observation"])[0, 0]
+    obs = env.step(act([0.19, -0.19]))[0]  # nothing there: the cup moves, nothing is held
+    assert obs["observation"][2] == 0.0 and env.held_index(obs["observation"]) is None
+    obs = env.step(act(red[:2] + [0.02, 0.0]))[0]  # close enough: the red block comes up
+    assert env.held_index(obs["observation"]) == 0
+    assert env.positions(obs["observation"])[0, 0, 2] > 0.15
+    green = env.positions(obs["observation"])[0, 1]
+    # half over the edge of the green block: it does not stay up there
+    obs = env.step(act(green[:2] + [0.045, 0.0]))[0]
+    assert env.positions(obs["observation"])[0, 0, 2] < 0.04
+    obs = env.step(act(env.positions(obs["observation"])[0, 0, :2]))[0]  # pick it again
+    obs = env.step(act(green[:2]))[0]  # right on top: it stays
+    pos = env.positions(obs["observation"])[0]
+    assert pos[0, 2] == pytest.approx(pos[1, 2] + 0.05, abs=0.005)
+    assert np.linalg.norm(pos[0, :2] - green[:2]) < 0.005
+    env.close()
+
+
+def test_distance_is_zero_at_the_goal_staged_and_falls_along_the_expert(env):
+    goal = env.goal
+    at_goal = env.goal_state(goal)
+    assert env.goal_distance(at_goal, goal) == pytest.approx(0.0)
+    assert env.is_success(at_goal, goal)
+    for seed in range(3):
+        obs, info = env.reset(seed=seed)
+        assert info["distance"] > STAGE_BONUS * (env.n - 1)  # every stage still to do
+        distances = [info["distance"]]
+        for _ in range(env.max_episode_steps):
+            obs, _, _, truncated, info = env.step(scripted_action(env, obs["observation"], obs["desired_goal"]))
+            distances.append(info["distance"])
+            if info["is_success"] or truncated:
+                break
+        assert info["is_success"], f"seed {seed}: the expert did not finish ({distances})"
+        assert distances[-1] == pytest.approx(0.0)
+        assert np.all(np.diff(distances) < 0), distances
+        assert len(distances) - 1 == 2 * env.n  # one pick and one place per object
+
+
+def test_bad_actions_are_refused(env):
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="finite point"):
+        env.step(np.array([np.nan, 0.0], np.float32))
+    with pytest.raises(ValueError, match="finite point"):
+        env.step(np.zeros(3, np.float32))
