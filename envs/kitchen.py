@@ -6,8 +6,10 @@ observation and object noise off). This env replaces the 9-d joint-velocity acti
 discrete end-effector actions: stay, +-x, +-y, +-z, the four xy diagonals, forward-up,
 forward-down (``STEP`` metres each), close and open the gripper. Each is turned into joint
 velocities by damped-least-squares inverse kinematics on the arm's 7 joints (position and the
-starting hand orientation), run for one robot step (0.08 s); then all velocities are zeroed, so
-the joint positions are the whole state.
+starting hand orientation), run for one robot step (0.08 s) and 0.4 s more for the joint servo to
+settle; then all velocities are zeroed, so the joint positions are the whole state. (The scene is
+recompiled with gravity compensation on the arm, and the gripper's gain is raised so that a closed
+hand holds a handle.)
 
 State (``observation``): end-effector x, y, z; the slide, microwave and (right) hinge joints; the
 three task flags (1 when a joint is within ``DONE`` of its target); then the scene's 30 joint

@@ -413,7 +413,8 @@ def bench_server(
 
 @bench_app.command("envs")
 def bench_envs(
-    envs: Annotated[str, typer.Option(help="Comma-separated env names.")] = "four_rooms,maze,pusher",
+    envs: Annotated[str, typer.Option(help="Comma-separated env names.")] = (
+        "four_rooms,maze,pusher,kitchen,block_stacking,bandu"),
     steps: Annotated[int, typer.Option(min=10)] = 3000,
     renders: Annotated[int, typer.Option(min=10)] = 300,
     repeats: Annotated[int, typer.Option(min=1, max=20)] = 5,

@@ -55,7 +55,9 @@ def run_env_bench(*, envs: list[str], steps: int, renders: int, repeats: int, be
         f"`huge bench envs --envs {','.join(envs)} --steps {steps} --renders {renders} --repeats {repeats}` "
         f"({time.strftime('%Y-%m-%d')}, {machine_description()}; one process, medians over {repeats} repeats). "
         "Steps take random actions (no rendering); images are `render_state` of stored states "
-        "(MuJoCo: offscreen EGL, shadows and multisampling off).",
+        "(MuJoCo: offscreen EGL, shadows and multisampling off; PyBullet: ER_TINY_RENDERER on the CPU). "
+        "A block-task step is a whole pick or place (a place runs 0.25 s of physics); a kitchen step "
+        "is one IK solve and 0.48 s of physics (a 0.08 s robot step and the servo settling).",
         "",
         "| env | env steps/s | images/s | image size |",
         "|---|---|---|---|",

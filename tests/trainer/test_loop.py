@@ -89,3 +89,9 @@ def test_robot_envs_train_and_resume(tmp_path, env):
     for key in ("env_steps", "episodes", "labels_used", "final_distance"):
         assert got[key] == expected[key], key
     assert torch.equal(weights(straight), weights(resumed))
+
+
+def test_a_wall_clock_budget_stops_the_run(tmp_path):
+    summary = HuGE(tiny_config(max_env_steps=10_000_000, max_minutes=0.02), tmp_path).train()
+    assert 0 < summary["env_steps"] < 10_000_000
+    assert summary["max_minutes"] == 0.02 and (tmp_path / "summary.json").exists()
