@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
+import time
+from dataclasses import dataclass
 
 from sqlalchemy import func, select, text, update
 from sqlalchemy.exc import IntegrityError
@@ -73,6 +75,39 @@ def get_experiment(session: Session, broker: Broker, *, name: str) -> Experiment
     return experiment
 
 
+@dataclass(frozen=True)
+class ExperimentRef:
+    id: int
+    name: str
+
+
+_experiments: dict[tuple[str, str], ExperimentRef] = {}  # (database, name) -> id; experiments are never renamed
+
+
+def experiment_ref(session: Session, broker: Broker, *, name: str) -> ExperimentRef:
+    """An experiment's id and name for the hot paths (leasing, answering), cached per process."""
+    key = (_database_key(session), name)
+    ref = _experiments.get(key)
+    if ref is None:
+        row = get_experiment(session, broker, name=name)
+        ref = _experiments[key] = ExperimentRef(row.id, row.name)
+    return ref
+
+
+def _experiment_name(session: Session, experiment_id: int) -> str:
+    database = _database_key(session)
+    for (db_key, name), ref in list(_experiments.items()):
+        if db_key == database and ref.id == experiment_id:
+            return name
+    name = session.scalar(select(Experiment.name).where(Experiment.id == experiment_id))
+    _experiments[(database, name)] = ExperimentRef(experiment_id, name)
+    return name
+
+
+def _database_key(session: Session) -> str:
+    return str(session.get_bind().url)
+
+
 def active_experiments(session: Session, broker: Broker) -> list[Experiment]:
     known = set(session.scalars(select(Experiment.name)))
     for name, env in broker.experiments().items():
@@ -97,53 +132,87 @@ def labels_done(session: Session, *, annotator_id: str) -> int:
     return int(session.scalar(select(func.count()).select_from(Label).where(Label.annotator_id == annotator_id)) or 0)
 
 
-def lease_next(session: Session, broker: Broker, *, experiment: Experiment, annotator_id: str) -> Query | None:
-    """Lease the next query to this annotator; its states go to SQL when first served."""
+@dataclass(frozen=True)
+class Lease:
+    id: str  # the query's id
+    lease_expires_at: dt.datetime
+
+
+SEEN_EVERY_SECONDS = 30.0  # an annotator's last_seen_at is refreshed at most this often by leasing
+_seen: dict[str, float] = {}
+
+
+def lease_next(session: Session, broker: Broker, *, experiment: Experiment | ExperimentRef,
+               annotator_id: str) -> Lease | None:
+    """Lease the next query to this annotator; its states go to SQL when first served.
+
+    One upsert (the query row on its first serving, the lease fields every time) and, at most every
+    30 s per annotator, the annotator's last_seen_at. The commit need not wait for the WAL flush:
+    a lease lost in a crash only means the query is offered again (the broker holds the lease)."""
     leased = broker.lease_query(experiment.name, annotator_id)
     if leased is None:
         return None
     q = leased.query
-    row = session.get(Query, q.query_id)
     stamp = now()
-    if row is None:
-        row = Query(id=q.query_id, experiment_id=experiment.id, left_state=q.left_state, right_state=q.right_state,
-                    goal=q.goal, oracle_choice=q.oracle_choice.value if q.oracle_choice else None,
-                    image_keys={k: f"{q.query_id}:{k}" for k in ("goal", "left", "right")}, first_served_at=stamp)
-        session.add(row)
-    row.leased_to = annotator_id
-    row.lease_expires_at = stamp + dt.timedelta(seconds=broker.lease_seconds)
-    row.lease_entry_id = leased.entry_id
-    session.execute(update(Annotator).where(Annotator.id == annotator_id).values(last_seen_at=stamp))
+    expires = stamp + dt.timedelta(seconds=broker.lease_seconds)
+    lease = {"leased_to": annotator_id, "lease_expires_at": expires, "lease_entry_id": leased.entry_id}
+    insert = _insert_for(session)(Query).values(
+        id=q.query_id, experiment_id=experiment.id, left_state=q.left_state, right_state=q.right_state, goal=q.goal,
+        oracle_choice=q.oracle_choice.value if q.oracle_choice else None,
+        image_keys={k: f"{q.query_id}:{k}" for k in ("goal", "left", "right")}, first_served_at=stamp, **lease)
+    _relaxed_commit(session)
+    session.execute(insert.on_conflict_do_update(index_elements=[Query.id], set_=lease))
+    monotonic = time.monotonic()
+    if monotonic - _seen.get(annotator_id, -1e9) >= SEEN_EVERY_SECONDS:
+        session.execute(update(Annotator).where(Annotator.id == annotator_id).values(last_seen_at=stamp))
+        _seen[annotator_id] = monotonic
     session.commit()
-    return row
+    return Lease(q.query_id, expires)
+
+
+def _insert_for(session: Session):
+    if session.get_bind().dialect.name == "postgresql":
+        from sqlalchemy.dialects.postgresql import insert
+    else:
+        from sqlalchemy.dialects.sqlite import insert
+    return insert
+
+
+def _relaxed_commit(session: Session) -> None:
+    """This transaction's commit does not wait for the WAL flush (PostgreSQL): for rows whose loss
+    in a crash is harmless (leases, publish marks), never for labels."""
+    if session.get_bind().dialect.name == "postgresql":
+        session.execute(text("SET LOCAL synchronous_commit TO OFF"))
 
 
 def record_label(session: Session, broker: Broker, *, query_id: str, annotator_id: str, choice: Choice,
                  response_ms: int | None) -> Label:
     """Commit the label to SQL first (the source of truth), then publish it; a failed publish is
-    retried later by ``publish_pending`` (the rows with published_at NULL are the outbox)."""
-    query = session.get(Query, query_id)
-    if query is None:
+    retried later by ``publish_pending`` (the rows with published_at NULL are the outbox).
+
+    The success path is one read of the query's lease, the insert and its (durable) commit; a
+    second answer by the same annotator fails on the unique (query, annotator) constraint: 409."""
+    row = session.execute(select(Query.experiment_id, Query.leased_to, Query.lease_expires_at, Query.lease_entry_id)
+                          .where(Query.id == query_id)).one_or_none()
+    if row is None:
         raise NotFound(f"no query {query_id!r}")
-    if session.scalar(select(Label.id).where(Label.query_id == query_id, Label.annotator_id == annotator_id)):
-        raise Conflict("you have already answered this query")
-    expires = _aware(query.lease_expires_at)
-    if query.leased_to != annotator_id or expires is None or expires < now():
+    expires = _aware(row.lease_expires_at)
+    if row.leased_to != annotator_id or expires is None or expires < now():
+        if session.scalar(select(Label.id).where(Label.query_id == query_id, Label.annotator_id == annotator_id)):
+            raise Conflict("you have already answered this query")
         raise Gone("the lease on this query has expired; ask for the next query")
     label = Label(query_id=query_id, annotator_id=annotator_id, choice=choice.value, response_ms=response_ms,
                   created_at=now())
     session.add(label)
-    query.leased_to = None
-    entry_id = query.lease_entry_id
     try:
         session.commit()
     except IntegrityError:
         session.rollback()
         raise Conflict("you have already answered this query") from None
-    experiment_name = query.experiment.name
-    if entry_id:
+    experiment_name = _experiment_name(session, row.experiment_id)
+    if row.lease_entry_id:
         try:
-            broker.complete_query(experiment_name, entry_id)
+            broker.complete_query(experiment_name, row.lease_entry_id)
         except Exception:  # noqa: BLE001 - at worst the query is offered again and gets a 2nd label
             log.warning("completing query %s in the broker failed", query_id, exc_info=True)
     try:
@@ -158,11 +227,10 @@ def _publish(session: Session, broker: Broker, label: Label, experiment: str) ->
     broker.publish_label(experiment, LabelPublic(label_id=label.id, query_id=label.query_id,
                                                  choice=Choice(label.choice), response_ms=label.response_ms,
                                                  annotator_id=label.annotator_id, created_at=_aware(label.created_at)))
-    if session.get_bind().dialect.name == "postgresql":
-        # losing this mark in a crash only means one more publish (readers dedupe), so it need not
-        # wait for the WAL flush that the label row itself waited for
-        session.execute(text("SET LOCAL synchronous_commit TO OFF"))
-    label.published_at = now()
+    # losing this mark in a crash only means one more publish (readers dedupe), so it need not
+    # wait for the WAL flush that the label row itself waited for
+    _relaxed_commit(session)
+    session.execute(update(Label).where(Label.seq == label.seq).values(published_at=now()))
     session.commit()
 
 

@@ -21,11 +21,10 @@ Slug = Annotated[str, Path(pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$")]
 def next_query(experiment: Slug, annotator_id: AnnotatorDep, session: SessionDep, broker: BrokerDep,
                settings: SettingsDep) -> QueryPublic | Response:
     """Lease the next query for 30 s (HUGE_LEASE_SECONDS); 204 when none is waiting."""
-    exp = services.get_experiment(session, broker, name=experiment)
+    exp = services.experiment_ref(session, broker, name=experiment)
     query = services.lease_next(session, broker, experiment=exp, annotator_id=annotator_id)
     if query is None:
         return Response(status_code=204)
-    assert query.lease_expires_at is not None  # lease_next always sets it
     base = f"/api/v1/queries/{query.id}/images"
     done = services.labels_done(session, annotator_id=annotator_id)
     return QueryPublic(query_id=query.id, goal_image_url=f"{base}/goal.png", left_image_url=f"{base}/left.png",
