@@ -6,6 +6,7 @@ import datetime as dt
 import logging
 import time
 from dataclasses import dataclass
+from typing import Any
 
 from sqlalchemy import func, select, text, update
 from sqlalchemy.exc import IntegrityError
@@ -99,13 +100,14 @@ def _experiment_name(session: Session, experiment_id: int) -> str:
     for (db_key, name), ref in list(_experiments.items()):
         if db_key == database and ref.id == experiment_id:
             return name
-    name = session.scalar(select(Experiment.name).where(Experiment.id == experiment_id))
+    name = session.execute(select(Experiment.name).where(Experiment.id == experiment_id)).scalar_one()
     _experiments[(database, name)] = ExperimentRef(experiment_id, name)
     return name
 
 
 def _database_key(session: Session) -> str:
-    return str(session.get_bind().url)
+    bind = session.get_bind()
+    return str(bind.engine.url)
 
 
 def active_experiments(session: Session, broker: Broker) -> list[Experiment]:
@@ -170,12 +172,11 @@ def lease_next(session: Session, broker: Broker, *, experiment: Experiment | Exp
     return Lease(q.query_id, expires)
 
 
-def _insert_for(session: Session):
-    if session.get_bind().dialect.name == "postgresql":
-        from sqlalchemy.dialects.postgresql import insert
-    else:
-        from sqlalchemy.dialects.sqlite import insert
-    return insert
+def _insert_for(session: Session) -> Any:
+    """The dialect's INSERT (both have ``on_conflict_do_update``)."""
+    from sqlalchemy.dialects import postgresql, sqlite
+
+    return postgresql.insert if session.get_bind().dialect.name == "postgresql" else sqlite.insert
 
 
 def _relaxed_commit(session: Session) -> None:
