@@ -411,6 +411,31 @@ def bench_server(
                      console=console)
 
 
+@bench_app.command("robots")
+def bench_robots(
+    envs: Annotated[str, typer.Option(help="Comma-separated robot tasks.")] = "pusher,kitchen,block_stacking,bandu",
+    seeds: Annotated[str, typer.Option(help="e.g. 0-2 or 0,3.")] = "0",
+    max_minutes: Annotated[float, typer.Option(min=0.1, help="Wall-clock budget per run.")] = 60.0,
+    jobs: Annotated[int, typer.Option(min=1, max=16, help="Runs side by side.")] = 2,
+    out: Annotated[Path, typer.Option()] = Path("runs/bench-robots"),
+    reuse: Annotated[bool, typer.Option(help="Rebuild the table from finished runs in --out.")] = False,
+    benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
+) -> None:
+    """HuGE (oracle labels) on the robot tasks within a wall-clock budget, beside the paper's table."""
+    from trainer.robotbench import PAPER_BUDGET, run_robot_bench
+
+    names = [e.strip() for e in envs.split(",") if e.strip()]
+    unknown = [n for n in names if n not in PAPER_BUDGET]
+    if unknown:
+        fail(f"unknown robot task(s) {', '.join(unknown)}; expected some of: {', '.join(PAPER_BUDGET)}")
+    try:
+        seed_list = _parse_seeds(seeds)
+    except ValueError as exc:
+        fail(str(exc))
+    run_robot_bench(envs=names, seeds=seed_list, max_minutes=max_minutes, jobs=jobs, out=out,
+                    benchmarks_file=benchmarks_file, console=console, reuse=reuse)
+
+
 @bench_app.command("envs")
 def bench_envs(
     envs: Annotated[str, typer.Option(help="Comma-separated env names.")] = (

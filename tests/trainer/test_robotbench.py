@@ -1,0 +1,20 @@
+"""The robot benchmark's table: paper figures beside ours, targets judged per seed."""
+
+from trainer.robotbench import format_section
+
+
+def summary(seed, distance, success, steps_to_success):
+    return {"seed": seed, "final_distance": distance, "success_rate": success, "env_steps": 20_000,
+            "env_steps_to_success": steps_to_success, "labels_used": 9000, "wall_seconds": 1500.0,
+            "time_breakdown_seconds": {"policy_update": 700.0, "rollout": 50.0}}
+
+
+def test_table_puts_the_paper_beside_each_seed_and_judges_the_targets():
+    text = format_section({"block_stacking": [summary(0, 0.0, 1.0, 14_000), summary(1, 0.2, 0.0, None)],
+                           "kitchen": [summary(0, 4.5, 0.0, None)]},
+                          command="huge bench robots", elapsed=3600, jobs=2, max_minutes=60, pngs=[])
+    rows = {line.split("|")[1].strip(): line for line in text.splitlines() if line.startswith("| ")}
+    assert "0 (2,500,000)" in rows["block_stacking"] and "0.000 / 0.200" in rows["block_stacking"]
+    assert "<= 0.05: missed" in rows["block_stacking"]  # one seed over the target is a miss
+    assert "14,000 / -" not in rows["block_stacking"] and "14,000" in rows["block_stacking"]
+    assert "0.67 (10,000,000)" in rows["kitchen"] and "record how far 1 h gets" in rows["kitchen"]
