@@ -45,6 +45,7 @@ HOVER_Z = 0.26  # height of the suction cup when the arm is over a point
 LIFT_GAP = 0.01  # between the cup and a held object
 ROBOT_BASE = (0.0, 0.55, 0.0)
 STAGE_BONUS = 1.5  # more than any one sub-task's distance (at most ~1.2 m), so stages never overlap
+WRONG_HOLD = 0.3  # holding an object other than the next one: it has to be put down first
 SETTLE_STEPS = 60  # 0.25 s at 240 Hz after each place
 CUP_LENGTH = 0.05
 
@@ -253,10 +254,13 @@ class PickPlaceEnv(gym.Env):
             k = int(np.argmin(np.append(done[i], False)))  # objects placed in order before the first miss
             if k == self.n:
                 continue
-            to_target = np.linalg.norm(pos[i, k] - targets[k])
-            holding_it = states[i, 2] > 0.5 and self.held_index(states[i]) == k
-            reach = 0.0 if holding_it else np.linalg.norm(states[i, 0:2] - pos[i, k, :2])
-            out[i] = reach + to_target + STAGE_BONUS * (self.n - k - 1)
+            held = self.held_index(states[i])
+            if held == k:  # in the cup: only how far it is to carry counts (not the height it hangs at)
+                stage = np.linalg.norm(pos[i, k, :2] - targets[k, :2])
+            else:  # the cup still has to reach it (and put down whatever else it holds first)
+                stage = (np.linalg.norm(states[i, 0:2] - pos[i, k, :2]) + np.linalg.norm(pos[i, k] - targets[k])
+                         + (WRONG_HOLD if held is not None else 0.0))
+            out[i] = stage + STAGE_BONUS * (self.n - k - 1)
         return out
 
     def goal_distance(self, state: np.ndarray, goal: np.ndarray) -> float:
@@ -374,21 +378,35 @@ class PickPlaceEnv(gym.Env):
 
 def scripted_action(env: PickPlaceEnv, state: np.ndarray, goal: np.ndarray) -> np.ndarray:
     """A scripted expert: pick the next object of the build order and put it on its target;
-    a wrong object in the cup is put down on the free side of the table first."""
+    a wrong object in the cup is first put down on a free spot (one clear of every other object)."""
     state = np.asarray(state, np.float64)
     targets = np.asarray(goal, np.float64).reshape(env.n, 3)
     done = env.placed(state, goal)[0]
     k = int(np.argmin(np.append(done, False)))
     held = env.held_index(state)
-    if k == env.n:
-        point = state[0:2] if held is None else np.array([-0.15, 0.15])
-    elif held == k:
+    if held == k:
         point = targets[k, :2]
-    elif held is not None:
-        point = np.array([-0.15, 0.15])
+    elif held is not None:  # a wrong object in the cup: put it down where nothing else is
+        point = _free_spot(env, state, targets)
+    elif k == env.n:
+        point = state[0:2]
     else:
         point = env.positions(state)[0, k, :2]
     return (np.clip(point / WORKSPACE, -1, 1)).astype(np.float32)
+
+
+DUMP_SPOTS = np.array([[-0.15, 0.15], [-0.15, -0.15], [0.15, 0.15], [0.0, -0.17], [-0.17, 0.0], [0.17, -0.17]])
+
+
+def _free_spot(env: PickPlaceEnv, state: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """The first spot on the table clear of every object not in the cup and of the build spot."""
+    pos = env.positions(state)[0]
+    held = env.held_index(state)
+    others = np.array([p[:2] for i, p in enumerate(pos) if i != held] + [targets[0, :2]])
+    for spot in DUMP_SPOTS:
+        if np.linalg.norm(others - spot, axis=1).min() > 2 * env.pick_radius:
+            return spot
+    return DUMP_SPOTS[0]
 
 
 RED, GREEN, BLUE = (0.85, 0.15, 0.15, 1), (0.15, 0.70, 0.25, 1), (0.15, 0.35, 0.90, 1)

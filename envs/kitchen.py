@@ -49,6 +49,8 @@ NULL_SPACE_GAIN = 0.2
 IK_DAMPING = 0.05
 IK_ITERATIONS = 3
 GRIP_GAIN = 3000.0
+FINGER_OPEN = 0.04
+GRIP_CLOSED_BELOW = 0.06  # finger opening (sum of both) below which the hand counts as closed
 LIMIT_MARGIN = 0.02  # radians kept from each joint limit
 DIRECTIONS = np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1],
                        [1, 1, 0], [1, -1, 0], [-1, 1, 0], [-1, -1, 0], [0, 1, 1], [0, 1, -1]], dtype=np.float64)
@@ -149,8 +151,9 @@ class KitchenEnv(gym.Env):
         target = self.data.qpos[:9].copy()
         if action < len(DIRECTIONS):
             target[:7] += self._ik_step(DIRECTIONS[action] * STEP)
+            target[7:] = gripper_command(self.data.qpos[7:9])  # a closed hand keeps squeezing
         else:
-            target[7:] = 0.0 if action == GRIP_CLOSE else 0.04
+            target[7:] = 0.0 if action == GRIP_CLOSE else FINGER_OPEN
         self.data.ctrl[:9] = np.clip(target, self._position_bounds[:, 0], self._position_bounds[:, 1])
         # one robot step (0.08 s), then as long again for the servo to arrive
         self._mj.mj_step(self.model, self.data, nstep=self._frame_skip + SETTLE_SUBSTEPS)
@@ -295,7 +298,7 @@ class KitchenEnv(gym.Env):
             error = np.concatenate([goal - s.site_xpos[self._ee_site], rot_error])
             q = s.qpos[:7].copy()
             free = np.ones(7, bool)
-            for _ in range(3):
+            for _ in range(7):  # each pass locks at least one more joint, so this ends with dq for `free`
                 j = jac * free
                 pinv = j.T @ np.linalg.inv(j @ j.T + IK_DAMPING**2 * np.eye(6))
                 home = NULL_SPACE_GAIN * (self._init_qpos[:7] - q) * free
@@ -310,10 +313,13 @@ class KitchenEnv(gym.Env):
         return dq * (MAX_JOINT_STEP / peak) if peak > MAX_JOINT_STEP else dq
 
     def _set_qpos(self, qpos: np.ndarray) -> None:
+        """Set the scene's joints; the servo targets are the arm's joints and the gripper's command
+        (closed or open, read from the finger positions, so that a closed hand keeps squeezing)."""
         self.data.qpos[:] = qpos
         self.data.qvel[:] = 0.0
         self._mj.mj_forward(self.model, self.data)
         self.data.ctrl[:9] = self.data.qpos[:9]
+        self.data.ctrl[7:9] = gripper_command(self.data.qpos[7:9])
 
     def _get_renderer(self):
         if self._renderer is None:
@@ -334,6 +340,13 @@ def _close_renderer(ref) -> None:
     env = ref()
     if env is not None:
         env.close()
+
+
+def gripper_command(fingers: np.ndarray) -> np.ndarray:
+    """The gripper's servo target from its finger positions: closed (0) if they are closer together
+    than fully open, else open; the positions are the state, so this is too."""
+    closed = float(np.sum(fingers)) < GRIP_CLOSED_BELOW
+    return np.full(2, 0.0 if closed else FINGER_OPEN)
 
 
 def _toward(vector: np.ndarray, tolerance: float = 0.012) -> int:
@@ -357,9 +370,9 @@ def scripted_action(env: KitchenEnv, state: np.ndarray, goal: np.ndarray) -> int
     hand, joints, fingers = state[:3], state[3:6], state[9 + 7:9 + 9]
     targets = np.asarray(goal, np.float64)[3:6]
     unfinished = np.abs(joints - targets) >= EXPERT_FINISH
-    closed = fingers.sum() < 0.06
+    closed = fingers.sum() < GRIP_CLOSED_BELOW
     if not unfinished.any():
-        return GRIP_OPEN if closed else _toward(env.goal[:3] - hand)
+        return GRIP_OPEN if closed else _toward(np.asarray(goal, np.float64)[:3] - hand)
     k = int(np.argmax(unfinished))
     handle = env.handle_position(k, joints[k])
     front = handle + FRONT

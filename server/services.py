@@ -150,7 +150,9 @@ def lease_next(session: Session, broker: Broker, *, experiment: Experiment | Exp
 
     One upsert (the query row on its first serving, the lease fields every time) and, at most every
     30 s per annotator, the annotator's last_seen_at. The commit need not wait for the WAL flush:
-    a lease lost in a crash only means the query is offered again (the broker holds the lease)."""
+    a lease lost in a crash only means the query is offered again (the broker holds the lease); a
+    query row lost that way makes its answer a 404 until it is served again (and any later durable
+    commit, such as a label's, flushes the earlier WAL with it)."""
     leased = broker.lease_query(experiment.name, annotator_id)
     if leased is None:
         return None
@@ -165,10 +167,12 @@ def lease_next(session: Session, broker: Broker, *, experiment: Experiment | Exp
     _relaxed_commit(session)
     session.execute(insert.on_conflict_do_update(index_elements=[Query.id], set_=lease))
     monotonic = time.monotonic()
-    if monotonic - _seen.get(annotator_id, -1e9) >= SEEN_EVERY_SECONDS:
+    seen = monotonic - _seen.get(annotator_id, -1e9) >= SEEN_EVERY_SECONDS
+    if seen:
         session.execute(update(Annotator).where(Annotator.id == annotator_id).values(last_seen_at=stamp))
-        _seen[annotator_id] = monotonic
     session.commit()
+    if seen:
+        _seen[annotator_id] = monotonic
     return Lease(q.query_id, expires)
 
 
@@ -207,8 +211,10 @@ def record_label(session: Session, broker: Broker, *, query_id: str, annotator_i
     session.add(label)
     try:
         session.commit()
-    except IntegrityError:
+    except IntegrityError as exc:
         session.rollback()
+        if not _unique_violation(exc):
+            raise
         raise Conflict("you have already answered this query") from None
     experiment_name = _experiment_name(session, row.experiment_id)
     if row.lease_entry_id:
@@ -224,15 +230,22 @@ def record_label(session: Session, broker: Broker, *, query_id: str, annotator_i
     return label
 
 
-def _publish(session: Session, broker: Broker, label: Label, experiment: str) -> None:
+def _unique_violation(exc: IntegrityError) -> bool:
+    """A unique constraint (not, say, a foreign key) refused the row: PostgreSQL 23505 or SQLite's UNIQUE."""
+    return getattr(exc.orig, "sqlstate", None) == "23505" or "UNIQUE constraint failed" in str(exc.orig)
+
+
+def _publish(session: Session, broker: Broker, label: Label, experiment: str, *, commit: bool = True) -> None:
     broker.publish_label(experiment, LabelPublic(label_id=label.id, query_id=label.query_id,
                                                  choice=Choice(label.choice), response_ms=label.response_ms,
                                                  annotator_id=label.annotator_id, created_at=_aware(label.created_at)))
     # losing this mark in a crash only means one more publish (readers dedupe), so it need not
     # wait for the WAL flush that the label row itself waited for
-    _relaxed_commit(session)
+    if commit:
+        _relaxed_commit(session)
     session.execute(update(Label).where(Label.seq == label.seq).values(published_at=now()))
-    session.commit()
+    if commit:
+        session.commit()
 
 
 def publish_pending(session: Session, broker: Broker, *, limit: int = 500, grace_seconds: float = 10.0) -> int:
@@ -250,8 +263,11 @@ def publish_pending(session: Session, broker: Broker, *, limit: int = 500, grace
     if session.get_bind().dialect.name == "postgresql":
         stmt = stmt.with_for_update(of=Label, skip_locked=True)
     rows = session.execute(stmt).all()
-    for label, experiment in rows:
-        _publish(session, broker, label, experiment)
+    try:
+        for label, experiment in rows:
+            _publish(session, broker, label, experiment, commit=False)
+    finally:
+        session.commit()  # once, so the batch's row locks hold until every label went out (or failed)
     return len(rows)
 
 

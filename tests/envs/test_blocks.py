@@ -104,3 +104,33 @@ def test_bad_actions_are_refused(env):
         env.step(np.array([np.nan, 0.0], np.float32))
     with pytest.raises(ValueError, match="finite point"):
         env.step(np.zeros(3, np.float32))
+
+
+def test_picking_the_next_object_lowers_the_distance_and_a_wrong_one_does_not():
+    env = BlockStackingEnv(start_noise=0.0)
+    obs, info = env.reset(seed=0)
+    pos = env.positions(obs["observation"])[0]
+    right = env.step(act(pos[0, :2]))[0]["observation"]  # red, the first of the build order
+    env.reset(seed=0)
+    wrong = env.step(act(pos[2, :2]))[0]["observation"]  # blue
+    assert env.held_index(right) == 0 and env.held_index(wrong) == 2
+    assert env.goal_distance(right, env.goal) < info["distance"] < env.goal_distance(wrong, env.goal)
+
+
+def test_the_expert_puts_a_wrong_object_down_where_nothing_is():
+    """Red on its target, green under blue at the first dump spot, blue in the cup: no endless loop."""
+    env = BlockStackingEnv(start_noise=0.0)
+    env.reset(seed=0)
+    state = env.state
+    state[3:10] = [*env.targets[0], 0, 0, 0, 1]
+    state[10:17] = [-0.15, 0.15, 0.025, 0, 0, 0, 1]
+    state[17:24] = [0.0, 0.12, 0.26 - 0.01 - 0.025, 0, 0, 0, 1]  # blue hanging under the cup
+    state[0:3] = [0.0, 0.12, 1.0]
+    env._state = state.astype(np.float32)
+    env._write(env._state)
+    obs = env._obs()
+    for _ in range(8):
+        obs, _, _, _, info = env.step(env.expert_action(obs))
+        if info["is_success"]:
+            break
+    assert info["is_success"]
