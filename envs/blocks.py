@@ -19,10 +19,12 @@ arm is drawn by inverse kinematics from a fixed home posture to the cup position
 touches the objects (its collisions are off; the suction cup is modelled as the rigid attachment
 of the picked object under the cup).
 
-The task is a fixed build order (``ORDER``); the shaped distance is staged like the paper's: with
-k objects already on their targets (in order), the distance is that of the current sub-task
-(cup to object, plus object to its target) plus ``STAGE_BONUS`` for each later object, and 0 when
-all are placed. Success: every object within 0.02 of its target.
+The task is a fixed build order (the order of ``SHAPES``); the shaped distance is staged like the
+paper's: with k objects already on their targets (in order), the distance is that of the current
+sub-task plus ``STAGE_BONUS`` for each later object, and 0 when all are placed. The current
+sub-task's distance is cup to object plus object to its target (+ ``WRONG_HOLD`` while another
+object is in the cup), or, once the object is in the cup, its x-y distance to its target.
+Success: every object within 0.02 of its target.
 
 The UR5 model comes from the ``example-robot-data`` package (a wheel on PyPI); pybullet's own data
 gives nothing else (the table is drawn in code).
