@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import datetime as dt
-import json
 import os
 import subprocess
 import sys
@@ -46,80 +45,64 @@ def _pct(values: list[float], q: float) -> float | None:
     return values[min(len(values) - 1, int(q * len(values)))]
 
 
-def annotator_session(url: str, *, timeout: float = 30.0):
-    """One simulated annotator's HTTP client: its own cookie jar and keep-alive connection, the
-    Origin header a browser sends. aiohttp (C-accelerated parsing) keeps the load generator's own
-    CPU cost per request low, so more of the machine measures the server."""
-    import aiohttp
-
-    return aiohttp.ClientSession(base_url=url, headers={"Origin": url}, cookie_jar=aiohttp.CookieJar(unsafe=True),
-                                 timeout=aiohttp.ClientTimeout(total=timeout),
-                                 connector=aiohttp.TCPConnector(limit=1))
-
-
-async def _annotator(client, experiment: str, stop_at: float, result: LevelResult, rng_seed: int) -> None:
-    """Start a session, then lease, fetch the three images and answer until ``stop_at``."""
+async def _annotator(client: httpx.AsyncClient, experiment: str, stop_at: float, result: LevelResult,
+                     rng_seed: int) -> None:
     import random
 
-    import aiohttp
-
-    errors = (aiohttp.ClientError, asyncio.TimeoutError)
     rng = random.Random(rng_seed)
     try:
-        async with client.post("/api/v1/annotators") as response:
-            await response.read()
-            if response.status != 201:
-                result.error(f"session {response.status}")
-                return
-    except errors as exc:
+        response = await client.post("/api/v1/annotators")
+        if response.status_code != 201:
+            result.error(f"session {response.status_code}")
+            return
+    except httpx.HTTPError as exc:
         result.error(f"session {type(exc).__name__}")
         return
     while time.perf_counter() < stop_at:
         try:
             t0 = time.perf_counter()
-            async with client.get(f"/api/v1/experiments/{experiment}/queries/next") as got:
-                body = await got.read()
+            got = await client.get(f"/api/v1/experiments/{experiment}/queries/next")
             result.latency_ms["next"].append(1000 * (time.perf_counter() - t0))
-            if got.status == 204:
+            if got.status_code == 204:
                 await asyncio.sleep(0.2)
                 continue
-            if got.status != 200:
-                result.error(f"next {got.status}")
+            if got.status_code != 200:
+                result.error(f"next {got.status_code}")
                 await asyncio.sleep(0.1)
                 continue
-            query = json.loads(body)
+            query = got.json()
             result.leased.append(query["query_id"])
             for key in ("goal_image_url", "left_image_url", "right_image_url"):
                 t0 = time.perf_counter()
-                async with client.get(query[key]) as image:
-                    await image.read()
+                image = await client.get(query[key])
                 result.latency_ms["image"].append(1000 * (time.perf_counter() - t0))
-                if image.status != 200:
-                    result.error(f"image {image.status}")
+                if image.status_code != 200:
+                    result.error(f"image {image.status_code}")
             choice = rng.choice(["left", "right", "left", "right", "unknown"])
             t0 = time.perf_counter()
-            async with client.post(f"/api/v1/queries/{query['query_id']}/label",
-                                   json={"choice": choice, "response_ms": rng.randint(300, 3000)}) as posted:
-                answer = await posted.read()
+            posted = await client.post(f"/api/v1/queries/{query['query_id']}/label",
+                                       json={"choice": choice, "response_ms": rng.randint(300, 3000)})
             result.latency_ms["label"].append(1000 * (time.perf_counter() - t0))
-            if posted.status == 201:
+            if posted.status_code == 201:
                 result.labels += 1
-                result.label_ids.append(json.loads(answer)["label_id"])
+                result.label_ids.append(posted.json()["label_id"])
             else:
-                result.error(f"label {posted.status}")
-        except errors as exc:
+                result.error(f"label {posted.status_code}")
+        except httpx.HTTPError as exc:
             result.error(type(exc).__name__)
             await asyncio.sleep(0.1)
 
 
 async def run_level(url: str, experiment: str, concurrency: int, seconds: float) -> LevelResult:
     result = LevelResult(concurrency=concurrency, seconds=seconds)
-    clients = [annotator_session(url) for _ in range(concurrency)]
+    limits = httpx.Limits(max_connections=None, max_keepalive_connections=None)
+    clients = [httpx.AsyncClient(base_url=url, timeout=30.0, limits=limits, headers={"Origin": url})
+               for _ in range(concurrency)]
     stop_at = time.perf_counter() + seconds
     started = time.perf_counter()
     await asyncio.gather(*(_annotator(c, experiment, stop_at, result, i) for i, c in enumerate(clients)))
     result.seconds = time.perf_counter() - started
-    await asyncio.gather(*(c.close() for c in clients))
+    await asyncio.gather(*(c.aclose() for c in clients))
     return result
 
 
@@ -252,8 +235,7 @@ def _format(results, counts, *, workers, seconds, levels, machine) -> str:
         f"- command: `{cmd}`",
         f"- date: {dt.date.today().isoformat()}; machine: {machine}; uvicorn with {workers} worker process(es) + "
         "PostgreSQL + Redis + the load generator (one asyncio process), all on this machine",
-        "- one label = lease next query + 3 image GETs + the label POST (5 requests); each simulated annotator "
-        "is an aiohttp session with its own cookie and keep-alive connection",
+        "- one label = lease next query + 3 image GETs + the label POST (5 requests)",
         "",
         "| concurrent annotators | labels/s | requests/s | next p50 / p99 ms | image p50 / p99 ms | label p50 / p99 ms | errors |",
         "|---|---|---|---|---|---|---|",

@@ -11,7 +11,7 @@ import httpx
 import pytest
 
 from huge.broker import RedisBroker
-from huge.loadtest import LevelResult, _annotator, _seed, _wait_ready, annotator_session
+from huge.loadtest import LevelResult, _annotator, _seed, _wait_ready
 from tests.utils.live_server import prepare_service, start_serve
 from tests.utils.services import redis_or_fail
 
@@ -34,7 +34,7 @@ def test_labels_survive_a_server_restart_and_a_redis_flush():
         result = LevelResult(concurrency=20, seconds=12)
 
         async def annotators():
-            clients = [annotator_session(base, timeout=10.0) for _ in range(20)]
+            clients = [httpx.AsyncClient(base_url=base, timeout=10.0, headers={"Origin": base}) for _ in range(20)]
             stop_at = time.perf_counter() + 12
 
             async def keep_going(i):  # an annotator whose session died with the server starts a new one
@@ -43,7 +43,7 @@ def test_labels_survive_a_server_restart_and_a_redis_flush():
                     await asyncio.sleep(0.2)
 
             await asyncio.gather(*(keep_going(i) for i in range(20)))
-            await asyncio.gather(*(c.close() for c in clients))
+            await asyncio.gather(*(c.aclose() for c in clients))
 
         def faults():
             nonlocal server
