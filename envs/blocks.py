@@ -150,6 +150,8 @@ class PickPlaceEnv(gym.Env):
         share, urdf = ur5_urdf()
         self._call(pb.setAdditionalSearchPath, share)
         self._call(pb.setGravity, 0, 0, -9.81)
+        # the same placement settles the same way whatever happened before (pair order, no warm start)
+        self._call(pb.setPhysicsEngineParameter, deterministicOverlappingPairs=1, warmStartingFactor=0.0)
         table = self._call(pb.createCollisionShape, pb.GEOM_BOX, halfExtents=[BOUND, BOUND, 0.02])
         table_vis = self._call(pb.createVisualShape, pb.GEOM_BOX, halfExtents=[BOUND, BOUND, 0.02],
                                rgbaColor=[0.86, 0.80, 0.70, 1])

@@ -134,3 +134,28 @@ def test_the_expert_puts_a_wrong_object_down_where_nothing_is():
         if info["is_success"]:
             break
     assert info["is_success"]
+
+
+@pytest.mark.parametrize("name", sorted(ENVS))
+def test_a_run_does_not_depend_on_what_the_simulator_did_before(name):
+    """Same seed and actions give the same states in a fresh env and in one with a history (the
+    trainer's evaluation and a resumed run rely on this)."""
+    def run(env, warm_up):
+        rng = np.random.default_rng(1)
+        if warm_up:
+            env.reset(seed=9)
+            for _ in range(40):
+                env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+        rng = np.random.default_rng(2)
+        obs, _ = env.reset(seed=5)
+        states = []
+        for t in range(120):
+            action = env.expert_action(obs) if t % 3 else rng.uniform(-1, 1, 2).astype(np.float32)
+            obs, _, _, truncated, _ = env.step(action)
+            states.append(obs["observation"])
+            if truncated:
+                obs, _ = env.reset(seed=t)
+        env.close()
+        return np.array(states)
+
+    np.testing.assert_array_equal(run(ENVS[name](), False), run(ENVS[name](), True))
