@@ -25,14 +25,14 @@ its joint lookups.
 
 from __future__ import annotations
 
-import atexit
 import os
-import weakref
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+
+from envs.offscreen import OffscreenRenderer
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -128,7 +128,7 @@ class KitchenEnv(gym.Env):
         self.action_space = spaces.Discrete(NUM_ACTIONS)
         self._goal = self._task_goal()
         self._t = 0
-        self._renderer = None
+        self._renderer = OffscreenRenderer(self.model, self.image_size)
         self._camera = mujoco.MjvCamera()
         self._camera.lookat[:] = [-0.38, 0.42, 2.15]  # the three cabinets, the hand and the microwave in view
         self._camera.distance, self._camera.azimuth, self._camera.elevation = 2.35, 92.0, -24.0
@@ -167,9 +167,7 @@ class KitchenEnv(gym.Env):
         return self.render_state(self.state)
 
     def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        self._renderer.close()
 
     # ---- the HuGE extras ----------------------------------------------------------------------------
     @property
@@ -238,7 +236,7 @@ class KitchenEnv(gym.Env):
         saved = self.data.qpos.copy()
         try:
             self._set_qpos(np.asarray(state, np.float64)[9:])
-            renderer = self._get_renderer()
+            renderer = self._renderer.get()
             renderer.update_scene(self.data, camera=self._camera)
             return renderer.render().copy()
         finally:
@@ -321,12 +319,6 @@ class KitchenEnv(gym.Env):
         self.data.ctrl[:9] = self.data.qpos[:9]
         self.data.ctrl[7:9] = gripper_command(self.data.qpos[7:9])
 
-    def _get_renderer(self):
-        if self._renderer is None:
-            self._renderer = self._mj.Renderer(self.model, self.image_size, self.image_size)
-            atexit.register(_close_renderer, weakref.ref(self))
-        return self._renderer
-
     def _obs(self) -> dict[str, np.ndarray]:
         state = self.state
         return {"observation": state, "achieved_goal": state[:6].copy(), "desired_goal": self.goal}
@@ -335,11 +327,6 @@ class KitchenEnv(gym.Env):
         state = self.state
         return {"distance": self.goal_distance(state, self._goal), "is_success": self.is_success(state, self._goal)}
 
-
-def _close_renderer(ref) -> None:
-    env = ref()
-    if env is not None:
-        env.close()
 
 
 def gripper_command(fingers: np.ndarray) -> np.ndarray:

@@ -20,14 +20,14 @@ max(|puck - finger|, 0.05) - 0.05 + the puck-to-goal length along the waypoints 
 
 from __future__ import annotations
 
-import atexit
 import os
-import weakref
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+
+from envs.offscreen import OffscreenRenderer
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen on CPU; osmesa also works (libosmesa6)
 
@@ -183,7 +183,7 @@ class PusherWallsEnv(gym.Env):
         self.action_space = spaces.Discrete(len(ACTIONS))
         self._goal = self.goal_state(GOAL).astype(np.float64)
         self._t = 0
-        self._renderer = None
+        self._renderer = OffscreenRenderer(self.model, self.image_size)
         self._set_state(np.concatenate([START_FINGER, START_PUCK]))
 
     # ---- Gymnasium API ----------------------------------------------------------------------------
@@ -220,9 +220,7 @@ class PusherWallsEnv(gym.Env):
         return self.render_state(self.state, self._goal)
 
     def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        self._renderer.close()
 
     # ---- the HuGE extras ----------------------------------------------------------------------------
     @property
@@ -270,7 +268,7 @@ class PusherWallsEnv(gym.Env):
             goal = self._goal if goal is None else np.asarray(goal, dtype=np.float64)
             self.model.site_pos[self._goal_site][:2] = puck_target(goal)
             self._mj.mj_forward(self.model, self.data)
-            renderer = self._get_renderer()
+            renderer = self._renderer.get()
             renderer.update_scene(self.data, camera="top")
             return renderer.render().copy()
         finally:
@@ -280,12 +278,6 @@ class PusherWallsEnv(gym.Env):
             self._mj.mj_forward(self.model, self.data)
 
     # ---- internals ----------------------------------------------------------------------------------
-    def _get_renderer(self):
-        if self._renderer is None:
-            self._renderer = self._mj.Renderer(self.model, self.image_size, self.image_size)
-            atexit.register(_close_renderer, weakref.ref(self))  # before the GL library goes away
-        return self._renderer
-
     def _write_positions(self, state: np.ndarray) -> None:
         self.data.qpos[:] = [state[2], state[3], state[0], state[1]]
         self.data.qvel[:] = 0.0
@@ -304,8 +296,3 @@ class PusherWallsEnv(gym.Env):
         state = self.state
         return {"distance": self.goal_distance(state, self._goal), "is_success": self.is_success(state, self._goal)}
 
-
-def _close_renderer(ref) -> None:
-    env = ref()
-    if env is not None:
-        env.close()
