@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import datetime as dt
+import json
 import os
 import subprocess
 import sys
@@ -17,6 +18,7 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import aiohttp
 import httpx
 
 from huge.broker import RedisBroker
@@ -32,10 +34,56 @@ class LevelResult:
     errors: dict[str, int] = field(default_factory=dict)
     latency_ms: dict[str, list[float]] = field(default_factory=lambda: {"next": [], "image": [], "label": []})
     label_ids: list[str] = field(default_factory=list)
+    cpu_seconds: dict[str, float] = field(default_factory=dict)  # per component, over the level
     leased: list[str] = field(default_factory=list)  # query ids in the order they were handed out
 
     def error(self, kind: str) -> None:
         self.errors[kind] = self.errors.get(kind, 0) + 1
+
+
+def _process_table() -> dict[int, tuple[int, str, float]]:
+    """pid -> (parent pid, command name, CPU seconds used so far), from /proc (Linux)."""
+    ticks = os.sysconf("SC_CLK_TCK")
+    table = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                raw = f.read()
+        except OSError:  # the process ended
+            continue
+        name = raw[raw.index("(") + 1:raw.rindex(")")]
+        fields = raw[raw.rindex(")") + 2:].split()
+        table[int(entry)] = (int(fields[1]), name, (int(fields[11]) + int(fields[12])) / ticks)
+    return table
+
+
+def cpu_used(before: dict[int, tuple[int, str, float]], after: dict[int, tuple[int, str, float]],
+             server_pid: int) -> dict[str, float]:
+    """CPU seconds between two ``_process_table`` snapshots used by the server (uvicorn and its
+    workers), PostgreSQL, Redis and this process (the load generator). A process that ended in
+    between is not counted (PostgreSQL backends of closed connections)."""
+    children: dict[int, list[int]] = {}
+    for pid, (ppid, _, _) in after.items():
+        children.setdefault(ppid, []).append(pid)
+    server_pids, todo = set(), [server_pid]
+    while todo:
+        pid = todo.pop()
+        server_pids.add(pid)
+        todo += children.get(pid, [])
+    used = {"server": 0.0, "postgres": 0.0, "redis": 0.0, "load generator": 0.0}
+    for pid, (_, name, cpu) in after.items():
+        delta = cpu - before.get(pid, (0, "", 0.0))[2]
+        if pid in server_pids:
+            used["server"] += delta
+        elif pid == os.getpid():
+            used["load generator"] += delta
+        elif name.startswith("postgres"):
+            used["postgres"] += delta
+        elif name.startswith("redis-server"):
+            used["redis"] += delta
+    return used
 
 
 def _pct(values: list[float], q: float) -> float | None:
@@ -45,64 +93,80 @@ def _pct(values: list[float], q: float) -> float | None:
     return values[min(len(values) - 1, int(q * len(values)))]
 
 
-async def _annotator(client: httpx.AsyncClient, experiment: str, stop_at: float, result: LevelResult,
-                     rng_seed: int) -> None:
+class _Client:
+    """One simulated annotator's HTTP: a shared aiohttp session (one keep-alive pool for all of
+    them, cheaper per request than a client each) and this annotator's own cookie, sent by hand."""
+
+    def __init__(self, http: aiohttp.ClientSession, url: str):
+        self.http, self.url = http, url
+        self.headers = {"Origin": url}
+
+    async def request(self, method: str, path: str, **kwargs) -> tuple[int, bytes]:
+        async with self.http.request(method, self.url + path, headers=self.headers, **kwargs) as response:
+            body = await response.read()
+            cookie = response.cookies.get("huge_annotator")
+            if cookie is not None:
+                self.headers = {**self.headers, "Cookie": f"huge_annotator={cookie.value}"}
+            return response.status, body
+
+
+async def _annotator(client: _Client, experiment: str, stop_at: float, result: LevelResult, rng_seed: int) -> None:
     import random
 
     rng = random.Random(rng_seed)
     try:
-        response = await client.post("/api/v1/annotators")
-        if response.status_code != 201:
-            result.error(f"session {response.status_code}")
+        status, _ = await client.request("POST", "/api/v1/annotators")
+        if status != 201:
+            result.error(f"session {status}")
             return
-    except httpx.HTTPError as exc:
+    except (aiohttp.ClientError, TimeoutError) as exc:
         result.error(f"session {type(exc).__name__}")
         return
     while time.perf_counter() < stop_at:
         try:
             t0 = time.perf_counter()
-            got = await client.get(f"/api/v1/experiments/{experiment}/queries/next")
+            status, body = await client.request("GET", f"/api/v1/experiments/{experiment}/queries/next")
             result.latency_ms["next"].append(1000 * (time.perf_counter() - t0))
-            if got.status_code == 204:
+            if status == 204:
                 await asyncio.sleep(0.2)
                 continue
-            if got.status_code != 200:
-                result.error(f"next {got.status_code}")
+            if status != 200:
+                result.error(f"next {status}")
                 await asyncio.sleep(0.1)
                 continue
-            query = got.json()
+            query = json.loads(body)
             result.leased.append(query["query_id"])
             for key in ("goal_image_url", "left_image_url", "right_image_url"):
                 t0 = time.perf_counter()
-                image = await client.get(query[key])
+                status, _ = await client.request("GET", query[key])
                 result.latency_ms["image"].append(1000 * (time.perf_counter() - t0))
-                if image.status_code != 200:
-                    result.error(f"image {image.status_code}")
+                if status != 200:
+                    result.error(f"image {status}")
             choice = rng.choice(["left", "right", "left", "right", "unknown"])
             t0 = time.perf_counter()
-            posted = await client.post(f"/api/v1/queries/{query['query_id']}/label",
-                                       json={"choice": choice, "response_ms": rng.randint(300, 3000)})
+            status, body = await client.request("POST", f"/api/v1/queries/{query['query_id']}/label",
+                                                json={"choice": choice, "response_ms": rng.randint(300, 3000)})
             result.latency_ms["label"].append(1000 * (time.perf_counter() - t0))
-            if posted.status_code == 201:
+            if status == 201:
                 result.labels += 1
-                result.label_ids.append(posted.json()["label_id"])
+                result.label_ids.append(json.loads(body)["label_id"])
             else:
-                result.error(f"label {posted.status_code}")
-        except httpx.HTTPError as exc:
+                result.error(f"label {status}")
+        except (aiohttp.ClientError, TimeoutError) as exc:
             result.error(type(exc).__name__)
             await asyncio.sleep(0.1)
 
 
 async def run_level(url: str, experiment: str, concurrency: int, seconds: float) -> LevelResult:
     result = LevelResult(concurrency=concurrency, seconds=seconds)
-    limits = httpx.Limits(max_connections=None, max_keepalive_connections=None)
-    clients = [httpx.AsyncClient(base_url=url, timeout=30.0, limits=limits, headers={"Origin": url})
-               for _ in range(concurrency)]
-    stop_at = time.perf_counter() + seconds
-    started = time.perf_counter()
-    await asyncio.gather(*(_annotator(c, experiment, stop_at, result, i) for i, c in enumerate(clients)))
-    result.seconds = time.perf_counter() - started
-    await asyncio.gather(*(c.aclose() for c in clients))
+    connector = aiohttp.TCPConnector(limit=concurrency, limit_per_host=concurrency)
+    async with aiohttp.ClientSession(connector=connector, cookie_jar=aiohttp.DummyCookieJar(),
+                                     timeout=aiohttp.ClientTimeout(total=30)) as http:
+        stop_at = time.perf_counter() + seconds
+        started = time.perf_counter()
+        await asyncio.gather(*(_annotator(_Client(http, url), experiment, stop_at, result, i)
+                               for i in range(concurrency)))
+        result.seconds = time.perf_counter() - started
     return result
 
 
@@ -181,11 +245,14 @@ def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: i
         for level in levels:
             _seed(broker, experiment, max(2000, int(level * seconds * 1.5)), png)
             console.print(f"  {level} concurrent annotators for {seconds:.0f} s ...")
+            before = _process_table()
             result = asyncio.run(run_level(url, experiment, level, seconds))
+            result.cpu_seconds = cpu_used(before, _process_table(), server.pid)
             results.append(result)
             lat = {k: _pct(v, .99) or 0.0 for k, v in result.latency_ms.items()}
             console.print(f"    {result.labels / result.seconds:.0f} labels/s, p99 next {lat['next']:.0f} ms, "
                           f"image {lat['image']:.0f} ms, label {lat['label']:.0f} ms, errors {result.errors or 0}")
+            console.print("    CPU ms per label: " + _cpu_per_label(result))
         time.sleep(3)  # let the outbox flush anything a failed publish left behind
         counts = _count_check(database_url, broker, prefix, experiment, results)
     finally:
@@ -214,8 +281,6 @@ def _count_check(database_url: str, broker: RedisBroker, prefix: str, experiment
         rows = [r[0] for r in conn.execute(text("SELECT id FROM labels"))]
     engine.dispose()
     stream = broker.redis.xrange(label_stream(prefix, experiment))
-    import json
-
     events = [json.loads(fields[b"label"])["label_id"] for _, fields in stream]
     created_set = set(created)
     return {
@@ -225,6 +290,12 @@ def _count_check(database_url: str, broker: RedisBroker, prefix: str, experiment
         "stream_events": len(events), "stream_matching": len(created_set & set(events)),
         "stream_duplicates": len(events) - len(set(events)),
     }
+
+
+def _cpu_per_label(result: LevelResult) -> str:
+    if not result.labels:
+        return "-"
+    return ", ".join(f"{k} {1000 * v / result.labels:.1f}" for k, v in result.cpu_seconds.items())
 
 
 def _format(results, counts, *, workers, seconds, levels, machine) -> str:
@@ -237,8 +308,9 @@ def _format(results, counts, *, workers, seconds, levels, machine) -> str:
         "PostgreSQL + Redis + the load generator (one asyncio process), all on this machine",
         "- one label = lease next query + 3 image GETs + the label POST (5 requests)",
         "",
-        "| concurrent annotators | labels/s | requests/s | next p50 / p99 ms | image p50 / p99 ms | label p50 / p99 ms | errors |",
-        "|---|---|---|---|---|---|---|",
+        "| concurrent annotators | labels/s | requests/s | next p50 / p99 ms | image p50 / p99 ms | label p50 / p99 ms | errors "
+        "| CPU ms per label |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         lat = r.latency_ms
@@ -249,7 +321,7 @@ def _format(results, counts, *, workers, seconds, levels, machine) -> str:
 
         errors = ", ".join(f"{k}: {v}" for k, v in sorted(r.errors.items())) or "0"
         lines.append(f"| {r.concurrency} | {r.labels / r.seconds:.0f} | {reqs:.0f} | {pp('next')} | {pp('image')} "
-                     f"| {pp('label')} | {errors} |")
+                     f"| {pp('label')} | {errors} | {_cpu_per_label(r)} |")
     c = counts
     ok = (c["sql_rows_matching"] == c["unique_201"] == c["responses_201"] == c["stream_matching"]
           and c["sql_duplicates"] == 0 and c["stream_duplicates"] == 0 and c["sql_rows"] == c["responses_201"])

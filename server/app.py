@@ -13,6 +13,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from huge.broker import Broker, InProcessBroker, RedisBroker
 from server import db, services
+from server.deps import Db
 from server.routes import admin, annotators, dashboard, experiments, health, pages, queries
 from server.security import CookieSigner, RateLimiter
 from server.settings import Settings, get_settings
@@ -96,10 +97,19 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
     engine = db.make_engine(settings.database_url)
     sessions = db.session_factory(engine)
     broker = broker or make_broker(settings)
+    marks = services.PublishedMarks()
     stop = threading.Event()
 
-    def flush_outbox() -> None:  # labels whose publish failed go out once the broker is back
+    def mark_published() -> None:
+        try:
+            with sessions() as session:
+                services.flush_marks(session, marks)
+        except Exception:  # noqa: BLE001 - SQL down: the marks wait for the next round
+            log.debug("marking published labels failed", exc_info=True)
+
+    def flush_outbox() -> None:  # published labels get their mark; failed publishes go out again
         while not stop.wait(settings.outbox_interval_seconds):
+            mark_published()
             try:
                 with sessions() as session:
                     sent = services.publish_pending(session, broker)
@@ -114,12 +124,16 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
         worker.start()
         yield
         stop.set()
+        worker.join(timeout=10)
+        mark_published()
         engine.dispose()
 
     app = FastAPI(title="HuGE Crowd", version="0.1.0", lifespan=lifespan,
                   description="Crowdsourced state comparisons for HuGE (annotator, trainer and admin APIs).")
     app.state.settings = settings
     app.state.sessions = sessions
+    app.state.db = Db(sessions)
+    app.state.marks = marks
     app.state.broker = broker
     app.state.signer = CookieSigner(settings.secret_key)
     app.state.annotator_limiter = RateLimiter(settings.rate_limit_per_annotator)

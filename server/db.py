@@ -22,8 +22,11 @@ def make_engine(url: str) -> Engine:
             cursor.close()
 
         return engine
-    # as many connections as the threadpool has threads (40), so no request waits for one
-    return create_engine(url, pool_size=20, max_overflow=20, pool_pre_ping=True)
+    # as many connections as the threadpool has threads (40), so no request waits for one. No
+    # pre-ping: it was a round trip on every checkout (each request checks out once); after a
+    # PostgreSQL restart the first statement on a stale connection fails, SQLAlchemy then
+    # invalidates the whole pool, and only the requests in flight at that moment get a 500.
+    return create_engine(url, pool_size=20, max_overflow=20, pool_recycle=3600)
 
 
 def session_factory(engine: Engine) -> sessionmaker:

@@ -1,32 +1,56 @@
-"""FastAPI dependencies; the ``Annotated`` aliases say what a route needs."""
+"""FastAPI dependencies; the ``Annotated`` aliases say what a route needs.
+
+The cheap ones (settings, broker, cookie checks) are ``async def`` so FastAPI calls them on the event
+loop instead of sending each to the threadpool. Database work goes through ``Db.run``: one threadpool
+call per request that opens a session, does the work and closes it, so a request never holds a
+pooled connection while it waits for a thread (with a generator dependency the session is closed in
+a later threadpool call, and under load every thread could wait for a connection that only a queued
+close would return: a deadlock until the pool's 30 s timeout)."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from typing import Annotated
+from collections.abc import Callable
+from typing import Annotated, TypeVar
 
 from fastapi import Depends, HTTPException, Request
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import sessionmaker
+from starlette.concurrency import run_in_threadpool
 
 from huge.broker import Broker
 from server.security import ADMIN_COOKIE, ANNOTATOR_COOKIE, token_matches
 from server.settings import Settings
 
+T = TypeVar("T")
 
-def get_settings_dep(request: Request) -> Settings:
+
+class Db:
+    """Runs one unit of database work in the threadpool, in a session of its own."""
+
+    def __init__(self, sessions: sessionmaker):
+        self.sessions = sessions
+
+    async def run(self, work: Callable[..., T], /, **kwargs) -> T:
+        """``work(session, **kwargs)`` in a worker thread; the session is closed before it returns."""
+        def unit() -> T:
+            with self.sessions() as session:
+                return work(session, **kwargs)
+
+        return await run_in_threadpool(unit)
+
+
+async def get_db(request: Request) -> Db:
+    return request.app.state.db
+
+
+async def get_settings_dep(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_session(request: Request) -> Iterator[Session]:
-    with request.app.state.sessions() as session:
-        yield session
-
-
-def get_broker(request: Request) -> Broker:
+async def get_broker(request: Request) -> Broker:
     return request.app.state.broker
 
 
-def current_annotator(request: Request) -> str:
+async def current_annotator(request: Request) -> str:
     annotator_id = request.app.state.signer.annotator_id(request.cookies.get(ANNOTATOR_COOKIE))
     if annotator_id is None:
         raise HTTPException(401, "no valid annotator session; start one with POST /api/v1/annotators")
@@ -36,7 +60,7 @@ def current_annotator(request: Request) -> str:
     return annotator_id
 
 
-def require_admin(request: Request) -> None:
+async def require_admin(request: Request) -> None:
     settings: Settings = request.app.state.settings
     header = request.headers.get("authorization")
     if header is not None:
@@ -49,18 +73,18 @@ def require_admin(request: Request) -> None:
     raise HTTPException(401, "admin only: send Authorization: Bearer <HUGE_ADMIN_TOKEN>")
 
 
-def require_trainer(request: Request) -> None:
+async def require_trainer(request: Request) -> None:
     """The label backfill: the trainer token (HUGE_TRAINER_TOKEN) or anything the admin may use."""
     settings: Settings = request.app.state.settings
     header = request.headers.get("authorization") or ""
     scheme, _, token = header.partition(" ")
     if settings.trainer_token and scheme.lower() == "bearer" and token_matches(token, settings.trainer_token):
         return
-    require_admin(request)
+    await require_admin(request)
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
-SessionDep = Annotated[Session, Depends(get_session)]
+DbDep = Annotated[Db, Depends(get_db)]
 BrokerDep = Annotated[Broker, Depends(get_broker)]
 AnnotatorDep = Annotated[str, Depends(current_annotator)]
 AdminDep = Annotated[None, Depends(require_admin)]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -145,14 +146,15 @@ _seen: dict[str, float] = {}
 
 
 def lease_next(session: Session, broker: Broker, *, experiment: Experiment | ExperimentRef,
-               annotator_id: str) -> Lease | None:
-    """Lease the next query to this annotator; its states go to SQL when first served.
+               annotator_id: str) -> tuple[Lease, int] | None:
+    """Lease the next query to this annotator; its states go to SQL when first served. Returns the
+    lease and how many labels this annotator has given (for the progress count).
 
-    One upsert (the query row on its first serving, the lease fields every time) and, at most every
-    30 s per annotator, the annotator's last_seen_at. The commit need not wait for the WAL flush:
-    a lease lost in a crash only means the query is offered again (the broker holds the lease); a
-    query row lost that way makes its answer a 404 until it is served again (and any later durable
-    commit, such as a label's, flushes the earlier WAL with it)."""
+    One transaction: an upsert (the query row on its first serving, the lease fields every time),
+    the annotator's label count, and at most every 30 s the annotator's last_seen_at. The commit
+    need not wait for the WAL flush: a lease lost in a crash only means the query is offered again
+    (the broker holds the lease); a query row lost that way makes its answer a 404 until it is
+    served again (and any later durable commit, such as a label's, flushes the earlier WAL too)."""
     leased = broker.lease_query(experiment.name, annotator_id)
     if leased is None:
         return None
@@ -170,10 +172,18 @@ def lease_next(session: Session, broker: Broker, *, experiment: Experiment | Exp
     seen = monotonic - _seen.get(annotator_id, -1e9) >= SEEN_EVERY_SECONDS
     if seen:
         session.execute(update(Annotator).where(Annotator.id == annotator_id).values(last_seen_at=stamp))
+    done = labels_done(session, annotator_id=annotator_id)
     session.commit()
     if seen:
         _seen[annotator_id] = monotonic
-    return Lease(q.query_id, expires)
+    return Lease(q.query_id, expires), done
+
+
+def serve_next(session: Session, broker: Broker, *, experiment: str,
+               annotator_id: str) -> tuple[Lease, int] | None:
+    """The next-query request's database work: the experiment (cached), then the lease."""
+    return lease_next(session, broker, experiment=experiment_ref(session, broker, name=experiment),
+                      annotator_id=annotator_id)
 
 
 def _insert_for(session: Session) -> Any:
@@ -190,10 +200,53 @@ def _relaxed_commit(session: Session) -> None:
         session.execute(text("SET LOCAL synchronous_commit TO OFF"))
 
 
+class PublishedMarks:
+    """Labels published since the last flush, whose published_at is still NULL in SQL.
+
+    Marking each label in its own transaction cost three round trips per label; instead the
+    server's outbox thread marks them all in one UPDATE every couple of seconds (``flush_marks``).
+    A mark lost in a crash only means the outbox publishes that label once more after its grace
+    period (readers dedupe by label id)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._seqs: list[int] = []
+
+    def add(self, seq: int) -> None:
+        with self._lock:
+            self._seqs.append(seq)
+
+    def take(self) -> list[int]:
+        with self._lock:
+            seqs, self._seqs = self._seqs, []
+        return seqs
+
+    def put_back(self, seqs: list[int]) -> None:
+        with self._lock:
+            self._seqs[:0] = seqs
+
+
+def flush_marks(session: Session, marks: PublishedMarks) -> int:
+    """Set published_at on every label published since the last flush (one relaxed transaction)."""
+    seqs = marks.take()
+    if not seqs:
+        return 0
+    try:
+        _relaxed_commit(session)
+        session.execute(update(Label).where(Label.seq.in_(seqs), Label.published_at.is_(None))
+                        .values(published_at=now()))
+        session.commit()
+    except Exception:
+        marks.put_back(seqs)
+        raise
+    return len(seqs)
+
+
 def record_label(session: Session, broker: Broker, *, query_id: str, annotator_id: str, choice: Choice,
-                 response_ms: int | None) -> Label:
+                 response_ms: int | None, marks: PublishedMarks | None = None) -> Label:
     """Commit the label to SQL first (the source of truth), then publish it; a failed publish is
-    retried later by ``publish_pending`` (the rows with published_at NULL are the outbox).
+    retried later by ``publish_pending`` (the rows with published_at NULL are the outbox). With
+    ``marks`` the published_at mark is left to ``flush_marks``, else it is written here.
 
     The success path is one read of the query's lease, the insert and its (durable) commit; a
     second answer by the same annotator fails on the unique (query, annotator) constraint: 409."""
@@ -223,10 +276,13 @@ def record_label(session: Session, broker: Broker, *, query_id: str, annotator_i
         except Exception:  # noqa: BLE001 - at worst the query is offered again and gets a 2nd label
             log.warning("completing query %s in the broker failed", query_id, exc_info=True)
     try:
-        _publish(session, broker, label, experiment_name)
+        _publish(session, broker, label, experiment_name, mark=marks is None)
     except Exception:  # noqa: BLE001 - the label is safe in SQL; the outbox retries the publish
         session.rollback()
         log.warning("publishing label %s failed; it stays in the outbox", label.id, exc_info=True)
+        return label
+    if marks is not None:
+        marks.add(label.seq)
     return label
 
 
@@ -235,12 +291,16 @@ def _unique_violation(exc: IntegrityError) -> bool:
     return getattr(exc.orig, "sqlstate", None) == "23505" or "UNIQUE constraint failed" in str(exc.orig)
 
 
-def _publish(session: Session, broker: Broker, label: Label, experiment: str, *, commit: bool = True) -> None:
+def _publish(session: Session, broker: Broker, label: Label, experiment: str, *, commit: bool = True,
+             mark: bool = True) -> None:
+    """Publish one label; ``mark`` writes its published_at (in the caller's transaction unless
+    ``commit``). Losing the mark in a crash only means one more publish (readers dedupe), so it
+    need not wait for the WAL flush that the label row itself waited for."""
     broker.publish_label(experiment, LabelPublic(label_id=label.id, query_id=label.query_id,
                                                  choice=Choice(label.choice), response_ms=label.response_ms,
                                                  annotator_id=label.annotator_id, created_at=_aware(label.created_at)))
-    # losing this mark in a crash only means one more publish (readers dedupe), so it need not
-    # wait for the WAL flush that the label row itself waited for
+    if not mark:
+        return
     if commit:
         _relaxed_commit(session)
     session.execute(update(Label).where(Label.seq == label.seq).values(published_at=now()))

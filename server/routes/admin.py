@@ -9,10 +9,12 @@ from pathlib import Path
 
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import Response
+from sqlalchemy.orm import Session
 
+from huge.broker import Broker
 from huge.wire import Choice
 from server import services, stats
-from server.deps import AdminDep, BrokerDep, SessionDep
+from server.deps import AdminDep, BrokerDep, DbDep
 from server.models import Query
 from server.schemas import AdminQueryPublic, ErrorPublic
 
@@ -21,8 +23,12 @@ router = APIRouter(prefix="/api/v1/admin", tags=["admin"])
 
 @router.get("/queries/{query_id}", response_model=AdminQueryPublic,
             responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 404: {"model": ErrorPublic}})
-def admin_query(query_id: str, _: AdminDep, session: SessionDep) -> AdminQueryPublic:
+async def admin_query(query_id: str, _: AdminDep, db: DbDep) -> AdminQueryPublic:
     """A served query's states and goal (and the oracle's answer when the trainer supplied one)."""
+    return await db.run(_admin_query, query_id=query_id)
+
+
+def _admin_query(session: Session, *, query_id: str) -> AdminQueryPublic:
     query = session.get(Query, query_id)
     if query is None:
         raise services.NotFound(f"no query {query_id!r} (queries reach SQL when first served)")
@@ -32,15 +38,15 @@ def admin_query(query_id: str, _: AdminDep, session: SessionDep) -> AdminQueryPu
 
 
 @router.get("/stats", responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}})
-def admin_stats(_: AdminDep, session: SessionDep, broker: BrokerDep) -> dict:
+async def admin_stats(_: AdminDep, db: DbDep, broker: BrokerDep) -> dict:
     """Labels per experiment / hour / choice, annotators total and active now, per-annotator quality."""
-    return stats.dashboard_stats(session, broker)
+    return await db.run(stats.dashboard_stats, broker=broker)
 
 
 @router.get("/demographics", responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}})
-def admin_demographics(_: AdminDep, session: SessionDep) -> dict:
+async def admin_demographics(_: AdminDep, db: DbDep) -> dict:
     """Counts and percentages per demographics field (the paper's tables)."""
-    return stats.demographics_tables(session)
+    return await db.run(stats.demographics_tables)
 
 
 EXPORT_COLUMNS = ["label_id", "query_id", "annotator_id", "choice", "response_ms", "created_at", "oracle_choice",
@@ -50,11 +56,11 @@ EXPORT_COLUMNS = ["label_id", "query_id", "annotator_id", "choice", "response_ms
 @router.get("/experiments/{experiment}/labels.{fmt}", response_class=Response,
             responses={200: {"content": {"text/csv": {}, "application/x-ndjson": {}}},
                        401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 404: {"model": ErrorPublic}})
-def export_labels(experiment: str, fmt: str, _: AdminDep, session: SessionDep, broker: BrokerDep) -> Response:
+async def export_labels(experiment: str, fmt: str, _: AdminDep, db: DbDep, broker: BrokerDep) -> Response:
     """Every label of an experiment with its query's states, as CSV or JSONL."""
     if fmt not in ("csv", "jsonl"):
         raise HTTPException(404, "export formats are labels.csv and labels.jsonl")
-    rows = stats.export_rows(session, experiment=services.get_experiment(session, broker, name=experiment))
+    rows = await db.run(_export_rows, broker=broker, experiment=experiment)
     headers = {"Content-Disposition": f'attachment; filename="{experiment}-labels.{fmt}"'}
     if fmt == "jsonl":
         return Response("".join(json.dumps(r) + "\n" for r in rows), media_type="application/x-ndjson",
@@ -65,6 +71,10 @@ def export_labels(experiment: str, fmt: str, _: AdminDep, session: SessionDep, b
     for r in rows:
         writer.writerow({k: json.dumps(v) if isinstance(v, list) else v for k, v in r.items()})
     return Response(out.getvalue(), media_type="text/csv", headers=headers)
+
+
+def _export_rows(session: Session, broker: Broker, *, experiment: str) -> list[dict]:
+    return stats.export_rows(session, experiment=services.get_experiment(session, broker, name=experiment))
 
 
 @router.get("/run/{name}.png", response_class=Response,

@@ -5,10 +5,12 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Query
+from sqlalchemy.orm import Session
 
+from huge.broker import Broker
 from huge.wire import Choice
 from server import services
-from server.deps import BrokerDep, SessionDep, TrainerDep
+from server.deps import BrokerDep, DbDep, TrainerDep
 from server.routes.queries import Slug
 from server.schemas import (
     ErrorPublic,
@@ -22,8 +24,12 @@ router = APIRouter(prefix="/api/v1/experiments", tags=["experiments"])
 
 
 @router.get("", response_model=ExperimentsPublic)
-def list_experiments(session: SessionDep, broker: BrokerDep) -> ExperimentsPublic:
+async def list_experiments(db: DbDep, broker: BrokerDep) -> ExperimentsPublic:
     """Active experiments with their queue depth."""
+    return await db.run(_experiments, broker=broker)
+
+
+def _experiments(session: Session, broker: Broker) -> ExperimentsPublic:
     data = [ExperimentPublic(name=e.name, env=e.env, queue_depth=broker.queue_depth(e.name))
             for e in services.active_experiments(session, broker)]
     return ExperimentsPublic(data=data, count=len(data))
@@ -31,11 +37,15 @@ def list_experiments(session: SessionDep, broker: BrokerDep) -> ExperimentsPubli
 
 @router.get("/{experiment}/labels", response_model=LabelsPublic,
             responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 404: {"model": ErrorPublic}})
-def backfill_labels(experiment: Slug, _: TrainerDep, session: SessionDep, broker: BrokerDep,
-                    after: Annotated[int, Query(ge=0)] = 0,
-                    limit: Annotated[int, Query(ge=1, le=5000)] = 1000) -> LabelsPublic:
+async def backfill_labels(experiment: Slug, _: TrainerDep, db: DbDep, broker: BrokerDep,
+                          after: Annotated[int, Query(ge=0)] = 0,
+                          limit: Annotated[int, Query(ge=1, le=5000)] = 1000) -> LabelsPublic:
     """Labels with sequence number > after, oldest first, each with its query's states and goal:
     the trainer's backfill after a restart or a broker outage (admin or trainer token)."""
+    return await db.run(_backfill, broker=broker, experiment=experiment, after=after, limit=limit)
+
+
+def _backfill(session: Session, broker: Broker, *, experiment: str, after: int, limit: int) -> LabelsPublic:
     exp = services.get_experiment(session, broker, name=experiment)
     rows = services.labels_after(session, experiment=exp, after=after, limit=limit)
     data = [LabelRecord(seq=label.seq, label_id=label.id, query_id=label.query_id, annotator_id=label.annotator_id,

@@ -5,6 +5,7 @@ import time
 from sqlalchemy import func, select
 
 from huge.wire import Choice
+from server import services
 from server.models import Annotator, Label
 from server.security import ANNOTATOR_COOKIE
 
@@ -46,7 +47,11 @@ def test_a_full_labelling_round_trip(service):
     label_id = posted.json()["label_id"]
     with service.app.state.sessions() as session:
         row = session.scalar(select(Label).where(Label.id == label_id))
-        assert row.choice == "right" and row.response_ms == 1234 and row.published_at is not None
+        assert row.choice == "right" and row.response_ms == 1234
+        # published: the outbox thread marks it within a couple of seconds (here: at once)
+        assert services.flush_marks(session, service.app.state.marks) == 1
+        session.refresh(row)
+        assert row.published_at is not None
     events = service.broker.read_labels("exp-a", "trainer")
     assert [(e.label.label_id, e.label.choice) for e in events] == [(label_id, Choice.RIGHT)]
     assert annotator.get("/api/v1/experiments/exp-a/queries/next").status_code == 204
