@@ -85,6 +85,20 @@ class Broker(ABC):
 
 
 # ==================================================================================================
+# Leasing in one round trip: a query whose lease ran out (idle in the group's pending list for
+# longer than the lease) is claimed first, else the next one never delivered. Entries deleted
+# meanwhile come back from XAUTOCLAIM as nil (Redis 6.2) or not at all (7+).
+_LEASE_SCRIPT = """
+local claimed = redis.call('XAUTOCLAIM', KEYS[1], ARGV[1], ARGV[2], ARGV[3], '0-0', 'COUNT', 1)
+for _, entry in ipairs(claimed[2]) do
+    if entry and entry[2] then return entry end
+end
+local reply = redis.call('XREADGROUP', 'GROUP', ARGV[1], ARGV[2], 'COUNT', 1, 'STREAMS', KEYS[1], '>')
+if reply and reply[1][2][1] then return reply[1][2][1] end
+return false
+"""
+
+
 class RedisBroker(Broker):
     def __init__(self, url: str, *, prefix: str = "huge", **kwargs: Any) -> None:
         super().__init__(**kwargs)
@@ -93,6 +107,7 @@ class RedisBroker(Broker):
         self.redis: Any = redis.Redis.from_url(url, decode_responses=False)  # redis-py types are sync|async unions
         self.prefix = prefix
         self._groups: set[tuple[str, str]] = set()
+        self._lease_script = self.redis.register_script(_LEASE_SCRIPT)
 
     def _group(self, stream: str, group: str) -> None:
         if (stream, group) in self._groups:
@@ -142,16 +157,11 @@ class RedisBroker(Broker):
         return self._grouped(stream, keys.QUERY_GROUP, lambda: self._lease(stream, consumer))
 
     def _lease(self, stream: str, consumer: str) -> LeasedQuery | None:
-        # a lease that ran out returns to the pool: claim it first
-        _, claimed, *_ = self.redis.xautoclaim(stream, keys.QUERY_GROUP, consumer,
-                                               min_idle_time=int(self.lease_seconds * 1000), start_id="0-0", count=1)
-        entries = [e for e in claimed if e and e[1]]
-        if not entries:
-            reply = self.redis.xreadgroup(keys.QUERY_GROUP, consumer, {stream: ">"}, count=1)
-            entries = reply[0][1] if reply else []
-        if not entries:
+        entry = self._lease_script(keys=[stream], args=[keys.QUERY_GROUP, consumer, int(self.lease_seconds * 1000)])
+        if not entry:
             return None
-        entry_id, fields = entries[0]
+        entry_id, fields = entry
+        fields = dict(zip(fields[::2], fields[1::2], strict=True))
         return LeasedQuery(entry_id.decode(), QueryCreate.model_validate_json(fields[b"query"]))
 
     def complete_query(self, experiment: str, entry_id: str) -> None:

@@ -13,7 +13,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from huge.broker import Broker, InProcessBroker, RedisBroker
 from server import db, services
-from server.deps import Db
+from server.deps import Db, Server
 from server.routes import admin, annotators, dashboard, experiments, health, pages, queries
 from server.security import CookieSigner, RateLimiter
 from server.settings import Settings, get_settings
@@ -31,7 +31,7 @@ class BodyLimit:
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
-        length = dict(scope["headers"]).get(b"content-length")
+        length = next((value for name, value in scope["headers"] if name == b"content-length"), None)
         if length is not None and int(length) > self.max_bytes:
             return await _reject(send, 413, f"request body over {self.max_bytes} bytes")
         seen = 0
@@ -94,7 +94,7 @@ def make_broker(settings: Settings) -> Broker:
 
 def create_app(settings: Settings | None = None, *, broker: Broker | None = None) -> FastAPI:
     settings = settings or get_settings()
-    engine = db.make_engine(settings.database_url)
+    engine = db.make_engine(settings.database_url, pool_size=settings.db_threads + 1)  # + the outbox thread
     sessions = db.session_factory(engine)
     broker = broker or make_broker(settings)
     marks = services.PublishedMarks()
@@ -132,8 +132,7 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
                   description="Crowdsourced state comparisons for HuGE (annotator, trainer and admin APIs).")
     app.state.settings = settings
     app.state.sessions = sessions
-    app.state.db = Db(sessions)
-    app.state.marks = marks
+    app.state.server = Server(settings=settings, db=Db(sessions, threads=settings.db_threads), broker=broker, marks=marks)
     app.state.broker = broker
     app.state.signer = CookieSigner(settings.secret_key)
     app.state.annotator_limiter = RateLimiter(settings.rate_limit_per_annotator)

@@ -10,7 +10,7 @@ from sqlalchemy.orm import sessionmaker
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def make_engine(url: str) -> Engine:
+def make_engine(url: str, *, pool_size: int = 40) -> Engine:
     if url.startswith("sqlite"):
         engine = create_engine(url, connect_args={"check_same_thread": False})
 
@@ -22,11 +22,11 @@ def make_engine(url: str) -> Engine:
             cursor.close()
 
         return engine
-    # as many connections as the threadpool has threads (40), so no request waits for one. No
+    # as many connections as the server has SQL threads, so no request waits for one. No
     # pre-ping: it was a round trip on every checkout (each request checks out once); after a
     # PostgreSQL restart the first statement on a stale connection fails, SQLAlchemy then
     # invalidates the whole pool, and only the requests in flight at that moment get a 500.
-    return create_engine(url, pool_size=20, max_overflow=20, pool_recycle=3600)
+    return create_engine(url, pool_size=pool_size, max_overflow=0, pool_recycle=3600)
 
 
 def session_factory(engine: Engine) -> sessionmaker:

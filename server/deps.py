@@ -10,24 +10,29 @@ close would return: a deadlock until the pool's 30 s timeout)."""
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Annotated, TypeVar
 
+import anyio
+import anyio.to_thread
 from fastapi import Depends, HTTPException, Request
 from sqlalchemy.orm import sessionmaker
-from starlette.concurrency import run_in_threadpool
 
 from huge.broker import Broker
 from server.security import ADMIN_COOKIE, ANNOTATOR_COOKIE, token_matches
+from server.services import PublishedMarks
 from server.settings import Settings
 
 T = TypeVar("T")
 
 
 class Db:
-    """Runs one unit of database work in the threadpool, in a session of its own."""
+    """Runs one unit of database work in a worker thread, in a session of its own; at most
+    ``threads`` at once (the engine's pool has as many connections)."""
 
-    def __init__(self, sessions: sessionmaker):
+    def __init__(self, sessions: sessionmaker, *, threads: int):
         self.sessions = sessions
+        self.limiter = anyio.CapacityLimiter(threads)
 
     async def run(self, work: Callable[..., T], /, **kwargs) -> T:
         """``work(session, **kwargs)`` in a worker thread; the session is closed before it returns."""
@@ -35,19 +40,21 @@ class Db:
             with self.sessions() as session:
                 return work(session, **kwargs)
 
-        return await run_in_threadpool(unit)
+        return await anyio.to_thread.run_sync(unit, limiter=self.limiter)
 
 
-async def get_db(request: Request) -> Db:
-    return request.app.state.db
+@dataclass(frozen=True)
+class Server:
+    """What the routes work with, one per app (a single dependency: FastAPI solves each one per request)."""
+
+    settings: Settings
+    db: Db
+    broker: Broker
+    marks: PublishedMarks
 
 
-async def get_settings_dep(request: Request) -> Settings:
-    return request.app.state.settings
-
-
-async def get_broker(request: Request) -> Broker:
-    return request.app.state.broker
+async def get_server(request: Request) -> Server:
+    return request.app.state.server
 
 
 async def current_annotator(request: Request) -> str:
@@ -83,9 +90,7 @@ async def require_trainer(request: Request) -> None:
     await require_admin(request)
 
 
-SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
-DbDep = Annotated[Db, Depends(get_db)]
-BrokerDep = Annotated[Broker, Depends(get_broker)]
+ServerDep = Annotated[Server, Depends(get_server)]
 AnnotatorDep = Annotated[str, Depends(current_annotator)]
 AdminDep = Annotated[None, Depends(require_admin)]
 TrainerDep = Annotated[None, Depends(require_trainer)]

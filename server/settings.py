@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 
-from pydantic import model_validator
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 DEFAULT_SECRET = "change-me"  # noqa: S105 - the placeholder the server refuses outside development
@@ -43,6 +43,10 @@ class Settings(BaseSettings):
     """A trainer's run folder (embedded mode): the dashboard shows its curves.png and heatmap.png."""
     labels_target: int = 30
     """Answers per annotator before the thank-you page (they may go on)."""
+    db_threads: int = Field(16, ge=1, le=200)
+    """Threads per server process for SQL work, and as many pooled connections (no request waits
+    for one). SQL round trips on one machine are short, so a few threads keep the CPU busy; many
+    more only fight over the GIL."""
 
     @model_validator(mode="after")
     def _refuse_default_secrets(self) -> Settings:

@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session
 from huge.broker import Broker
 from huge.wire import Choice
 from server import services, stats
-from server.deps import AdminDep, BrokerDep, DbDep
+from server.deps import AdminDep, ServerDep
 from server.models import Query
 from server.schemas import AdminQueryPublic, ErrorPublic
 
@@ -23,9 +23,9 @@ router = APIRouter(prefix="/api/v1/admin", tags=["admin"])
 
 @router.get("/queries/{query_id}", response_model=AdminQueryPublic,
             responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 404: {"model": ErrorPublic}})
-async def admin_query(query_id: str, _: AdminDep, db: DbDep) -> AdminQueryPublic:
+async def admin_query(query_id: str, _: AdminDep, server: ServerDep) -> AdminQueryPublic:
     """A served query's states and goal (and the oracle's answer when the trainer supplied one)."""
-    return await db.run(_admin_query, query_id=query_id)
+    return await server.db.run(_admin_query, query_id=query_id)
 
 
 def _admin_query(session: Session, *, query_id: str) -> AdminQueryPublic:
@@ -38,15 +38,15 @@ def _admin_query(session: Session, *, query_id: str) -> AdminQueryPublic:
 
 
 @router.get("/stats", responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}})
-async def admin_stats(_: AdminDep, db: DbDep, broker: BrokerDep) -> dict:
+async def admin_stats(_: AdminDep, server: ServerDep) -> dict:
     """Labels per experiment / hour / choice, annotators total and active now, per-annotator quality."""
-    return await db.run(stats.dashboard_stats, broker=broker)
+    return await server.db.run(stats.dashboard_stats, broker=server.broker)
 
 
 @router.get("/demographics", responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}})
-async def admin_demographics(_: AdminDep, db: DbDep) -> dict:
+async def admin_demographics(_: AdminDep, server: ServerDep) -> dict:
     """Counts and percentages per demographics field (the paper's tables)."""
-    return await db.run(stats.demographics_tables)
+    return await server.db.run(stats.demographics_tables)
 
 
 EXPORT_COLUMNS = ["label_id", "query_id", "annotator_id", "choice", "response_ms", "created_at", "oracle_choice",
@@ -56,11 +56,11 @@ EXPORT_COLUMNS = ["label_id", "query_id", "annotator_id", "choice", "response_ms
 @router.get("/experiments/{experiment}/labels.{fmt}", response_class=Response,
             responses={200: {"content": {"text/csv": {}, "application/x-ndjson": {}}},
                        401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 404: {"model": ErrorPublic}})
-async def export_labels(experiment: str, fmt: str, _: AdminDep, db: DbDep, broker: BrokerDep) -> Response:
+async def export_labels(experiment: str, fmt: str, _: AdminDep, server: ServerDep) -> Response:
     """Every label of an experiment with its query's states, as CSV or JSONL."""
     if fmt not in ("csv", "jsonl"):
         raise HTTPException(404, "export formats are labels.csv and labels.jsonl")
-    rows = await db.run(_export_rows, broker=broker, experiment=experiment)
+    rows = await server.db.run(_export_rows, broker=server.broker, experiment=experiment)
     headers = {"Content-Disposition": f'attachment; filename="{experiment}-labels.{fmt}"'}
     if fmt == "jsonl":
         return Response("".join(json.dumps(r) + "\n" for r in rows), media_type="application/x-ndjson",

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request, Response
 
 from server import services
-from server.deps import AnnotatorDep, DbDep
+from server.deps import AnnotatorDep, ServerDep
 from server.schemas import (
     AnnotatorCreate,
     AnnotatorMe,
@@ -21,27 +21,26 @@ router = APIRouter(prefix="/api/v1/annotators", tags=["annotators"])
 @router.post("", status_code=201, response_model=AnnotatorPublic,
              responses={403: {"model": ErrorPublic}, 413: {"model": ErrorPublic}, 422: {"model": ErrorPublic},
                         429: {"model": ErrorPublic}})
-async def start_session(request: Request, response: Response, db: DbDep,
+async def start_session(request: Request, response: Response, server: ServerDep,
                         body: AnnotatorCreate | None = None) -> AnnotatorPublic:
     """Start an anonymous session: a random annotator id in a signed, HttpOnly, SameSite cookie."""
-    annotator = await db.run(services.create_annotator, **(body or AnnotatorCreate()).model_dump())
-    settings = request.app.state.settings
+    annotator = await server.db.run(services.create_annotator, **(body or AnnotatorCreate()).model_dump())
     response.set_cookie(ANNOTATOR_COOKIE, request.app.state.signer.annotator_cookie(annotator.id),
-                        max_age=COOKIE_MAX_AGE, httponly=True, samesite="lax", secure=settings.cookie_secure)
+                        max_age=COOKIE_MAX_AGE, httponly=True, samesite="lax", secure=server.settings.cookie_secure)
     return AnnotatorPublic(annotator_id=annotator.id)
 
 
 @router.get("/me", response_model=AnnotatorMe, responses={401: {"model": ErrorPublic}})
-async def me(request: Request, annotator_id: AnnotatorDep, db: DbDep) -> AnnotatorMe:
+async def me(request: Request, annotator_id: AnnotatorDep, server: ServerDep) -> AnnotatorMe:
     """This annotator's progress, and the completion code once the target is reached."""
-    settings = request.app.state.settings
-    done = await db.run(services.labels_done, annotator_id=annotator_id)
+    settings = server.settings
+    done = await server.db.run(services.labels_done, annotator_id=annotator_id)
     code = request.app.state.signer.completion_code(annotator_id) if done >= settings.labels_target else None
     return AnnotatorMe(annotator_id=annotator_id, done=done, target=settings.labels_target, completion_code=code)
 
 
 @router.put("/me/demographics", responses={401: {"model": ErrorPublic}, 422: {"model": ErrorPublic}})
-async def put_demographics(body: DemographicsUpdate, annotator_id: AnnotatorDep, db: DbDep) -> dict[str, str]:
+async def put_demographics(body: DemographicsUpdate, annotator_id: AnnotatorDep, server: ServerDep) -> dict[str, str]:
     """Store the demographics form (all fields optional)."""
-    await db.run(services.set_demographics, annotator_id=annotator_id, values=body.model_dump())
+    await server.db.run(services.set_demographics, annotator_id=annotator_id, values=body.model_dump())
     return {"status": "ok"}

@@ -10,7 +10,7 @@ from sqlalchemy.orm import Session
 from huge.broker import Broker
 from huge.wire import Choice
 from server import services
-from server.deps import BrokerDep, DbDep, TrainerDep
+from server.deps import ServerDep, TrainerDep
 from server.routes.queries import Slug
 from server.schemas import (
     ErrorPublic,
@@ -24,9 +24,9 @@ router = APIRouter(prefix="/api/v1/experiments", tags=["experiments"])
 
 
 @router.get("", response_model=ExperimentsPublic)
-async def list_experiments(db: DbDep, broker: BrokerDep) -> ExperimentsPublic:
+async def list_experiments(server: ServerDep) -> ExperimentsPublic:
     """Active experiments with their queue depth."""
-    return await db.run(_experiments, broker=broker)
+    return await server.db.run(_experiments, broker=server.broker)
 
 
 def _experiments(session: Session, broker: Broker) -> ExperimentsPublic:
@@ -37,12 +37,12 @@ def _experiments(session: Session, broker: Broker) -> ExperimentsPublic:
 
 @router.get("/{experiment}/labels", response_model=LabelsPublic,
             responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 404: {"model": ErrorPublic}})
-async def backfill_labels(experiment: Slug, _: TrainerDep, db: DbDep, broker: BrokerDep,
+async def backfill_labels(experiment: Slug, _: TrainerDep, server: ServerDep,
                           after: Annotated[int, Query(ge=0)] = 0,
                           limit: Annotated[int, Query(ge=1, le=5000)] = 1000) -> LabelsPublic:
     """Labels with sequence number > after, oldest first, each with its query's states and goal:
     the trainer's backfill after a restart or a broker outage (admin or trainer token)."""
-    return await db.run(_backfill, broker=broker, experiment=experiment, after=after, limit=limit)
+    return await server.db.run(_backfill, broker=server.broker, experiment=experiment, after=after, limit=limit)
 
 
 def _backfill(session: Session, broker: Broker, *, experiment: str, after: int, limit: int) -> LabelsPublic:

@@ -8,7 +8,7 @@ from sqlalchemy import text
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from server.deps import BrokerDep, DbDep
+from server.deps import ServerDep
 
 router = APIRouter(tags=["health"])
 
@@ -19,8 +19,8 @@ async def healthz() -> dict[str, str]:
 
 
 @router.get("/readyz", responses={503: {"description": "SQL or the broker is unreachable"}})
-async def readyz(db: DbDep, broker: BrokerDep) -> JSONResponse:
-    checks = {"sql": await db.run(_sql_answers), "broker": await run_in_threadpool(broker.ping)}
+async def readyz(server: ServerDep) -> JSONResponse:
+    checks = {"sql": await server.db.run(_sql_answers), "broker": await run_in_threadpool(server.broker.ping)}
     ready = all(checks.values())
     return JSONResponse({"status": "ready" if ready else "not ready", **checks}, status_code=200 if ready else 503)
 

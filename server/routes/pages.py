@@ -9,7 +9,7 @@ from fastapi.responses import HTMLResponse, RedirectResponse, Response
 from fastapi.templating import Jinja2Templates
 
 from server import services
-from server.deps import BrokerDep, DbDep, SettingsDep
+from server.deps import ServerDep
 from server.routes.queries import Slug
 
 WEBUI = Path(__file__).resolve().parents[2] / "webui"
@@ -35,17 +35,16 @@ DEMOGRAPHIC_FIELDS = [
 
 
 @router.get("/", response_class=HTMLResponse)
-async def landing(request: Request, db: DbDep, broker: BrokerDep) -> Response:
+async def landing(request: Request, server: ServerDep) -> Response:
     """The active experiments, or straight to the only one."""
-    experiments = await db.run(services.active_experiments, broker=broker)
+    experiments = await server.db.run(services.active_experiments, broker=server.broker)
     if len(experiments) == 1:
         return RedirectResponse(f"/e/{experiments[0].name}", status_code=303)
     return templates.TemplateResponse(request, "index.html", {"experiments": experiments})
 
 
 @router.get("/e/{experiment}", response_class=HTMLResponse, responses={404: {"description": "unknown experiment"}})
-async def labelling_page(experiment: Slug, request: Request, db: DbDep, broker: BrokerDep,
-                         settings: SettingsDep) -> Response:
-    exp = await db.run(services.get_experiment, broker=broker, name=experiment)
+async def labelling_page(experiment: Slug, request: Request, server: ServerDep) -> Response:
+    exp = await server.db.run(services.get_experiment, broker=server.broker, name=experiment)
     return templates.TemplateResponse(request, "label.html", {
-        "experiment": exp.name, "target": settings.labels_target, "demographic_fields": DEMOGRAPHIC_FIELDS})
+        "experiment": exp.name, "target": server.settings.labels_target, "demographic_fields": DEMOGRAPHIC_FIELDS})

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Path, Request, Response
+from fastapi import APIRouter, HTTPException, Path, Response
 from starlette.concurrency import run_in_threadpool
 
 from huge.keys import ImageKind
 from server import services
-from server.deps import AnnotatorDep, BrokerDep, DbDep, SettingsDep
+from server.deps import AnnotatorDep, ServerDep
 from server.schemas import ErrorPublic, LabelCreate, LabelCreated, Progress, QueryPublic
 
 router = APIRouter(prefix="/api/v1", tags=["queries"])
@@ -19,24 +19,23 @@ Slug = Annotated[str, Path(pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$")]
 @router.get("/experiments/{experiment}/queries/next", response_model=QueryPublic,
             responses={204: {"description": "no query is waiting"}, 401: {"model": ErrorPublic},
                        404: {"model": ErrorPublic}, 429: {"model": ErrorPublic}})
-async def next_query(experiment: Slug, annotator_id: AnnotatorDep, db: DbDep, broker: BrokerDep,
-                     settings: SettingsDep) -> QueryPublic | Response:
+async def next_query(experiment: Slug, annotator_id: AnnotatorDep, server: ServerDep) -> QueryPublic | Response:
     """Lease the next query for 30 s (HUGE_LEASE_SECONDS); 204 when none is waiting."""
-    served = await db.run(services.serve_next, broker=broker, experiment=experiment, annotator_id=annotator_id)
+    served = await server.db.run(services.serve_next, broker=server.broker, experiment=experiment, annotator_id=annotator_id)
     if served is None:
         return Response(status_code=204)
     query, done = served
     base = f"/api/v1/queries/{query.id}/images"
     return QueryPublic(query_id=query.id, goal_image_url=f"{base}/goal.png", left_image_url=f"{base}/left.png",
                        right_image_url=f"{base}/right.png", lease_expires_at=query.lease_expires_at,
-                       progress=Progress(done=done, target=settings.labels_target))
+                       progress=Progress(done=done, target=server.settings.labels_target))
 
 
 @router.get("/queries/{query_id}/images/{which}.png", response_class=Response,
             responses={200: {"content": {"image/png": {}}}, 404: {"model": ErrorPublic}})
-async def query_image(query_id: str, which: ImageKind, broker: BrokerDep) -> Response:
+async def query_image(query_id: str, which: ImageKind, server: ServerDep) -> Response:
     """A query's goal, left or right image."""
-    png = await run_in_threadpool(broker.image, query_id, which)
+    png = await run_in_threadpool(server.broker.image, query_id, which)
     if png is None:
         raise HTTPException(404, f"no {which} image for query {query_id!r} (unknown or expired)")
     return Response(png, media_type="image/png", headers={"Cache-Control": "private, max-age=3600"})
@@ -46,9 +45,8 @@ async def query_image(query_id: str, which: ImageKind, broker: BrokerDep) -> Res
              responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 404: {"model": ErrorPublic},
                         409: {"model": ErrorPublic}, 410: {"model": ErrorPublic}, 413: {"model": ErrorPublic},
                         422: {"model": ErrorPublic}, 429: {"model": ErrorPublic}})
-async def answer(query_id: str, body: LabelCreate, annotator_id: AnnotatorDep, db: DbDep,
-                 broker: BrokerDep, request: Request) -> LabelCreated:
+async def answer(query_id: str, body: LabelCreate, annotator_id: AnnotatorDep, server: ServerDep) -> LabelCreated:
     """Answer left / right / unknown. Stored in SQL before the 201, then published to the trainer."""
-    label = await db.run(services.record_label, broker=broker, query_id=query_id, annotator_id=annotator_id,
-                         choice=body.choice, response_ms=body.response_ms, marks=request.app.state.marks)
+    label = await server.db.run(services.record_label, broker=server.broker, query_id=query_id, annotator_id=annotator_id,
+                         choice=body.choice, response_ms=body.response_ms, marks=server.marks)
     return LabelCreated(label_id=label.id)

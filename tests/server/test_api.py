@@ -49,7 +49,7 @@ def test_a_full_labelling_round_trip(service):
         row = session.scalar(select(Label).where(Label.id == label_id))
         assert row.choice == "right" and row.response_ms == 1234
         # published: the outbox thread marks it within a couple of seconds (here: at once)
-        assert services.flush_marks(session, service.app.state.marks) == 1
+        assert services.flush_marks(session, service.app.state.server.marks) == 1
         session.refresh(row)
         assert row.published_at is not None
     events = service.broker.read_labels("exp-a", "trainer")
