@@ -8,6 +8,7 @@ single-process mode). No business logic lives here: validation and SQL are the s
 
 from __future__ import annotations
 
+import asyncio
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -61,6 +62,10 @@ class Broker(ABC):
     def image(self, query_id: str, which: ImageKind | str) -> bytes | None:
         """A query's PNG, or None when unknown or expired."""
 
+    async def image_async(self, query_id: str, which: ImageKind | str) -> bytes | None:
+        """``image`` for an event loop (the server's image route: no worker thread per image)."""
+        return await asyncio.to_thread(self.image, query_id, which)
+
     @abstractmethod
     def publish_label(self, experiment: str, label: LabelPublic) -> str:
         """Append a label (already committed to SQL) to the experiment's label stream."""
@@ -98,6 +103,12 @@ if reply and reply[1][2][1] then return reply[1][2][1] end
 return false
 """
 
+# Completing a query: acknowledged in the group and deleted from the stream, atomically.
+_COMPLETE_SCRIPT = """
+redis.call('XACK', KEYS[1], ARGV[1], ARGV[2])
+return redis.call('XDEL', KEYS[1], ARGV[2])
+"""
+
 
 class RedisBroker(Broker):
     def __init__(self, url: str, *, prefix: str = "huge", **kwargs: Any) -> None:
@@ -108,6 +119,9 @@ class RedisBroker(Broker):
         self.prefix = prefix
         self._groups: set[tuple[str, str]] = set()
         self._lease_script = self.redis.register_script(_LEASE_SCRIPT)
+        self._complete_script = self.redis.register_script(_COMPLETE_SCRIPT)
+        self.url = url
+        self._aio: tuple[asyncio.AbstractEventLoop, Any] | None = None
 
     def _group(self, stream: str, group: str) -> None:
         if (stream, group) in self._groups:
@@ -165,14 +179,22 @@ class RedisBroker(Broker):
         return LeasedQuery(entry_id.decode(), QueryCreate.model_validate_json(fields[b"query"]))
 
     def complete_query(self, experiment: str, entry_id: str) -> None:
-        stream = keys.query_stream(self.prefix, experiment)
-        pipe = self.redis.pipeline(transaction=True)
-        pipe.xack(stream, keys.QUERY_GROUP, entry_id)
-        pipe.xdel(stream, entry_id)
-        pipe.execute()
+        self._complete_script(keys=[keys.query_stream(self.prefix, experiment)], args=[keys.QUERY_GROUP, entry_id])
 
     def image(self, query_id: str, which: ImageKind | str) -> bytes | None:
         return self.redis.get(keys.image_key(self.prefix, query_id, which))
+
+    async def image_async(self, query_id: str, which: ImageKind | str) -> bytes | None:
+        return await self._async_redis().get(keys.image_key(self.prefix, query_id, which))
+
+    def _async_redis(self) -> Any:
+        """An asyncio client for the running event loop (a client is bound to the loop it was made in)."""
+        import redis.asyncio
+
+        loop = asyncio.get_running_loop()
+        if self._aio is None or self._aio[0] is not loop:
+            self._aio = (loop, redis.asyncio.Redis.from_url(self.url, decode_responses=False))
+        return self._aio[1]
 
     def publish_label(self, experiment: str, label: LabelPublic) -> str:
         stream = keys.label_stream(self.prefix, experiment)
@@ -278,6 +300,9 @@ class InProcessBroker(Broker):
         if item is None or item[1] <= time.monotonic():
             return None
         return item[0]
+
+    async def image_async(self, query_id: str, which: ImageKind | str) -> bytes | None:
+        return self.image(query_id, which)  # a dict lookup under a lock held for microseconds
 
     def publish_label(self, experiment: str, label: LabelPublic) -> str:
         with self._lock:

@@ -9,13 +9,13 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import func, select, text, update
+from sqlalchemy import bindparam, func, insert, select, text, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from huge.broker import Broker
 from huge.wire import Choice, LabelPublic
-from server.models import Annotator, Experiment, Label, Query
+from server.models import Annotator, Experiment, Label, Query, new_id
 
 log = logging.getLogger(__name__)
 
@@ -131,8 +131,33 @@ def set_demographics(session: Session, *, annotator_id: str, values: dict[str, s
     session.commit()
 
 
+# The hot paths (leasing, answering) run statements built once, on the session's Core connection:
+# building a statement per call and the ORM's unit of work cost more CPU than the SQL round trips.
+_queries, _labels, _annotators = Query.__table__, Label.__table__, Annotator.__table__
+_COUNT_LABELS = select(func.count()).select_from(_labels).where(_labels.c.annotator_id == bindparam("annotator_id"))
+_TOUCH_ANNOTATOR = (update(_annotators).where(_annotators.c.id == bindparam("b_id"))
+                    .values(last_seen_at=bindparam("b_stamp")))
+_LEASE_OF = (select(_queries.c.experiment_id, _queries.c.leased_to, _queries.c.lease_expires_at,
+                    _queries.c.lease_entry_id).where(_queries.c.id == bindparam("query_id")))
+_INSERT_LABEL = insert(_labels).returning(_labels.c.seq)
+_RELAXED = text("SET LOCAL synchronous_commit TO OFF")
+_upserts: dict[str, Any] = {}  # dialect name -> the lease upsert
+
+
+def _lease_upsert(dialect: str) -> Any:
+    """INSERT a query row, or on conflict only renew its lease fields (PostgreSQL or SQLite)."""
+    if dialect not in _upserts:
+        from sqlalchemy.dialects import postgresql, sqlite
+
+        stmt = (postgresql.insert if dialect == "postgresql" else sqlite.insert)(_queries)
+        _upserts[dialect] = stmt.on_conflict_do_update(
+            index_elements=[_queries.c.id],
+            set_={c: stmt.excluded[c] for c in ("leased_to", "lease_expires_at", "lease_entry_id")})
+    return _upserts[dialect]
+
+
 def labels_done(session: Session, *, annotator_id: str) -> int:
-    return int(session.scalar(select(func.count()).select_from(Label).where(Label.annotator_id == annotator_id)) or 0)
+    return int(session.connection().execute(_COUNT_LABELS, {"annotator_id": annotator_id}).scalar() or 0)
 
 
 @dataclass(frozen=True)
@@ -161,17 +186,17 @@ def lease_next(session: Session, broker: Broker, *, experiment: Experiment | Exp
     q = leased.query
     stamp = now()
     expires = stamp + dt.timedelta(seconds=broker.lease_seconds)
-    lease = {"leased_to": annotator_id, "lease_expires_at": expires, "lease_entry_id": leased.entry_id}
-    insert = _insert_for(session)(Query).values(
-        id=q.query_id, experiment_id=experiment.id, left_state=q.left_state, right_state=q.right_state, goal=q.goal,
-        oracle_choice=q.oracle_choice.value if q.oracle_choice else None,
-        image_keys={k: f"{q.query_id}:{k}" for k in ("goal", "left", "right")}, first_served_at=stamp, **lease)
+    connection = session.connection()
     _relaxed_commit(session)
-    session.execute(insert.on_conflict_do_update(index_elements=[Query.id], set_=lease))
+    connection.execute(_lease_upsert(connection.dialect.name), {
+        "id": q.query_id, "experiment_id": experiment.id, "left_state": q.left_state, "right_state": q.right_state,
+        "goal": q.goal, "oracle_choice": q.oracle_choice.value if q.oracle_choice else None,
+        "image_keys": {k: f"{q.query_id}:{k}" for k in ("goal", "left", "right")}, "first_served_at": stamp,
+        "leased_to": annotator_id, "lease_expires_at": expires, "lease_entry_id": leased.entry_id})
     monotonic = time.monotonic()
     seen = monotonic - _seen.get(annotator_id, -1e9) >= SEEN_EVERY_SECONDS
     if seen:
-        session.execute(update(Annotator).where(Annotator.id == annotator_id).values(last_seen_at=stamp))
+        connection.execute(_TOUCH_ANNOTATOR, {"b_id": annotator_id, "b_stamp": stamp})
     done = labels_done(session, annotator_id=annotator_id)
     session.commit()
     if seen:
@@ -186,18 +211,12 @@ def serve_next(session: Session, broker: Broker, *, experiment: str,
                       annotator_id=annotator_id)
 
 
-def _insert_for(session: Session) -> Any:
-    """The dialect's INSERT (both have ``on_conflict_do_update``)."""
-    from sqlalchemy.dialects import postgresql, sqlite
-
-    return postgresql.insert if session.get_bind().dialect.name == "postgresql" else sqlite.insert
-
-
 def _relaxed_commit(session: Session) -> None:
     """This transaction's commit does not wait for the WAL flush (PostgreSQL): for rows whose loss
     in a crash is harmless (leases, publish marks), never for labels."""
-    if session.get_bind().dialect.name == "postgresql":
-        session.execute(text("SET LOCAL synchronous_commit TO OFF"))
+    connection = session.connection()
+    if connection.dialect.name == "postgresql":
+        connection.execute(_RELAXED)
 
 
 class PublishedMarks:
@@ -250,8 +269,8 @@ def record_label(session: Session, broker: Broker, *, query_id: str, annotator_i
 
     The success path is one read of the query's lease, the insert and its (durable) commit; a
     second answer by the same annotator fails on the unique (query, annotator) constraint: 409."""
-    row = session.execute(select(Query.experiment_id, Query.leased_to, Query.lease_expires_at, Query.lease_entry_id)
-                          .where(Query.id == query_id)).one_or_none()
+    connection = session.connection()
+    row = connection.execute(_LEASE_OF, {"query_id": query_id}).one_or_none()
     if row is None:
         raise NotFound(f"no query {query_id!r}")
     expires = _aware(row.lease_expires_at)
@@ -259,10 +278,12 @@ def record_label(session: Session, broker: Broker, *, query_id: str, annotator_i
         if session.scalar(select(Label.id).where(Label.query_id == query_id, Label.annotator_id == annotator_id)):
             raise Conflict("you have already answered this query")
         raise Gone("the lease on this query has expired; ask for the next query")
-    label = Label(query_id=query_id, annotator_id=annotator_id, choice=choice.value, response_ms=response_ms,
-                  created_at=now())
-    session.add(label)
+    label = Label(id=new_id(), query_id=query_id, annotator_id=annotator_id, choice=choice.value,
+                  response_ms=response_ms, created_at=now())  # not added to the session: inserted by Core
     try:
+        label.seq = connection.execute(_INSERT_LABEL, {
+            "id": label.id, "query_id": query_id, "annotator_id": annotator_id, "choice": label.choice,
+            "response_ms": response_ms, "created_at": label.created_at}).scalar_one()
         session.commit()
     except IntegrityError as exc:
         session.rollback()

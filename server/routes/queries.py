@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Response
-from starlette.concurrency import run_in_threadpool
 
 from huge.keys import ImageKind
 from server import services
@@ -35,7 +34,7 @@ async def next_query(experiment: Slug, annotator_id: AnnotatorDep, server: Serve
             responses={200: {"content": {"image/png": {}}}, 404: {"model": ErrorPublic}})
 async def query_image(query_id: str, which: ImageKind, server: ServerDep) -> Response:
     """A query's goal, left or right image."""
-    png = await run_in_threadpool(server.broker.image, query_id, which)
+    png = await server.broker.image_async(query_id, which)
     if png is None:
         raise HTTPException(404, f"no {which} image for query {query_id!r} (unknown or expired)")
     return Response(png, media_type="image/png", headers={"Cache-Control": "private, max-age=3600"})

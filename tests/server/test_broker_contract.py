@@ -1,5 +1,6 @@
 """One contract, two brokers: the Redis broker (real Redis) and the in-process one behave the same."""
 
+import asyncio
 import threading
 import time
 import uuid
@@ -112,8 +113,13 @@ def test_images_by_query_and_kind_with_a_ttl(make_broker):
     assert broker.image(str(uuid.uuid4()), "left") is None
     with pytest.raises(ValueError):
         broker.image(q.query_id, "middle")
+    # the event-loop variant the server's image route uses, from two loops in turn
+    for _ in range(2):
+        assert asyncio.run(broker.image_async(q.query_id, "right")) == b"\x89PNG right"
+    assert asyncio.run(broker.image_async(str(uuid.uuid4()), "left")) is None
     time.sleep(2.1)
     assert broker.image(q.query_id, "left") is None
+    assert asyncio.run(broker.image_async(q.query_id, "left")) is None
 
 
 def test_labels_are_delivered_at_least_once_until_acked(make_broker):
