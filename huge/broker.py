@@ -193,7 +193,9 @@ class RedisBroker(Broker):
 
         loop = asyncio.get_running_loop()
         if self._aio is None or self._aio[0] is not loop:
-            self._aio = (loop, redis.asyncio.Redis.from_url(self.url, decode_responses=False))
+            # a bounded pool that makes a request wait for a free connection instead of failing
+            pool = redis.asyncio.BlockingConnectionPool.from_url(self.url, max_connections=64, timeout=20)
+            self._aio = (loop, redis.asyncio.Redis(connection_pool=pool))
         return self._aio[1]
 
     def publish_label(self, experiment: str, label: LabelPublic) -> str:

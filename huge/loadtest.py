@@ -13,6 +13,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -234,8 +235,10 @@ def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: i
     env = {**os.environ, "HUGE_ENV": "development", "HUGE_DATABASE_URL": database_url, "HUGE_REDIS_URL": redis_url,
            "HUGE_KEY_PREFIX": prefix, "HUGE_RATE_LIMIT_PER_IP": "0", "HUGE_RATE_LIMIT_PER_ANNOTATOR": "0",
            "HUGE_SECRET_KEY": uuid.uuid4().hex * 2, "HUGE_ADMIN_TOKEN": uuid.uuid4().hex * 2}
+    server_log = Path(tempfile.gettempdir()) / f"{prefix}-server.log"
+    console.print(f"  server log: {server_log}")
     server = subprocess.Popen([sys.executable, "-m", "huge.cli", "serve", "--port", str(port), "--workers",
-                               str(workers)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+                               str(workers)], env=env, stdout=server_log.open("w"), stderr=subprocess.STDOUT)
     broker = RedisBroker(redis_url, prefix=prefix)
     results = []
     try:
