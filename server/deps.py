@@ -9,6 +9,7 @@ close would return: a deadlock until the pool's 30 s timeout)."""
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, TypeVar
@@ -31,8 +32,8 @@ class Db:
     ``threads`` at once (the engine's pool has as many connections)."""
 
     def __init__(self, sessions: sessionmaker, *, threads: int):
-        self.sessions = sessions
-        self.limiter = anyio.CapacityLimiter(threads)
+        self.sessions, self.threads = sessions, threads
+        self._limiter: tuple[asyncio.AbstractEventLoop, anyio.CapacityLimiter] | None = None
 
     async def run(self, work: Callable[..., T], /, **kwargs) -> T:
         """``work(session, **kwargs)`` in a worker thread; the session is closed before it returns."""
@@ -40,7 +41,14 @@ class Db:
             with self.sessions() as session:
                 return work(session, **kwargs)
 
-        return await anyio.to_thread.run_sync(unit, limiter=self.limiter)
+        return await anyio.to_thread.run_sync(unit, limiter=self._limiter_for_this_loop())
+
+    def _limiter_for_this_loop(self) -> anyio.CapacityLimiter:
+        """A limiter belongs to one event loop (a server process has one; tests start several)."""
+        loop = asyncio.get_running_loop()
+        if self._limiter is None or self._limiter[0] is not loop:
+            self._limiter = (loop, anyio.CapacityLimiter(self.threads))
+        return self._limiter[1]
 
 
 @dataclass(frozen=True)

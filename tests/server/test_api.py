@@ -1,13 +1,17 @@
 """The HTTP contract of DESIGN.md section 6 against the real PostgreSQL and Redis."""
 
+import asyncio
 import time
 
+import anyio
+import httpx
 from sqlalchemy import func, select
 
 from huge.wire import Choice
 from server import services
 from server.models import Annotator, Label
 from server.security import ANNOTATOR_COOKIE
+from tests.utils.api import BASE, service_context
 
 
 def count_labels(service):
@@ -278,3 +282,30 @@ def test_pages_render(service):
     assert page.status_code == 200 and "Which picture is" in page.text and "Prefer not to say" in page.text
     assert service.client.get("/e/unknown-experiment").status_code == 404
     assert service.client.get("/static/label.js").status_code == 200
+
+
+def test_more_concurrent_requests_than_sql_threads_are_all_answered():
+    """A request never holds a pooled connection while it waits for a thread, so a burst far
+    larger than the SQL threads (and their connections) is served, not deadlocked until the pool
+    times out (what 500 simulated annotators once hit)."""
+    burst = 120
+    with service_context(lease_seconds=30, db_threads=2) as service:
+        service.seed(n=burst)
+
+        async def run() -> list[int]:
+            transport = httpx.ASGITransport(app=service.app)
+            clients = [httpx.AsyncClient(transport=transport, base_url=BASE, headers={"Origin": BASE})
+                       for _ in range(burst)]
+            started = await asyncio.gather(*(c.post("/api/v1/annotators") for c in clients))
+            assert [r.status_code for r in started] == [201] * burst
+            with anyio.fail_after(60):
+                got = await asyncio.gather(*(c.get("/api/v1/experiments/exp-a/queries/next") for c in clients))
+                answered = await asyncio.gather(*(
+                    c.post(f"/api/v1/queries/{r.json()['query_id']}/label", json={"choice": "left"})
+                    for c, r in zip(clients, got, strict=True)))
+            await asyncio.gather(*(c.aclose() for c in clients))
+            return [r.status_code for r in got] + [r.status_code for r in answered]
+
+        codes = asyncio.run(run())
+        assert codes == [200] * burst + [201] * burst
+        assert count_labels(service) == burst

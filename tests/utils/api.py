@@ -23,14 +23,14 @@ BASE = "http://testserver"
 
 
 @contextmanager
-def service_context(*, lease_seconds: float):
+def service_context(*, lease_seconds: float, **settings_overrides):
     client_redis = redis_or_fail()
     url, drop = fresh_postgres_database()
     db.upgrade(url)
     prefix = fresh_prefix()
     settings = Settings(_env_file=None, env="test", database_url=url, redis_url=REDIS_URL, key_prefix=prefix,
                         admin_token=ADMIN_TOKEN, secret_key="secret-for-tests-0123456789abcdef", lease_seconds=lease_seconds,
-                        rate_limit_per_ip=10_000, rate_limit_per_annotator=10_000)
+                        rate_limit_per_ip=10_000, rate_limit_per_annotator=10_000, **settings_overrides)
     app = create_app(settings)
     try:
         with TestClient(app, base_url=BASE) as client:
