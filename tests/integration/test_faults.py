@@ -7,11 +7,12 @@ backfill API exactly once after deduplication by label id.
 import asyncio
 import time
 
+import aiohttp
 import httpx
 import pytest
 
 from huge.broker import RedisBroker
-from huge.loadtest import LevelResult, _annotator, _seed, _wait_ready
+from huge.loadtest import LevelResult, _annotator, _Client, _seed, _wait_ready
 from tests.utils.live_server import prepare_service, start_serve
 from tests.utils.services import redis_or_fail
 
@@ -34,16 +35,16 @@ def test_labels_survive_a_server_restart_and_a_redis_flush():
         result = LevelResult(concurrency=20, seconds=12)
 
         async def annotators():
-            clients = [httpx.AsyncClient(base_url=base, timeout=10.0, headers={"Origin": base}) for _ in range(20)]
             stop_at = time.perf_counter() + 12
+            async with aiohttp.ClientSession(cookie_jar=aiohttp.DummyCookieJar(),
+                                             timeout=aiohttp.ClientTimeout(total=10)) as http:
 
-            async def keep_going(i):  # an annotator whose session died with the server starts a new one
-                while time.perf_counter() < stop_at:
-                    await _annotator(clients[i], "faults", stop_at, result, i)
-                    await asyncio.sleep(0.2)
+                async def keep_going(i):  # an annotator whose session died with the server starts a new one
+                    while time.perf_counter() < stop_at:
+                        await _annotator(_Client(http, base), "faults", stop_at, result, i)
+                        await asyncio.sleep(0.2)
 
-            await asyncio.gather(*(keep_going(i) for i in range(20)))
-            await asyncio.gather(*(c.aclose() for c in clients))
+                await asyncio.gather(*(keep_going(i) for i in range(20)))
 
         def faults():
             nonlocal server
