@@ -390,6 +390,8 @@ def bench_server(
     levels: Annotated[str, typer.Option(help="Concurrent annotators per level, comma-separated.")] = "50,200,500",
     seconds: Annotated[float, typer.Option(min=1, max=300, help="Duration of each level.")] = 20,
     workers: Annotated[int, typer.Option(min=1, max=8, help="uvicorn worker processes.")] = 2,
+    think: Annotated[float, typer.Option(min=0, max=60, help="Seconds each annotator looks at a pair before "
+                                         "answering (mean; 0 = answer at once, the stress test).")] = 0.0,
     port: Annotated[int, typer.Option(min=0, max=65535, help="0 picks a free port.")] = 0,
     database_admin_url: Annotated[str, typer.Option(help="PostgreSQL DSN used to create a fresh database.")] =
         "postgresql://postgres@127.0.0.1:5432/postgres",
@@ -406,7 +408,7 @@ def bench_server(
         return
     if any(n < 1 or n > 2000 for n in level_list):
         fail("each level must be between 1 and 2000 concurrent annotators")
-    run_server_bench(levels=level_list, seconds=seconds, workers=workers, port=port,
+    run_server_bench(levels=level_list, seconds=seconds, workers=workers, port=port, think_seconds=think,
                      database_admin_url=database_admin_url, redis_url=redis_url, benchmarks_file=benchmarks_file,
                      console=console)
 

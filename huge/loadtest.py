@@ -111,7 +111,8 @@ class _Client:
             return response.status, body
 
 
-async def _annotator(client: _Client, experiment: str, stop_at: float, result: LevelResult, rng_seed: int) -> None:
+async def _annotator(client: _Client, experiment: str, stop_at: float, result: LevelResult, rng_seed: int,
+                     think_seconds: float = 0.0) -> None:
     import random
 
     rng = random.Random(rng_seed)
@@ -143,6 +144,8 @@ async def _annotator(client: _Client, experiment: str, stop_at: float, result: L
                 result.latency_ms["image"].append(1000 * (time.perf_counter() - t0))
                 if status != 200:
                     result.error(f"image {status}")
+            if think_seconds:  # a person looks at the pair (0.5x to 1.5x the mean), unless the level ends
+                await asyncio.sleep(min(rng.uniform(0.5, 1.5) * think_seconds, max(0.0, stop_at - time.perf_counter())))
             choice = rng.choice(["left", "right", "left", "right", "unknown"])
             t0 = time.perf_counter()
             status, body = await client.request("POST", f"/api/v1/queries/{query['query_id']}/label",
@@ -158,14 +161,15 @@ async def _annotator(client: _Client, experiment: str, stop_at: float, result: L
             await asyncio.sleep(0.1)
 
 
-async def run_level(url: str, experiment: str, concurrency: int, seconds: float) -> LevelResult:
+async def run_level(url: str, experiment: str, concurrency: int, seconds: float,
+                    think_seconds: float = 0.0) -> LevelResult:
     result = LevelResult(concurrency=concurrency, seconds=seconds)
     connector = aiohttp.TCPConnector(limit=concurrency, limit_per_host=concurrency)
     async with aiohttp.ClientSession(connector=connector, cookie_jar=aiohttp.DummyCookieJar(),
                                      timeout=aiohttp.ClientTimeout(total=30)) as http:
         stop_at = time.perf_counter() + seconds
         started = time.perf_counter()
-        await asyncio.gather(*(_annotator(_Client(http, url), experiment, stop_at, result, i)
+        await asyncio.gather(*(_annotator(_Client(http, url), experiment, stop_at, result, i, think_seconds)
                                for i in range(concurrency)))
         result.seconds = time.perf_counter() - started
     return result
@@ -217,6 +221,7 @@ def fresh_database(admin_url: str):
 
 
 def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: int, database_admin_url: str,
+                     think_seconds: float = 0.0,
                      redis_url: str, benchmarks_file: Path, console) -> list[LevelResult]:
     from server import db
     from trainer.bench import machine_description, update_benchmarks
@@ -249,7 +254,7 @@ def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: i
             _seed(broker, experiment, max(2000, int(level * seconds * 1.5)), png)
             console.print(f"  {level} concurrent annotators for {seconds:.0f} s ...")
             before = _process_table()
-            result = asyncio.run(run_level(url, experiment, level, seconds))
+            result = asyncio.run(run_level(url, experiment, level, seconds, think_seconds))
             result.cpu_seconds = cpu_used(before, _process_table(), server.pid)
             results.append(result)
             lat = {k: _pct(v, .99) or 0.0 for k, v in result.latency_ms.items()}
@@ -268,8 +273,9 @@ def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: i
         for key in broker.redis.scan_iter(match=f"{prefix}:*", count=1000):
             broker.redis.delete(key)
         drop_database()
-    section = _format(results, counts, workers=workers, seconds=seconds, levels=levels, machine=machine_description())
-    update_benchmarks(benchmarks_file, "server", section)
+    section = _format(results, counts, workers=workers, seconds=seconds, levels=levels, think=think_seconds,
+                      machine=machine_description())
+    update_benchmarks(benchmarks_file, "server" if not think_seconds else f"server-think{think_seconds:g}", section)
     console.print(section)
     return results
 
@@ -301,15 +307,19 @@ def _cpu_per_label(result: LevelResult) -> str:
     return ", ".join(f"{k} {1000 * v / result.labels:.1f}" for k, v in result.cpu_seconds.items())
 
 
-def _format(results, counts, *, workers, seconds, levels, machine) -> str:
+def _format(results, counts, *, workers, seconds, levels, think, machine) -> str:
     cmd = f"huge bench server --levels {','.join(map(str, levels))} --seconds {seconds:g} --workers {workers}"
+    if think:
+        cmd += f" --think {think:g}"
     lines = [
-        "### server load: simulated annotators over HTTP",
+        "### server load: simulated annotators over HTTP" + (f", {think:g} s to answer" if think else ""),
         "",
         f"- command: `{cmd}`",
         f"- date: {dt.date.today().isoformat()}; machine: {machine}; uvicorn with {workers} worker process(es) + "
         "PostgreSQL + Redis + the load generator (one asyncio process), all on this machine",
-        "- one label = lease next query + 3 image GETs + the label POST (5 requests)",
+        "- one label = lease next query + 3 image GETs + the label POST (5 requests); "
+        + (f"each annotator looks at a pair for {think:g} s on average (0.5x-1.5x) before answering"
+           if think else "annotators answer at once (a closed loop: latency = annotators / throughput)"),
         "",
         "| concurrent annotators | labels/s | requests/s | next p50 / p99 ms | image p50 / p99 ms | label p50 / p99 ms | errors "
         "| CPU ms per label |",
