@@ -116,7 +116,8 @@ ENVS: dict[str, EnvSpec] = {
             "label_last_steps": 20,
             "label_last_trajectories": 50,
             "policy_updates_per_episode": 100,
-            "eval_every": 20,
+            # every 60 episodes: at 20, the 5 greedy 280-step episodes took a third of a 1-hour run
+            "eval_every": 60,
             "eval_episodes": 5,
             "checkpoint_every": 20,
         },
