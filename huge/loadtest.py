@@ -116,6 +116,8 @@ async def _annotator(client: _Client, experiment: str, stop_at: float, result: L
     import random
 
     rng = random.Random(rng_seed)
+    if think_seconds:  # people arrive spread out, not all in the same millisecond
+        await asyncio.sleep(rng.uniform(0, think_seconds))
     try:
         status, _ = await client.request("POST", "/api/v1/annotators")
         if status != 201:
