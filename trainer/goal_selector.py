@@ -38,6 +38,8 @@ class GoalSelector:
         # labelled pairs: (left, right, goal, right_closer, held_out)
         self.pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray, int, bool]] = []
         self.skipped = 0
+        # the pairs as tensors, grown as pairs arrive: {held_out: (pairs seen, tensors or None)}
+        self._cached: dict[bool, tuple[int, tuple[torch.Tensor, ...] | None]] = {False: (0, None), True: (0, None)}
 
     @property
     def num_labels(self) -> int:
@@ -61,12 +63,19 @@ class GoalSelector:
             return self.net(x)[:, 0].cpu().numpy()
 
     def _tensors(self, held_out: bool):
-        rows = [p for p in self.pairs if p[4] == held_out]
-        if not rows:
-            return None
-        left, right, goal, y, _ = zip(*rows, strict=True)
-        as_t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=self.device)  # noqa: E731
-        return as_t(left), as_t(right), as_t(goal), torch.as_tensor(y, device=self.device)
+        """(left, right, goal, right_closer) of the training or held-out pairs, in arrival order.
+        Only pairs added since the last call are converted (rebuilding all of them every update
+        cost 40 ms at 14k pairs, once per episode on the block tasks)."""
+        seen, tensors = self._cached[held_out]
+        if seen < len(self.pairs):
+            rows = [p for p in self.pairs[seen:] if p[4] == held_out]
+            if rows:
+                left, right, goal, y, _ = zip(*rows, strict=True)
+                as_t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=self.device)  # noqa: E731
+                new = (as_t(left), as_t(right), as_t(goal), torch.as_tensor(y, device=self.device))
+                tensors = new if tensors is None else tuple(torch.cat([a, b]) for a, b in zip(tensors, new, strict=True))
+            self._cached[held_out] = (len(self.pairs), tensors)
+        return tensors
 
     def _f(self, states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([states, goals], dim=1))[:, 0]
@@ -104,3 +113,4 @@ class GoalSelector:
         self.optimizer.load_state_dict(state["optimizer"])
         self.pairs = list(state["pairs"])
         self.skipped = state["skipped"]
+        self._cached = {False: (0, None), True: (0, None)}
