@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 from contextlib import asynccontextmanager
@@ -120,6 +121,9 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
 
     @asynccontextmanager
     async def lifespan(_: FastAPI):
+        # everything loaded so far lives as long as the process: keep it out of the collector's
+        # full passes, which otherwise walk every module, model and route on each run
+        gc.freeze()
         worker = threading.Thread(target=flush_outbox, name="outbox", daemon=True)
         worker.start()
         yield
