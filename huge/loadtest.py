@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import datetime as dt
+import gc
 import json
 import os
 import subprocess
@@ -252,6 +253,7 @@ def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: i
         _wait_ready(url)
         broker.announce_experiment(experiment, "four_rooms")
         png = _example_png()
+        gc.freeze()  # the generator's own full collections would stall its clock (imports, envs: all permanent)
         for level in levels:
             _seed(broker, experiment, max(2000, int(level * seconds * 1.5)), png)
             console.print(f"  {level} concurrent annotators for {seconds:.0f} s ...")
