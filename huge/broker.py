@@ -66,6 +66,10 @@ class Broker(ABC):
         """``image`` for an event loop (the server's image route: no worker thread per image)."""
         return await asyncio.to_thread(self.image, query_id, which)
 
+    async def aclose(self) -> None:
+        """Close what ``image_async`` opened on the running event loop (the server's shutdown)."""
+        return None  # nothing to close unless an implementation keeps loop-bound clients
+
     @abstractmethod
     def publish_label(self, experiment: str, label: LabelPublic) -> str:
         """Append a label (already committed to SQL) to the experiment's label stream."""
@@ -103,6 +107,8 @@ if reply and reply[1][2][1] then return reply[1][2][1] end
 return false
 """
 
+_TIMEOUTS = {"socket_timeout": 10.0, "socket_connect_timeout": 5.0}
+
 # Completing a query: acknowledged in the group and deleted from the stream, atomically.
 _COMPLETE_SCRIPT = """
 redis.call('XACK', KEYS[1], ARGV[1], ARGV[2])
@@ -115,7 +121,9 @@ class RedisBroker(Broker):
         super().__init__(**kwargs)
         import redis
 
-        self.redis: Any = redis.Redis.from_url(url, decode_responses=False)  # redis-py types are sync|async unions
+        # timeouts, so a Redis that hangs fails calls instead of wedging the server's SQL threads (label
+        # reads block for at most a second or two)
+        self.redis: Any = redis.Redis.from_url(url, decode_responses=False, **_TIMEOUTS)  # sync|async unions
         self.prefix = prefix
         self._groups: set[tuple[str, str]] = set()
         self._lease_script = self.redis.register_script(_LEASE_SCRIPT)
@@ -187,6 +195,11 @@ class RedisBroker(Broker):
     async def image_async(self, query_id: str, which: ImageKind | str) -> bytes | None:
         return await self._async_redis().get(keys.image_key(self.prefix, query_id, which))
 
+    async def aclose(self) -> None:
+        if self._aio is not None and self._aio[0] is asyncio.get_running_loop():
+            await self._aio[1].aclose()
+        self._aio = None
+
     def _async_redis(self) -> Any:
         """An asyncio client for the running event loop (a client is bound to the loop it was made in)."""
         import redis.asyncio
@@ -194,7 +207,7 @@ class RedisBroker(Broker):
         loop = asyncio.get_running_loop()
         if self._aio is None or self._aio[0] is not loop:
             # a bounded pool that makes a request wait for a free connection instead of failing
-            pool = redis.asyncio.BlockingConnectionPool.from_url(self.url, max_connections=64, timeout=20)
+            pool = redis.asyncio.BlockingConnectionPool.from_url(self.url, max_connections=64, timeout=20, **_TIMEOUTS)
             self._aio = (loop, redis.asyncio.Redis(connection_pool=pool))
         return self._aio[1]
 

@@ -76,7 +76,7 @@ def cpu_used(before: dict[int, tuple[int, str, float]], after: dict[int, tuple[i
         todo += children.get(pid, [])
     used = {"server": 0.0, "postgres": 0.0, "redis": 0.0, "load generator": 0.0}
     for pid, (_, name, cpu) in after.items():
-        delta = cpu - before.get(pid, (0, "", 0.0))[2]
+        delta = max(0.0, cpu - before.get(pid, (0, "", 0.0))[2])  # max: a pid reused in between
         if pid in server_pids:
             used["server"] += delta
         elif pid == os.getpid():
@@ -167,7 +167,8 @@ async def _annotator(client: _Client, experiment: str, stop_at: float, result: L
 async def run_level(url: str, experiment: str, concurrency: int, seconds: float,
                     think_seconds: float = 0.0) -> LevelResult:
     result = LevelResult(concurrency=concurrency, seconds=seconds)
-    connector = aiohttp.TCPConnector(limit=concurrency, limit_per_host=concurrency)
+    # idle connections go before uvicorn's keep-alive (5 s) would close them under a waiting request
+    connector = aiohttp.TCPConnector(limit=concurrency, limit_per_host=concurrency, keepalive_timeout=4)
     async with aiohttp.ClientSession(connector=connector, cookie_jar=aiohttp.DummyCookieJar(),
                                      timeout=aiohttp.ClientTimeout(total=30)) as http:
         stop_at = time.perf_counter() + seconds
@@ -245,8 +246,9 @@ def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: i
            "HUGE_SECRET_KEY": uuid.uuid4().hex * 2, "HUGE_ADMIN_TOKEN": uuid.uuid4().hex * 2}
     server_log = Path(tempfile.gettempdir()) / f"{prefix}-server.log"
     console.print(f"  server log: {server_log}")
+    log_file = server_log.open("w")
     server = subprocess.Popen([sys.executable, "-m", "huge.cli", "serve", "--port", str(port), "--workers",
-                               str(workers)], env=env, stdout=server_log.open("w"), stderr=subprocess.STDOUT)
+                               str(workers)], env=env, stdout=log_file, stderr=subprocess.STDOUT)
     broker = RedisBroker(redis_url, prefix=prefix)
     results = []
     try:
@@ -274,6 +276,7 @@ def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: i
         except subprocess.TimeoutExpired:  # connections of the last level still draining
             server.kill()
             server.wait()
+        log_file.close()
         for key in broker.redis.scan_iter(match=f"{prefix}:*", count=1000):
             broker.redis.delete(key)
         drop_database()

@@ -99,7 +99,6 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
     sessions = db.session_factory(engine)
     broker = broker or make_broker(settings)
     marks = services.PublishedMarks()
-    stop = threading.Event()
 
     def mark_published() -> None:
         try:
@@ -108,7 +107,7 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
         except Exception:  # noqa: BLE001 - SQL down: the marks wait for the next round
             log.debug("marking published labels failed", exc_info=True)
 
-    def flush_outbox() -> None:  # published labels get their mark; failed publishes go out again
+    def flush_outbox(stop: threading.Event) -> None:  # published labels get their mark; failed ones go out again
         while not stop.wait(settings.outbox_interval_seconds):
             mark_published()
             try:
@@ -123,13 +122,16 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
     async def lifespan(_: FastAPI):
         # everything loaded so far lives as long as the process: keep it out of the collector's
         # full passes, which otherwise walk every module, model and route on each run
+        gc.collect()
         gc.freeze()
-        worker = threading.Thread(target=flush_outbox, name="outbox", daemon=True)
+        stop = threading.Event()  # per lifespan: an app may be started more than once (tests)
+        worker = threading.Thread(target=flush_outbox, args=(stop,), name="outbox", daemon=True)
         worker.start()
         yield
         stop.set()
         worker.join(timeout=10)
         mark_published()
+        await broker.aclose()
         engine.dispose()
 
     app = FastAPI(title="HuGE Crowd", version="0.1.0", lifespan=lifespan,

@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def make_engine(url: str, *, pool_size: int = 40) -> Engine:
     if url.startswith("sqlite"):
-        engine = create_engine(url, connect_args={"check_same_thread": False})
+        engine = create_engine(url, connect_args={"check_same_thread": False}, pool_size=pool_size)
 
         @event.listens_for(engine, "connect")
         def _sqlite_pragmas(dbapi_connection, _record):  # foreign keys and concurrent readers

@@ -252,13 +252,18 @@ def flush_marks(session: Session, marks: PublishedMarks) -> int:
         return 0
     try:
         _relaxed_commit(session)
-        session.execute(update(Label).where(Label.seq.in_(seqs), Label.published_at.is_(None))
-                        .values(published_at=now()))
+        stamp = now()
+        for start in range(0, len(seqs), MARKS_PER_STATEMENT):
+            session.execute(update(Label).where(Label.seq.in_(seqs[start:start + MARKS_PER_STATEMENT]),
+                                                Label.published_at.is_(None)).values(published_at=stamp))
         session.commit()
     except Exception:
         marks.put_back(seqs)
         raise
     return len(seqs)
+
+
+MARKS_PER_STATEMENT = 5000  # one bound parameter each; PostgreSQL takes at most 65,535 per statement
 
 
 def record_label(session: Session, broker: Broker, *, query_id: str, annotator_id: str, choice: Choice,

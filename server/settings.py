@@ -43,10 +43,11 @@ class Settings(BaseSettings):
     """A trainer's run folder (embedded mode): the dashboard shows its curves.png and heatmap.png."""
     labels_target: int = 30
     """Answers per annotator before the thank-you page (they may go on)."""
-    db_threads: int = Field(16, ge=1, le=200)
+    db_threads: int = Field(16, ge=1, le=64)
     """Threads per server process for SQL work, and as many pooled connections (no request waits
     for one). SQL round trips on one machine are short, so a few threads keep the CPU busy; many
-    more only fight over the GIL."""
+    more only fight over the GIL. Mind PostgreSQL's max_connections (100 by default) across
+    all server processes."""
 
     @model_validator(mode="after")
     def _refuse_default_secrets(self) -> Settings:

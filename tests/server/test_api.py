@@ -309,3 +309,23 @@ def test_more_concurrent_requests_than_sql_threads_are_all_answered():
         codes = asyncio.run(run())
         assert codes == [200] * burst + [201] * burst
         assert count_labels(service) == burst
+
+
+def test_published_marks_flush_in_chunks_under_the_parameter_limit(service):
+    """A long backlog of marks (the outbox thread stalled) still flushes: PostgreSQL takes at most
+    65,535 bound parameters per statement."""
+    (q,) = service.seed()
+    annotator = service.new_annotator()
+    annotator.get("/api/v1/experiments/exp-a/queries/next")
+    assert annotator.post(f"/api/v1/queries/{q.query_id}/label", json={"choice": "left"}).status_code == 201
+    backlog = services.PublishedMarks()  # not the app's: its outbox thread flushes that one meanwhile
+    with service.app.state.sessions() as session:
+        label = session.scalar(select(Label))
+        label.published_at = None
+        session.commit()
+        for seq in [*range(10_000, 80_000), label.seq]:  # rows that mostly do not exist: matched by none
+            backlog.add(seq)
+        assert services.flush_marks(session, backlog) == 70_001
+        session.refresh(label)
+        assert label.published_at is not None
+    assert backlog.take() == []
