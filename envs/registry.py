@@ -126,7 +126,10 @@ ENVS: dict[str, EnvSpec] = {
         name="block_stacking",
         gym_id="huge/BlockStacking-v0",
         description="PyBullet: a UR5 with a suction cup stacks red, green, blue at a spot (horizon 10)",
-        train_defaults=PICK_PLACE_DEFAULTS,
+        # half the generic policy rate, as on FourRooms: at 5e-4 the one post-fix seed stacked all
+        # three once and lost it (1.67 after an hour); at 2.5e-4 seeds 0, 1 and 3 were solved within
+        # the hour and seed 2 ended at 17/20 (BENCHMARKS.md, robots:block_stacking)
+        train_defaults={**PICK_PLACE_DEFAULTS, "policy_lr": 2.5e-4},
     ),
     "bandu": EnvSpec(
         name="bandu",
