@@ -245,6 +245,9 @@ class PublishedMarks:
             self._seqs[:0] = seqs
 
 
+MARKS_PER_STATEMENT = 5000  # one bound parameter each; PostgreSQL takes at most 65,535 per statement
+
+
 def flush_marks(session: Session, marks: PublishedMarks) -> int:
     """Set published_at on every label published since the last flush (one relaxed transaction)."""
     seqs = marks.take()
@@ -262,8 +265,6 @@ def flush_marks(session: Session, marks: PublishedMarks) -> int:
         raise
     return len(seqs)
 
-
-MARKS_PER_STATEMENT = 5000  # one bound parameter each; PostgreSQL takes at most 65,535 per statement
 
 
 def record_label(session: Session, broker: Broker, *, query_id: str, annotator_id: str, choice: Choice,
