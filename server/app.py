@@ -136,7 +136,6 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
 
     app = FastAPI(title="HuGE Crowd", version="0.1.0", lifespan=lifespan,
                   description="Crowdsourced state comparisons for HuGE (annotator, trainer and admin APIs).")
-    app.state.settings = settings
     app.state.sessions = sessions
     app.state.server = Server(settings=settings, db=Db(sessions, threads=settings.db_threads), broker=broker, marks=marks)
     app.state.broker = broker

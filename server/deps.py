@@ -76,7 +76,7 @@ async def current_annotator(request: Request) -> str:
 
 
 async def require_admin(request: Request) -> None:
-    settings: Settings = request.app.state.settings
+    settings: Settings = request.app.state.server.settings
     header = request.headers.get("authorization")
     if header is not None:
         scheme, _, token = header.partition(" ")
@@ -90,7 +90,7 @@ async def require_admin(request: Request) -> None:
 
 async def require_trainer(request: Request) -> None:
     """The label backfill: the trainer token (HUGE_TRAINER_TOKEN) or anything the admin may use."""
-    settings: Settings = request.app.state.settings
+    settings: Settings = request.app.state.server.settings
     header = request.headers.get("authorization") or ""
     scheme, _, token = header.partition(" ")
     if settings.trainer_token and scheme.lower() == "bearer" and token_matches(token, settings.trainer_token):

@@ -82,7 +82,7 @@ def _export_rows(session: Session, broker: Broker, *, experiment: str) -> list[d
                        404: {"model": ErrorPublic}})
 def run_plot(name: str, request: Request, _: AdminDep) -> Response:
     """The embedded trainer's live plots (curves or heatmap), when this server runs beside it."""
-    run_dir = request.app.state.settings.run_dir
+    run_dir = request.app.state.server.settings.run_dir
     if name not in ("curves", "heatmap") or not run_dir:
         raise HTTPException(404, "no trainer plots on this server")
     path = Path(run_dir) / "run" / f"{name}.png"
