@@ -62,6 +62,12 @@ class Broker(ABC):
     def image(self, query_id: str, which: ImageKind | str) -> bytes | None:
         """A query's PNG, or None when unknown or expired."""
 
+    def images(self, query_id: str) -> dict[str, bytes]:
+        """All of a query's PNGs that are still stored (goal, left, right), in one round trip where
+        the broker allows: the server fetches them with the lease and serves them from memory."""
+        found = {which.value: self.image(query_id, which) for which in ImageKind}
+        return {which: png for which, png in found.items() if png is not None}
+
     async def image_async(self, query_id: str, which: ImageKind | str) -> bytes | None:
         """``image`` for an event loop (the server's image route: no worker thread per image)."""
         return await asyncio.to_thread(self.image, query_id, which)
@@ -191,6 +197,11 @@ class RedisBroker(Broker):
 
     def image(self, query_id: str, which: ImageKind | str) -> bytes | None:
         return self.redis.get(keys.image_key(self.prefix, query_id, which))
+
+    def images(self, query_id: str) -> dict[str, bytes]:
+        kinds = [which.value for which in ImageKind]
+        found = self.redis.mget([keys.image_key(self.prefix, query_id, which) for which in kinds])
+        return {which: png for which, png in zip(kinds, found, strict=True) if png is not None}
 
     async def image_async(self, query_id: str, which: ImageKind | str) -> bytes | None:
         return await self._async_redis().get(keys.image_key(self.prefix, query_id, which))

@@ -15,6 +15,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from huge.broker import Broker, InProcessBroker, RedisBroker
 from server import db, services
 from server.deps import Db, Server
+from server.images import CachedImages, ImageCache
 from server.routes import admin, annotators, dashboard, experiments, health, pages, queries
 from server.security import CookieSigner, RateLimiter
 from server.settings import Settings, get_settings
@@ -99,6 +100,8 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
     sessions = db.session_factory(engine)
     broker = broker or make_broker(settings)
     marks = services.PublishedMarks()
+    # an image is asked for right after its query is leased; keep it for two leases' time
+    images = ImageCache(max_bytes=int(settings.image_cache_mb * 2**20), keep_seconds=2 * settings.lease_seconds)
 
     def mark_published() -> None:
         try:
@@ -137,7 +140,8 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
     app = FastAPI(title="HuGE Crowd", version="0.1.0", lifespan=lifespan,
                   description="Crowdsourced state comparisons for HuGE (annotator, trainer and admin APIs).")
     app.state.sessions = sessions
-    app.state.server = Server(settings=settings, db=Db(sessions, threads=settings.db_threads), broker=broker, marks=marks)
+    app.state.server = Server(settings=settings, db=Db(sessions, threads=settings.db_threads), broker=broker,
+                              marks=marks, images=images)
     app.state.broker = broker
     app.state.signer = CookieSigner(settings.secret_key)
     app.state.annotator_limiter = RateLimiter(settings.rate_limit_per_annotator)
@@ -147,9 +151,10 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
     async def service_error(_: Request, exc: services.ServiceError):
         return JSONResponse({"detail": exc.detail}, status_code=exc.status_code)
 
-    for module in (health, annotators, experiments, queries, admin, pages, dashboard):
+    for module in (queries, annotators, experiments, health, admin, pages, dashboard):  # hot routes first: matched in order
         app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=str(pages.WEBUI / "static")), name="static")
+    app.add_middleware(CachedImages, cache=images)  # innermost of ours: rate limits apply to it too
     app.add_middleware(Guard, ip_limiter=ip_limiter, allowed_origins=settings.allowed_origins)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     return app

@@ -20,6 +20,7 @@ from fastapi import Depends, HTTPException, Request
 from sqlalchemy.orm import sessionmaker
 
 from huge.broker import Broker
+from server.images import ImageCache
 from server.security import ADMIN_COOKIE, ANNOTATOR_COOKIE, token_matches
 from server.services import PublishedMarks
 from server.settings import Settings
@@ -59,6 +60,7 @@ class Server:
     db: Db
     broker: Broker
     marks: PublishedMarks
+    images: ImageCache
 
 
 async def get_server(request: Request) -> Server:

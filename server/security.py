@@ -15,10 +15,16 @@ COOKIE_MAX_AGE = 60 * 60 * 24 * 30
 
 
 class CookieSigner:
+    VERIFIED_MAX = 50_000  # cookies remembered as verified (per process), about 10 MB at most
+
     def __init__(self, secret: str):
         self._annotator = URLSafeTimedSerializer(secret, salt="huge-annotator")
         self._admin = URLSafeTimedSerializer(secret, salt="huge-admin")
         self._secret = secret.encode()
+        # cookie -> (annotator id, when it expires): checking the HMAC and timestamp on every
+        # request cost about a twentieth of the server's CPU under load; a cookie verified once
+        # stays valid until its max age, so it is checked once per process
+        self._verified: dict[str, tuple[str, float]] = {}
 
     def annotator_cookie(self, annotator_id: str) -> str:
         return self._annotator.dumps(annotator_id)
@@ -26,10 +32,17 @@ class CookieSigner:
     def annotator_id(self, cookie: str | None) -> str | None:
         if not cookie:
             return None
+        known = self._verified.get(cookie)
+        if known is not None and known[1] > time.time():
+            return known[0]
         try:
-            return str(self._annotator.loads(cookie, max_age=COOKIE_MAX_AGE))
+            value, signed_at = self._annotator.loads(cookie, max_age=COOKIE_MAX_AGE, return_timestamp=True)
         except BadSignature:
             return None
+        if len(self._verified) >= self.VERIFIED_MAX:
+            self._verified.clear()
+        self._verified[cookie] = (str(value), signed_at.timestamp() + COOKIE_MAX_AGE)
+        return str(value)
 
     def completion_code(self, annotator_id: str) -> str:
         digest = hmac.new(self._secret, f"completion:{annotator_id}".encode(), "sha256").hexdigest()

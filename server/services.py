@@ -15,6 +15,7 @@ from sqlalchemy.orm import Session
 
 from huge.broker import Broker
 from huge.wire import Choice, LabelPublic
+from server.images import ImageCache
 from server.models import Annotator, Experiment, Label, Query, new_id
 
 log = logging.getLogger(__name__)
@@ -171,9 +172,10 @@ _seen: dict[str, float] = {}
 
 
 def lease_next(session: Session, broker: Broker, *, experiment: Experiment | ExperimentRef,
-               annotator_id: str) -> tuple[Lease, int] | None:
+               annotator_id: str, images: ImageCache | None = None) -> tuple[Lease, int] | None:
     """Lease the next query to this annotator; its states go to SQL when first served. Returns the
-    lease and how many labels this annotator has given (for the progress count).
+    lease and how many labels this annotator has given (for the progress count). With ``images``
+    the query's PNGs are fetched too (one round trip), for the image requests that follow.
 
     One transaction: an upsert (the query row on its first serving, the lease fields every time),
     the annotator's label count, and at most every 30 s the annotator's last_seen_at. The commit
@@ -184,6 +186,8 @@ def lease_next(session: Session, broker: Broker, *, experiment: Experiment | Exp
     if leased is None:
         return None
     q = leased.query
+    if images is not None:
+        images.put(q.query_id, broker.images(q.query_id))
     stamp = now()
     expires = stamp + dt.timedelta(seconds=broker.lease_seconds)
     connection = session.connection()
@@ -204,11 +208,11 @@ def lease_next(session: Session, broker: Broker, *, experiment: Experiment | Exp
     return Lease(q.query_id, expires), done
 
 
-def serve_next(session: Session, broker: Broker, *, experiment: str,
-               annotator_id: str) -> tuple[Lease, int] | None:
+def serve_next(session: Session, broker: Broker, *, experiment: str, annotator_id: str,
+               images: ImageCache | None = None) -> tuple[Lease, int] | None:
     """The next-query request's database work: the experiment (cached), then the lease."""
     return lease_next(session, broker, experiment=experiment_ref(session, broker, name=experiment),
-                      annotator_id=annotator_id)
+                      annotator_id=annotator_id, images=images)
 
 
 def _relaxed_commit(session: Session) -> None:

@@ -20,7 +20,8 @@ Slug = Annotated[str, Path(pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$")]
                        404: {"model": ErrorPublic}, 429: {"model": ErrorPublic}})
 async def next_query(experiment: Slug, annotator_id: AnnotatorDep, server: ServerDep) -> QueryPublic | Response:
     """Lease the next query for 30 s (HUGE_LEASE_SECONDS); 204 when none is waiting."""
-    served = await server.db.run(services.serve_next, broker=server.broker, experiment=experiment, annotator_id=annotator_id)
+    served = await server.db.run(services.serve_next, broker=server.broker, experiment=experiment,
+                                 annotator_id=annotator_id, images=server.images)
     if served is None:
         return Response(status_code=204)
     query, done = served
@@ -33,7 +34,8 @@ async def next_query(experiment: Slug, annotator_id: AnnotatorDep, server: Serve
 @router.get("/queries/{query_id}/images/{which}.png", response_class=Response,
             responses={200: {"content": {"image/png": {}}}, 404: {"model": ErrorPublic}})
 async def query_image(query_id: str, which: ImageKind, server: ServerDep) -> Response:
-    """A query's goal, left or right image."""
+    """A query's goal, left or right image. (Images of recently leased queries are answered from
+    memory before this route: server.images.CachedImages.)"""
     png = await server.broker.image_async(query_id, which)
     if png is None:
         raise HTTPException(404, f"no {which} image for query {query_id!r} (unknown or expired)")

@@ -117,8 +117,12 @@ def test_images_by_query_and_kind_with_a_ttl(make_broker):
     for _ in range(2):
         assert asyncio.run(broker.image_async(q.query_id, "right")) == b"\x89PNG right"
     assert asyncio.run(broker.image_async(str(uuid.uuid4()), "left")) is None
+    # all three at once (what the server fetches with a lease)
+    assert broker.images(q.query_id) == {"goal": b"\x89PNG goal", "left": b"\x89PNG left", "right": b"\x89PNG right"}
+    assert broker.images(str(uuid.uuid4())) == {}
     time.sleep(2.1)
     assert broker.image(q.query_id, "left") is None
+    assert broker.images(q.query_id) == {}
     assert asyncio.run(broker.image_async(q.query_id, "left")) is None
 
 

@@ -1,0 +1,83 @@
+"""Query images served from the server's memory: fetched with the lease, answered without FastAPI.
+
+An annotator asks for a query and then, at once, for its three PNGs. ``ImageCache`` holds the
+PNGs of recently leased queries (one Redis round trip with the lease, instead of one per image),
+and ``CachedImages``, a plain ASGI layer in front of the routes, answers an image request that
+the cache holds without going through FastAPI's routing and dependencies: these are three of
+the five requests of every label. Anything else (a miss, an unknown query, another method) goes
+on to the normal route, which reads Redis and gives the documented errors. Images never change
+once published, so serving a cached copy is always right.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+import time
+from collections import OrderedDict
+
+from starlette.types import ASGIApp, Receive, Scope, Send
+
+IMAGE_PATH = re.compile(r"^/api/v1/queries/([^/]+)/images/(goal|left|right)\.png$")
+CACHE_CONTROL = b"private, max-age=3600"
+
+
+class ImageCache:
+    """PNGs by (query id, which), each kept ``keep_seconds`` after it is put; at most ``max_bytes``
+    in all (the oldest go first). Thread-safe: the lease puts from SQL worker threads."""
+
+    def __init__(self, *, max_bytes: int, keep_seconds: float):
+        self.max_bytes, self.keep_seconds = max_bytes, keep_seconds
+        self._lock = threading.Lock()
+        self._items: OrderedDict[tuple[str, str], tuple[bytes, float]] = OrderedDict()
+        self._bytes = 0
+
+    def put(self, query_id: str, images: dict[str, bytes]) -> None:
+        if self.max_bytes <= 0:
+            return
+        expires = time.monotonic() + self.keep_seconds
+        with self._lock:
+            for which, png in images.items():
+                old = self._items.pop((query_id, which), None)
+                if old is not None:
+                    self._bytes -= len(old[0])
+                self._items[(query_id, which)] = (png, expires)
+                self._bytes += len(png)
+            while self._bytes > self.max_bytes and self._items:
+                _, (png, _) = self._items.popitem(last=False)
+                self._bytes -= len(png)
+
+    def get(self, query_id: str, which: str) -> bytes | None:
+        now = time.monotonic()
+        with self._lock:
+            item = self._items.get((query_id, which))
+            if item is None:
+                return None
+            if item[1] <= now:
+                del self._items[(query_id, which)]
+                self._bytes -= len(item[0])
+                return None
+            return item[0]
+
+    @property
+    def size_bytes(self) -> int:
+        return self._bytes
+
+
+class CachedImages:
+    """ASGI: ``GET /api/v1/queries/{id}/images/{which}.png`` answered from ``cache`` when it holds it."""
+
+    def __init__(self, app: ASGIApp, cache: ImageCache):
+        self.app, self.cache = app, cache
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and scope["method"] == "GET":
+            match = IMAGE_PATH.match(scope["path"])
+            png = match and self.cache.get(match[1], match[2])
+            if png:
+                await send({"type": "http.response.start", "status": 200, "headers": [
+                    (b"content-type", b"image/png"), (b"content-length", str(len(png)).encode()),
+                    (b"cache-control", CACHE_CONTROL)]})
+                await send({"type": "http.response.body", "body": png})
+                return
+        await self.app(scope, receive, send)

@@ -1,0 +1,55 @@
+"""Query images: fetched with the lease and served from the server's memory; misses go to Redis."""
+
+import time
+
+from huge import keys
+from server.images import ImageCache
+from tests.utils.api import service_context
+
+
+def test_cache_keeps_images_for_a_while_and_within_its_bytes():
+    cache = ImageCache(max_bytes=25, keep_seconds=0.3)
+    cache.put("q1", {"goal": b"g" * 10, "left": b"l" * 10})
+    assert cache.get("q1", "goal") == b"g" * 10 and cache.get("q1", "right") is None
+    cache.put("q2", {"goal": b"G" * 10})  # 30 bytes: the oldest (q1 goal) goes
+    assert cache.get("q1", "goal") is None and cache.get("q1", "left") == b"l" * 10
+    assert cache.size_bytes == 20
+    cache.put("q2", {"goal": b"H" * 5})  # replacing an entry does not count it twice
+    assert cache.size_bytes == 15 and cache.get("q2", "goal") == b"H" * 5
+    time.sleep(0.35)
+    assert cache.get("q2", "goal") is None and cache.size_bytes == 10
+    off = ImageCache(max_bytes=0, keep_seconds=10)
+    off.put("q", {"goal": b"x"})
+    assert off.get("q", "goal") is None
+
+
+def test_leased_images_are_served_from_memory_and_misses_from_redis():
+    with service_context(lease_seconds=5.0) as service:
+        first, second = service.seed(n=2)
+        annotator = service.new_annotator()
+        body = annotator.get("/api/v1/experiments/exp-a/queries/next").json()
+        leased = body["query_id"]
+        other = second.query_id if leased == first.query_id else first.query_id
+        # the Redis copies go (as after a FLUSHALL): the leased query's images still come from memory
+        redis = service.broker.redis
+        for q in (first, second):
+            redis.delete(*[keys.image_key(service.settings.key_prefix, q.query_id, w) for w in ("goal", "left", "right")])
+        for which in ("goal", "left", "right"):
+            image = annotator.get(body[f"{which}_image_url"])
+            assert image.status_code == 200 and image.content == f"\x89PNG-{which}".encode("latin-1")
+            assert image.headers["content-type"] == "image/png" and "max-age" in image.headers["cache-control"]
+        # a query never leased by this process is not in memory: the route reads Redis, and says 404
+        missing = annotator.get(f"/api/v1/queries/{other}/images/left.png")
+        assert missing.status_code == 404 and "expired" in missing.json()["detail"]
+        # other methods are not answered from memory
+        assert annotator.post(body["left_image_url"]).status_code == 405
+
+
+def test_the_cache_can_be_turned_off():
+    with service_context(lease_seconds=5.0, image_cache_mb=0) as service:
+        (q,) = service.seed()
+        annotator = service.new_annotator()
+        body = annotator.get("/api/v1/experiments/exp-a/queries/next").json()
+        assert annotator.get(body["goal_image_url"]).status_code == 200  # from Redis
+        service.broker.redis.delete(keys.image_key(service.settings.key_prefix, q.query_id, "goal"))
+        assert annotator.get(body["goal_image_url"]).status_code == 404
