@@ -38,6 +38,7 @@ class LevelResult:
     label_ids: list[str] = field(default_factory=list)
     cpu_seconds: dict[str, float] = field(default_factory=dict)  # per component, over the level
     leased: list[str] = field(default_factory=list)  # query ids in the order they were handed out
+    no_query: int = 0  # 204s: the seeded pool ran dry (the level then measures the seeding, not the server)
 
     def error(self, kind: str) -> None:
         self.errors[kind] = self.errors.get(kind, 0) + 1
@@ -133,6 +134,7 @@ async def _annotator(client: _Client, experiment: str, stop_at: float, result: L
             status, body = await client.request("GET", f"/api/v1/experiments/{experiment}/queries/next")
             result.latency_ms["next"].append(1000 * (time.perf_counter() - t0))
             if status == 204:
+                result.no_query += 1
                 await asyncio.sleep(0.2)
                 continue
             if status != 200:
@@ -177,6 +179,9 @@ async def run_level(url: str, experiment: str, concurrency: int, seconds: float,
                                for i in range(concurrency)))
         result.seconds = time.perf_counter() - started
     return result
+
+
+QUERIES_PER_SECOND = 800  # seeded per second of a level, well above what one machine answers
 
 
 def _seed(broker: RedisBroker, experiment: str, count: int, png: bytes) -> None:
@@ -257,7 +262,8 @@ def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: i
         png = _example_png()
         gc.freeze()  # the generator's own full collections would stall its clock (imports, envs: all permanent)
         for level in levels:
-            _seed(broker, experiment, max(2000, int(level * seconds * 1.5)), png)
+            # more queries than the level can answer: a pool that runs dry caps labels/s at its size
+            _seed(broker, experiment, QUERIES_PER_SECOND * int(seconds) + 2 * level, png)
             console.print(f"  {level} concurrent annotators for {seconds:.0f} s ...")
             before = _process_table()
             result = asyncio.run(run_level(url, experiment, level, seconds, think_seconds))
@@ -267,6 +273,9 @@ def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: i
             console.print(f"    {result.labels / result.seconds:.0f} labels/s, p99 next {lat['next']:.0f} ms, "
                           f"image {lat['image']:.0f} ms, label {lat['label']:.0f} ms, errors {result.errors or 0}")
             console.print("    CPU ms per label: " + _cpu_per_label(result))
+            if result.no_query:
+                console.print(f"    [red]the seeded queries ran out ({result.no_query} answers 204): labels/s is "
+                              "capped by the seeding, raise QUERIES_PER_SECOND[/red]")
         time.sleep(3)  # let the outbox flush anything a failed publish left behind
         counts = _count_check(database_url, broker, prefix, experiment, results)
     finally:
@@ -340,6 +349,8 @@ def _format(results, counts, *, workers, seconds, levels, think, machine) -> str
             return f"{_pct(lat[key], .5):.0f} / {_pct(lat[key], .99):.0f}" if lat[key] else "-"
 
         errors = ", ".join(f"{k}: {v}" for k, v in sorted(r.errors.items())) or "0"
+        if r.no_query:
+            errors += f" (and {r.no_query} x 204: the seeded queries ran out)"
         lines.append(f"| {r.concurrency} | {r.labels / r.seconds:.0f} | {reqs:.0f} | {pp('next')} | {pp('image')} "
                      f"| {pp('label')} | {errors} | {_cpu_per_label(r)} |")
     c = counts

@@ -9,7 +9,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import bindparam, func, insert, select, text, update
+from sqlalchemy import Connection, bindparam, func, insert, select, text, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -134,6 +134,8 @@ def set_demographics(session: Session, *, annotator_id: str, values: dict[str, s
 
 # The hot paths (leasing, answering) run statements built once, on the session's Core connection:
 # building a statement per call and the ORM's unit of work cost more CPU than the SQL round trips.
+# On PostgreSQL each is a single self-committing statement (CTEs), one round trip where BEGIN,
+# the statements and COMMIT took four or five; SQLite (the embedded mode) runs them one by one.
 _queries, _labels, _annotators = Query.__table__, Label.__table__, Annotator.__table__
 _COUNT_LABELS = select(func.count()).select_from(_labels).where(_labels.c.annotator_id == bindparam("annotator_id"))
 _TOUCH_ANNOTATOR = (update(_annotators).where(_annotators.c.id == bindparam("b_id"))
@@ -142,6 +144,32 @@ _LEASE_OF = (select(_queries.c.experiment_id, _queries.c.leased_to, _queries.c.l
                     _queries.c.lease_entry_id).where(_queries.c.id == bindparam("query_id")))
 _INSERT_LABEL = insert(_labels).returning(_labels.c.seq)
 _RELAXED = text("SET LOCAL synchronous_commit TO OFF")
+_QUERY_COLUMNS = ("id", "experiment_id", "left_state", "right_state", "goal", "oracle_choice", "image_keys",
+                  "first_served_at", "leased_to", "lease_expires_at", "lease_entry_id")
+# the lease: the query row (or only its lease fields), last_seen_at when due, the annotator's label
+# count; a lease lost in a crash is harmless (see lease_next), so the commit skips the WAL flush
+_PG_LEASE = text(f"""
+WITH relaxed AS (SELECT set_config('synchronous_commit', 'off', true) AS setting),
+upsert AS (
+    INSERT INTO queries ({", ".join(_QUERY_COLUMNS)}) VALUES ({", ".join(":" + c for c in _QUERY_COLUMNS)})
+    ON CONFLICT (id) DO UPDATE SET leased_to = EXCLUDED.leased_to, lease_expires_at = EXCLUDED.lease_expires_at,
+                                   lease_entry_id = EXCLUDED.lease_entry_id
+    RETURNING 1),
+touch AS (UPDATE annotators SET last_seen_at = :first_served_at WHERE id = :leased_to AND :touch RETURNING 1)
+SELECT (SELECT count(*) FROM labels WHERE annotator_id = :leased_to) AS done, (SELECT setting FROM relaxed)
+""").bindparams(*(bindparam(c, type_=_queries.c[c].type) for c in _QUERY_COLUMNS))
+# the answer: inserted only while this annotator holds the lease (a durable commit); no row back
+# means not found, answered before, or the lease ran out, which ``record_label`` then tells apart
+_LABEL_COLUMNS = ("id", "query_id", "annotator_id", "choice", "response_ms", "created_at")
+_PG_ANSWER = text(f"""
+WITH lease AS (
+    SELECT experiment_id, lease_entry_id FROM queries
+    WHERE id = :query_id AND leased_to = :annotator_id AND lease_expires_at >= :created_at),
+answer AS (
+    INSERT INTO labels ({", ".join(_LABEL_COLUMNS)}) SELECT {", ".join(":" + c for c in _LABEL_COLUMNS)} FROM lease
+    RETURNING seq)
+SELECT answer.seq, lease.experiment_id, lease.lease_entry_id FROM answer CROSS JOIN lease
+""").bindparams(*(bindparam(c, type_=_labels.c[c].type) for c in _LABEL_COLUMNS))
 _upserts: dict[str, Any] = {}  # dialect name -> the lease upsert
 
 
@@ -155,6 +183,18 @@ def _lease_upsert(dialect: str) -> Any:
             index_elements=[_queries.c.id],
             set_={c: stmt.excluded[c] for c in ("leased_to", "lease_expires_at", "lease_entry_id")})
     return _upserts[dialect]
+
+
+def _postgres(session: Session) -> bool:
+    return session.get_bind().dialect.name == "postgresql"
+
+
+def _one_statement(session: Session) -> Connection:
+    """The connection for a single statement that commits itself (autocommit), unless this session
+    already began a transaction (then the caller's commit ends it)."""
+    if session.in_transaction():
+        return session.connection()
+    return session.connection(execution_options={"isolation_level": "AUTOCOMMIT"})
 
 
 def labels_done(session: Session, *, annotator_id: str) -> int:
@@ -177,8 +217,9 @@ def lease_next(session: Session, broker: Broker, *, experiment: Experiment | Exp
     lease and how many labels this annotator has given (for the progress count). With ``images``
     the query's PNGs are fetched too (one round trip), for the image requests that follow.
 
-    One transaction: an upsert (the query row on its first serving, the lease fields every time),
-    the annotator's label count, and at most every 30 s the annotator's last_seen_at. The commit
+    One transaction (one statement on PostgreSQL): an upsert (the query row on its first serving,
+    the lease fields every time), the annotator's label count, and at most every 30 s the
+    annotator's last_seen_at. The commit
     need not wait for the WAL flush: a lease lost in a crash only means the query is offered again
     (the broker holds the lease); a query row lost that way makes its answer a 404 until it is
     served again (and any later durable commit, such as a label's, flushes the earlier WAL too)."""
@@ -190,18 +231,20 @@ def lease_next(session: Session, broker: Broker, *, experiment: Experiment | Exp
         images.put(q.query_id, broker.images(q.query_id))
     stamp = now()
     expires = stamp + dt.timedelta(seconds=broker.lease_seconds)
-    connection = session.connection()
-    _relaxed_commit(session)
-    connection.execute(_lease_upsert(connection.dialect.name), {
-        "id": q.query_id, "experiment_id": experiment.id, "left_state": q.left_state, "right_state": q.right_state,
-        "goal": q.goal, "oracle_choice": q.oracle_choice.value if q.oracle_choice else None,
-        "image_keys": {k: f"{q.query_id}:{k}" for k in ("goal", "left", "right")}, "first_served_at": stamp,
-        "leased_to": annotator_id, "lease_expires_at": expires, "lease_entry_id": leased.entry_id})
+    row = {"id": q.query_id, "experiment_id": experiment.id, "left_state": q.left_state, "right_state": q.right_state,
+           "goal": q.goal, "oracle_choice": q.oracle_choice.value if q.oracle_choice else None,
+           "image_keys": {k: f"{q.query_id}:{k}" for k in ("goal", "left", "right")}, "first_served_at": stamp,
+           "leased_to": annotator_id, "lease_expires_at": expires, "lease_entry_id": leased.entry_id}
     monotonic = time.monotonic()
     seen = monotonic - _seen.get(annotator_id, -1e9) >= SEEN_EVERY_SECONDS
-    if seen:
-        connection.execute(_TOUCH_ANNOTATOR, {"b_id": annotator_id, "b_stamp": stamp})
-    done = labels_done(session, annotator_id=annotator_id)
+    if _postgres(session):
+        done = int(_one_statement(session).execute(_PG_LEASE, {**row, "touch": seen}).scalar_one())
+    else:
+        connection = session.connection()
+        connection.execute(_lease_upsert(connection.dialect.name), row)
+        if seen:
+            connection.execute(_TOUCH_ANNOTATOR, {"b_id": annotator_id, "b_stamp": stamp})
+        done = labels_done(session, annotator_id=annotator_id)
     session.commit()
     if seen:
         _seen[annotator_id] = monotonic
@@ -277,23 +320,28 @@ def record_label(session: Session, broker: Broker, *, query_id: str, annotator_i
     retried later by ``publish_pending`` (the rows with published_at NULL are the outbox). With
     ``marks`` the published_at mark is left to ``flush_marks``, else it is written here.
 
-    The success path is one read of the query's lease, the insert and its (durable) commit; a
-    second answer by the same annotator fails on the unique (query, annotator) constraint: 409."""
-    connection = session.connection()
-    row = connection.execute(_LEASE_OF, {"query_id": query_id}).one_or_none()
-    if row is None:
-        raise NotFound(f"no query {query_id!r}")
-    expires = _aware(row.lease_expires_at)
-    if row.leased_to != annotator_id or expires is None or expires < now():
-        if session.scalar(select(Label.id).where(Label.query_id == query_id, Label.annotator_id == annotator_id)):
-            raise Conflict("you have already answered this query")
-        raise Gone("the lease on this query has expired; ask for the next query")
+    The success path is one statement on PostgreSQL (read the lease and insert, durably
+    committed), and on SQLite one read of the lease, the insert and the commit. A second answer by
+    the same annotator fails on the unique (query, annotator) constraint: 409."""
     label = Label(id=new_id(), query_id=query_id, annotator_id=annotator_id, choice=choice.value,
                   response_ms=response_ms, created_at=now())  # not added to the session: inserted by Core
+    values = {"id": label.id, "query_id": query_id, "annotator_id": annotator_id, "choice": label.choice,
+              "response_ms": response_ms, "created_at": label.created_at}
     try:
-        label.seq = connection.execute(_INSERT_LABEL, {
-            "id": label.id, "query_id": query_id, "annotator_id": annotator_id, "choice": label.choice,
-            "response_ms": response_ms, "created_at": label.created_at}).scalar_one()
+        if _postgres(session):
+            row = _one_statement(session).execute(_PG_ANSWER, values).one_or_none()
+            if row is None:
+                session.rollback()
+                _refuse_answer(session, query_id=query_id, annotator_id=annotator_id)
+        else:
+            connection = session.connection()
+            lease = connection.execute(_LEASE_OF, {"query_id": query_id}).one_or_none()
+            expires = None if lease is None else _aware(lease.lease_expires_at)
+            if lease is None or lease.leased_to != annotator_id or expires is None or expires < label.created_at:
+                _refuse_answer(session, query_id=query_id, annotator_id=annotator_id)
+            seq = connection.execute(_INSERT_LABEL, values).scalar_one()
+            row = _Answered(seq, lease.experiment_id, lease.lease_entry_id)
+        label.seq = row.seq
         session.commit()
     except IntegrityError as exc:
         session.rollback()
@@ -315,6 +363,22 @@ def record_label(session: Session, broker: Broker, *, query_id: str, annotator_i
     if marks is not None:
         marks.add(label.seq)
     return label
+
+
+@dataclass(frozen=True)
+class _Answered:
+    seq: int
+    experiment_id: int
+    lease_entry_id: str | None
+
+
+def _refuse_answer(session: Session, *, query_id: str, annotator_id: str) -> None:
+    """Why an answer was not taken: no such query (404), answered already (409), or no lease (410)."""
+    if session.scalar(select(Query.id).where(Query.id == query_id)) is None:
+        raise NotFound(f"no query {query_id!r}")
+    if session.scalar(select(Label.id).where(Label.query_id == query_id, Label.annotator_id == annotator_id)):
+        raise Conflict("you have already answered this query")
+    raise Gone("the lease on this query has expired; ask for the next query")
 
 
 def _unique_violation(exc: IntegrityError) -> bool:

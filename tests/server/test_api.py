@@ -329,3 +329,37 @@ def test_published_marks_flush_in_chunks_under_the_parameter_limit(service):
         session.refresh(label)
         assert label.published_at is not None
     assert backlog.take() == []
+
+
+def test_leasing_and_answering_are_one_self_committing_statement_each(service):
+    """On PostgreSQL the hot paths cost one round trip each (no BEGIN / COMMIT around them)."""
+    from sqlalchemy import event
+
+    service.seed(n=2)
+    annotator = service.new_annotator()
+    annotator.get("/api/v1/experiments/exp-a/queries/next")  # the first looks up the experiment (then cached)
+    engine = service.app.state.sessions.kw["bind"]
+    seen = []
+
+    def record(conn, _cursor, statement, *_):
+        seen.append((statement.split()[0], conn.connection.dbapi_connection.autocommit))
+
+    event.listen(engine, "before_cursor_execute", record)
+    try:
+        body = annotator.get("/api/v1/experiments/exp-a/queries/next").json()
+        leased = list(seen)
+        seen.clear()
+        assert annotator.post(f"/api/v1/queries/{body['query_id']}/label", json={"choice": "left"}).status_code == 201
+        answered = list(seen)
+    finally:
+        event.remove(engine, "before_cursor_execute", record)
+    assert body["progress"]["done"] == 0
+    assert leased == [("WITH", True)] and answered == [("WITH", True)]
+    with service.app.state.sessions() as session:
+        annotator_row = session.scalars(select(Annotator)).one()
+        assert annotator_row.last_seen_at is not None  # refreshed by the lease
+        assert session.scalar(select(Label.choice)) == "left"
+    assert annotator.get("/api/v1/experiments/exp-a/queries/next").status_code == 204
+    # progress counts this annotator's labels
+    service.seed()
+    assert annotator.get("/api/v1/experiments/exp-a/queries/next").json()["progress"]["done"] == 1
