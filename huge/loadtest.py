@@ -16,11 +16,11 @@ import subprocess
 import sys
 import tempfile
 import time
+import urllib.parse
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import aiohttp
 import httpx
 
 from huge.broker import RedisBroker
@@ -96,21 +96,71 @@ def _pct(values: list[float], q: float) -> float | None:
     return values[min(len(values) - 1, int(q * len(values)))]
 
 
+class HttpError(OSError):
+    """The connection failed or the server sent something that is not an HTTP/1.1 response."""
+
+
 class _Client:
-    """One simulated annotator's HTTP: a shared aiohttp session (one keep-alive pool for all of
-    them, cheaper per request than a client each) and this annotator's own cookie, sent by hand."""
+    """One simulated annotator's browser: a keep-alive HTTP/1.1 connection of its own and its
+    cookie, sent by hand. A minimal client on purpose: the generator shares the machine with the
+    server it measures, and this costs about a fifth of what aiohttp did per request. It speaks
+    only what the server sends (Content-Length bodies, or none for 204)."""
 
-    def __init__(self, http: aiohttp.ClientSession, url: str):
-        self.http, self.url = http, url
-        self.headers = {"Origin": url}
+    IDLE_SECONDS = 4.0  # reconnect rather than reuse a connection uvicorn may be closing (after 5 s)
 
-    async def request(self, method: str, path: str, **kwargs) -> tuple[int, bytes]:
-        async with self.http.request(method, self.url + path, headers=self.headers, **kwargs) as response:
-            body = await response.read()
-            cookie = response.cookies.get("huge_annotator")
-            if cookie is not None:
-                self.headers = {**self.headers, "Cookie": f"huge_annotator={cookie.value}"}
-            return response.status, body
+    def __init__(self, url: str, *, timeout: float = 30.0):
+        parsed = urllib.parse.urlsplit(url)
+        self.host, self.port, self.timeout = parsed.hostname, parsed.port or 80, timeout
+        self.fixed = f"Host: {parsed.netloc}\r\nOrigin: {url}\r\n"
+        self.cookie = ""
+        self._reader: asyncio.StreamReader | None = None
+        self._writer: asyncio.StreamWriter | None = None
+        self._last_used = 0.0
+
+    async def request(self, method: str, path: str, *, payload: object = None) -> tuple[int, bytes]:
+        """(status, body) of one request; ``payload`` goes as a JSON body."""
+        body = b"" if payload is None else json.dumps(payload).encode()
+        head = f"{method} {path} HTTP/1.1\r\n{self.fixed}{self.cookie}"
+        if payload is not None:
+            head += "Content-Type: application/json\r\n"
+        if method != "GET":
+            head += f"Content-Length: {len(body)}\r\n"
+        try:
+            async with asyncio.timeout(self.timeout):
+                return await self._exchange((head + "\r\n").encode() + body)
+        except (OSError, asyncio.IncompleteReadError, ValueError, TimeoutError) as exc:
+            self.close()
+            if isinstance(exc, TimeoutError):
+                raise
+            raise HttpError(f"{type(exc).__name__}: {exc}") from None
+
+    async def _exchange(self, request: bytes) -> tuple[int, bytes]:
+        if self._writer is None or time.monotonic() - self._last_used > self.IDLE_SECONDS:
+            self.close()
+            self._reader, self._writer = await asyncio.open_connection(self.host, self.port)
+        self._writer.write(request)
+        reader = self._reader
+        status = int((await reader.readuntil(b"\r\n")).split(b" ", 2)[1])
+        length, close = 0, False
+        for line in (await reader.readuntil(b"\r\n\r\n")).split(b"\r\n"):
+            name, _, value = line.partition(b":")
+            name = name.lower()
+            if name == b"content-length":
+                length = int(value)
+            elif name == b"set-cookie" and value.strip().startswith(b"huge_annotator="):
+                self.cookie = f"Cookie: {value.strip().split(b';', 1)[0].decode()}\r\n"
+            elif name == b"connection" and b"close" in value.lower():
+                close = True
+        body = await reader.readexactly(length) if length else b""
+        self._last_used = time.monotonic()
+        if close:
+            self.close()
+        return status, body
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+        self._reader = self._writer = None
 
 
 async def _annotator(client: _Client, experiment: str, stop_at: float, result: LevelResult, rng_seed: int,
@@ -125,8 +175,9 @@ async def _annotator(client: _Client, experiment: str, stop_at: float, result: L
         if status != 201:
             result.error(f"session {status}")
             return
-    except (aiohttp.ClientError, TimeoutError) as exc:
+    except (HttpError, TimeoutError) as exc:
         result.error(f"session {type(exc).__name__}")
+        client.close()
         return
     while time.perf_counter() < stop_at:
         try:
@@ -154,30 +205,27 @@ async def _annotator(client: _Client, experiment: str, stop_at: float, result: L
             choice = rng.choice(["left", "right", "left", "right", "unknown"])
             t0 = time.perf_counter()
             status, body = await client.request("POST", f"/api/v1/queries/{query['query_id']}/label",
-                                                json={"choice": choice, "response_ms": rng.randint(300, 3000)})
+                                                payload={"choice": choice, "response_ms": rng.randint(300, 3000)})
             result.latency_ms["label"].append(1000 * (time.perf_counter() - t0))
             if status == 201:
                 result.labels += 1
                 result.label_ids.append(json.loads(body)["label_id"])
             else:
                 result.error(f"label {status}")
-        except (aiohttp.ClientError, TimeoutError) as exc:
+        except (HttpError, TimeoutError) as exc:
             result.error(type(exc).__name__)
             await asyncio.sleep(0.1)
+    client.close()
 
 
 async def run_level(url: str, experiment: str, concurrency: int, seconds: float,
                     think_seconds: float = 0.0) -> LevelResult:
     result = LevelResult(concurrency=concurrency, seconds=seconds)
-    # idle connections go before uvicorn's keep-alive (5 s) would close them under a waiting request
-    connector = aiohttp.TCPConnector(limit=concurrency, limit_per_host=concurrency, keepalive_timeout=4)
-    async with aiohttp.ClientSession(connector=connector, cookie_jar=aiohttp.DummyCookieJar(),
-                                     timeout=aiohttp.ClientTimeout(total=30)) as http:
-        stop_at = time.perf_counter() + seconds
-        started = time.perf_counter()
-        await asyncio.gather(*(_annotator(_Client(http, url), experiment, stop_at, result, i, think_seconds)
-                               for i in range(concurrency)))
-        result.seconds = time.perf_counter() - started
+    stop_at = time.perf_counter() + seconds
+    started = time.perf_counter()
+    await asyncio.gather(*(_annotator(_Client(url), experiment, stop_at, result, i, think_seconds)
+                           for i in range(concurrency)))
+    result.seconds = time.perf_counter() - started
     return result
 
 

@@ -7,7 +7,6 @@ backfill API exactly once after deduplication by label id.
 import asyncio
 import time
 
-import aiohttp
 import httpx
 import pytest
 
@@ -36,15 +35,13 @@ def test_labels_survive_a_server_restart_and_a_redis_flush():
 
         async def annotators():
             stop_at = time.perf_counter() + 12
-            async with aiohttp.ClientSession(cookie_jar=aiohttp.DummyCookieJar(),
-                                             timeout=aiohttp.ClientTimeout(total=10)) as http:
 
-                async def keep_going(i):  # an annotator whose session died with the server starts a new one
-                    while time.perf_counter() < stop_at:
-                        await _annotator(_Client(http, base), "faults", stop_at, result, i)
-                        await asyncio.sleep(0.2)
+            async def keep_going(i):  # an annotator whose session died with the server starts a new one
+                while time.perf_counter() < stop_at:
+                    await _annotator(_Client(base, timeout=10), "faults", stop_at, result, i)
+                    await asyncio.sleep(0.2)
 
-                await asyncio.gather(*(keep_going(i) for i in range(20)))
+            await asyncio.gather(*(keep_going(i) for i in range(20)))
 
         def faults():
             nonlocal server
