@@ -23,6 +23,8 @@ def bradley_terry_loss(f_left: torch.Tensor, f_right: torch.Tensor, right_closer
 class GoalSelector:
     """Keeps the labelled pairs and trains f on them; ``distances`` scores candidate breadcrumbs."""
 
+    ACCURACY_PAIRS = 1000  # held-out accuracy (a logged metric) is measured on the newest this many
+
     def __init__(self, state_low, state_high, goal_low, goal_high, *, hidden=(128, 128), fourier=True,
                  fourier_scale=1.0, lr=1e-3, grad_clip=5.0, batch_size=64, steps_per_update=100,
                  holdout_fraction=0.2, device: torch.device):
@@ -80,6 +82,11 @@ class GoalSelector:
     def _f(self, states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([states, goals], dim=1))[:, 0]
 
+    def _f_pair(self, left: torch.Tensor, right: torch.Tensor, goals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """f of both sides of a batch of pairs in one forward pass (half the per-call overhead)."""
+        both = self._f(torch.cat([left, right]), torch.cat([goals, goals]))
+        return both[: len(left)], both[len(left):]
+
     def update(self, rng: np.random.Generator) -> dict[str, float]:
         """Warm-started training on all training pairs; returns loss and held-out accuracy."""
         train = self._tensors(held_out=False)
@@ -89,7 +96,7 @@ class GoalSelector:
         losses = []
         for _ in range(self.steps_per_update):
             idx = torch.as_tensor(rng.integers(0, len(y), size=min(self.batch_size, len(y))), device=self.device)
-            loss = bradley_terry_loss(self._f(left[idx], goal[idx]), self._f(right[idx], goal[idx]), y[idx])
+            loss = bradley_terry_loss(*self._f_pair(left[idx], right[idx], goal[idx]), y[idx])
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             nn.utils.clip_grad_norm_(self.net.parameters(), self.grad_clip)
@@ -98,10 +105,10 @@ class GoalSelector:
         metrics = {"loss": float(np.mean(losses))}
         held = self._tensors(held_out=True)
         if held is not None:
-            with torch.inference_mode():
-                h_left, h_right, h_goal, h_y = held
-                pred = (self._f(h_right, h_goal) < self._f(h_left, h_goal)).long()
-                metrics["accuracy"] = float((pred == h_y).float().mean())
+            with torch.inference_mode():  # on the newest held-out pairs: the cost stays flat as labels grow
+                h_left, h_right, h_goal, h_y = (t[-self.ACCURACY_PAIRS:] for t in held)
+                f_left, f_right = self._f_pair(h_left, h_right, h_goal)
+                metrics["accuracy"] = float(((f_right < f_left).long() == h_y).float().mean())
         return metrics
 
     def state_dict(self) -> dict:
