@@ -15,7 +15,8 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from huge.broker import Broker, InProcessBroker, RedisBroker
 from server import db, services
 from server.deps import Db, Server
-from server.images import CachedImages, ImageCache
+from server.hotpath import HotPaths
+from server.images import ImageCache
 from server.routes import admin, annotators, dashboard, experiments, health, pages, queries
 from server.security import CookieSigner, RateLimiter
 from server.settings import Settings, get_settings
@@ -154,7 +155,8 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
     for module in (queries, annotators, experiments, health, admin, pages, dashboard):  # hot routes first: matched in order
         app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=str(pages.WEBUI / "static")), name="static")
-    app.add_middleware(CachedImages, cache=images)  # innermost of ours: rate limits apply to it too
+    # innermost of ours: the body limit, per-IP rate limit and CSRF check apply to it too
+    app.add_middleware(HotPaths, server=lambda: app.state.server, state=app.state, images=images)
     app.add_middleware(Guard, ip_limiter=ip_limiter, allowed_origins=settings.allowed_origins)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     return app

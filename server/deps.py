@@ -68,11 +68,15 @@ async def get_server(request: Request) -> Server:
 
 
 async def current_annotator(request: Request) -> str:
-    annotator_id = request.app.state.signer.annotator_id(request.cookies.get(ANNOTATOR_COOKIE))
+    return annotator_of(request.app.state, request.cookies.get(ANNOTATOR_COOKIE))
+
+
+def annotator_of(state, cookie: str | None) -> str:
+    """The annotator a cookie signs for, counted against their rate limit; 401 or 429 otherwise."""
+    annotator_id = state.signer.annotator_id(cookie)
     if annotator_id is None:
         raise HTTPException(401, "no valid annotator session; start one with POST /api/v1/annotators")
-    limiter = request.app.state.annotator_limiter
-    if not limiter.allow(annotator_id):
+    if not state.annotator_limiter.allow(annotator_id):
         raise HTTPException(429, "too many requests from this annotator; slow down and retry in a minute")
     return annotator_id
 

@@ -1,25 +1,17 @@
-"""Query images served from the server's memory: fetched with the lease, answered without FastAPI.
+"""Query images kept in the server's memory: fetched with the lease, served by ``server.hotpath``.
 
 An annotator asks for a query and then, at once, for its three PNGs. ``ImageCache`` holds the
-PNGs of recently leased queries (one Redis round trip with the lease, instead of one per image),
-and ``CachedImages``, a plain ASGI layer in front of the routes, answers an image request that
-the cache holds without going through FastAPI's routing and dependencies: these are three of
-the five requests of every label. Anything else (a miss, an unknown query, another method) goes
-on to the normal route, which reads Redis and gives the documented errors. Images never change
+PNGs of recently leased queries (one Redis round trip with the lease, instead of one per image).
+A request the cache cannot answer (another process leased the query, or the cache is off) goes
+to the FastAPI route, which reads Redis and gives the documented errors. Images never change
 once published, so serving a cached copy is always right.
 """
 
 from __future__ import annotations
 
-import re
 import threading
 import time
 from collections import OrderedDict
-
-from starlette.types import ASGIApp, Receive, Scope, Send
-
-IMAGE_PATH = re.compile(r"^/api/v1/queries/([^/]+)/images/(goal|left|right)\.png$")
-CACHE_CONTROL = b"private, max-age=3600"
 
 
 class ImageCache:
@@ -62,22 +54,3 @@ class ImageCache:
     @property
     def size_bytes(self) -> int:
         return self._bytes
-
-
-class CachedImages:
-    """ASGI: ``GET /api/v1/queries/{id}/images/{which}.png`` answered from ``cache`` when it holds it."""
-
-    def __init__(self, app: ASGIApp, cache: ImageCache):
-        self.app, self.cache = app, cache
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] == "http" and scope["method"] == "GET":
-            match = IMAGE_PATH.match(scope["path"])
-            png = match and self.cache.get(match[1], match[2])
-            if png:
-                await send({"type": "http.response.start", "status": 200, "headers": [
-                    (b"content-type", b"image/png"), (b"content-length", str(len(png)).encode()),
-                    (b"cache-control", CACHE_CONTROL)]})
-                await send({"type": "http.response.body", "body": png})
-                return
-        await self.app(scope, receive, send)

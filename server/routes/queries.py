@@ -8,7 +8,7 @@ from fastapi import APIRouter, HTTPException, Path, Response
 
 from huge.keys import ImageKind
 from server import services
-from server.deps import AnnotatorDep, ServerDep
+from server.deps import AnnotatorDep, Server, ServerDep
 from server.schemas import ErrorPublic, LabelCreate, LabelCreated, Progress, QueryPublic
 
 router = APIRouter(prefix="/api/v1", tags=["queries"])
@@ -20,10 +20,16 @@ Slug = Annotated[str, Path(pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$")]
                        404: {"model": ErrorPublic}, 429: {"model": ErrorPublic}})
 async def next_query(experiment: Slug, annotator_id: AnnotatorDep, server: ServerDep) -> QueryPublic | Response:
     """Lease the next query for 30 s (HUGE_LEASE_SECONDS); 204 when none is waiting."""
+    leased = await lease_next(server, experiment=experiment, annotator_id=annotator_id)
+    return Response(status_code=204) if leased is None else leased
+
+
+async def lease_next(server: Server, *, experiment: str, annotator_id: str) -> QueryPublic | None:
+    """The next-query call's work (this route and server.hotpath share it); None: nothing waiting."""
     served = await server.db.run(services.serve_next, broker=server.broker, experiment=experiment,
                                  annotator_id=annotator_id, images=server.images)
     if served is None:
-        return Response(status_code=204)
+        return None
     query, done = served
     base = f"/api/v1/queries/{query.id}/images"
     return QueryPublic(query_id=query.id, goal_image_url=f"{base}/goal.png", left_image_url=f"{base}/left.png",
@@ -48,6 +54,12 @@ async def query_image(query_id: str, which: ImageKind, server: ServerDep) -> Res
                         422: {"model": ErrorPublic}, 429: {"model": ErrorPublic}})
 async def answer(query_id: str, body: LabelCreate, annotator_id: AnnotatorDep, server: ServerDep) -> LabelCreated:
     """Answer left / right / unknown. Stored in SQL before the 201, then published to the trainer."""
-    label = await server.db.run(services.record_label, broker=server.broker, query_id=query_id, annotator_id=annotator_id,
-                         choice=body.choice, response_ms=body.response_ms, marks=server.marks)
+    return await record_answer(server, query_id=query_id, annotator_id=annotator_id, body=body)
+
+
+async def record_answer(server: Server, *, query_id: str, annotator_id: str, body: LabelCreate) -> LabelCreated:
+    """The answer call's work (this route and server.hotpath share it)."""
+    label = await server.db.run(services.record_label, broker=server.broker, query_id=query_id,
+                                annotator_id=annotator_id, choice=body.choice, response_ms=body.response_ms,
+                                marks=server.marks)
     return LabelCreated(label_id=label.id)

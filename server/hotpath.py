@@ -1,0 +1,137 @@
+"""The calls of every label, answered without FastAPI's routing and dependency solving.
+
+Each label an annotator gives is five requests: the next query, its three images, the answer.
+Under load FastAPI's per-request machinery (middleware stack, router, dependency solving,
+parameter parsing) took more of the server's CPU than the work itself, so this plain ASGI layer,
+inside the body-limit, rate-limit and CSRF layers, answers those calls directly:
+
+- ``GET  /api/v1/experiments/{experiment}/queries/next``: ``routes.queries.lease_next``;
+- ``GET  /api/v1/queries/{id}/images/{which}.png``: from the ``ImageCache`` the lease filled;
+- ``POST /api/v1/queries/{id}/label``: ``routes.queries.record_answer``.
+
+They run the same functions as the FastAPI routes, with the same cookie check, rate limit, body
+model and error bodies (``{"detail": ...}``). Anything unusual goes on to FastAPI unchanged: an
+image not in memory, a body that is not valid JSON for ``LabelCreate`` (FastAPI writes the 422),
+an experiment name that is not a slug, other methods or paths. The OpenAPI schema and every
+other call stay FastAPI's.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Callable
+
+from fastapi import HTTPException
+from pydantic import ValidationError
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from server.deps import Server, annotator_of
+from server.images import ImageCache
+from server.routes.queries import lease_next, record_answer
+from server.schemas import LabelCreate
+from server.security import ANNOTATOR_COOKIE
+from server.services import ServiceError
+
+NEXT_PATH = re.compile(r"^/api/v1/experiments/([a-z0-9][a-z0-9_-]{0,63})/queries/next$")
+IMAGE_PATH = re.compile(r"^/api/v1/queries/([^/]+)/images/(goal|left|right)\.png$")
+LABEL_PATH = re.compile(r"^/api/v1/queries/([^/]+)/label$")
+COOKIE = re.compile(rf"(?:^|;)\s*{ANNOTATOR_COOKIE}=([^;\s]+)")
+JSON = b"application/json"
+IMAGE_HEADERS = [(b"content-type", b"image/png"), (b"cache-control", b"private, max-age=3600")]
+
+
+class HotPaths:
+    """ASGI: the label calls answered directly; everything else passed on to ``app``."""
+
+    def __init__(self, app: ASGIApp, *, server: Callable[[], Server], state, images: ImageCache):
+        self.app, self.server, self.state, self.images = app, server, state, images
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http":
+            method, path = scope["method"], scope["path"]
+            if method == "GET":
+                if match := IMAGE_PATH.match(path):
+                    png = self.images.get(match[1], match[2])
+                    if png:
+                        return await _respond(send, 200, png, IMAGE_HEADERS)
+                elif match := NEXT_PATH.match(path):
+                    return await self._next(scope, receive, send, match[1])
+            elif method == "POST" and (match := LABEL_PATH.match(path)):
+                return await self._answer(scope, receive, send, match[1])
+        await self.app(scope, receive, send)
+
+    async def _next(self, scope: Scope, receive: Receive, send: Send, experiment: str) -> None:
+        cookie = _cookie(scope)
+        if self.state.signer.annotator_id(cookie) is None:  # FastAPI writes the 401 (its own cookie parsing)
+            return await self.app(scope, receive, send)
+        try:
+            annotator_id = annotator_of(self.state, cookie)
+            leased = await lease_next(self.server(), experiment=experiment, annotator_id=annotator_id)
+        except (HTTPException, ServiceError) as exc:
+            return await _error(send, exc)
+        if leased is None:
+            return await _respond(send, 204, b"", [])
+        await _respond(send, 200, leased.model_dump_json().encode(), [(b"content-type", JSON)])
+
+    async def _answer(self, scope: Scope, receive: Receive, send: Send, query_id: str) -> None:
+        body = await _read_body(receive)
+        cookie = _cookie(scope)
+        try:
+            if _header(scope, b"content-type").split(b";")[0].strip() != JSON:
+                raise ValueError("not JSON")
+            answer = LabelCreate.model_validate_json(body)
+            if self.state.signer.annotator_id(cookie) is None:
+                raise ValueError("no valid annotator cookie")
+        except (ValueError, ValidationError):  # FastAPI writes the 401 or 422, from the same body
+            return await self.app(scope, _replay(body, receive), send)
+        try:
+            annotator_id = annotator_of(self.state, cookie)
+            created = await record_answer(self.server(), query_id=query_id, annotator_id=annotator_id, body=answer)
+        except (HTTPException, ServiceError) as exc:
+            return await _error(send, exc)
+        await _respond(send, 201, created.model_dump_json().encode(), [(b"content-type", JSON)])
+
+
+def _header(scope: Scope, name: bytes) -> bytes:
+    return next((value for key, value in scope["headers"] if key == name), b"")
+
+
+def _cookie(scope: Scope) -> str | None:
+    match = COOKIE.search(_header(scope, b"cookie").decode("latin-1"))
+    return match[1] if match else None
+
+
+async def _read_body(receive: Receive) -> bytes:
+    chunks = []
+    while True:
+        message = await receive()
+        chunks.append(message.get("body", b""))
+        if not message.get("more_body", False):
+            return b"".join(chunks)
+
+
+def _replay(body: bytes, receive: Receive) -> Receive:
+    """A receive that hands the already read body over once, then waits on the real one."""
+    sent = False
+
+    async def replayed() -> Message:
+        nonlocal sent
+        if not sent:
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
+        return await receive()
+
+    return replayed
+
+
+async def _error(send: Send, exc: HTTPException | ServiceError) -> None:
+    """The error body FastAPI's handlers write: {"detail": ...}."""
+    await _respond(send, exc.status_code, json.dumps({"detail": exc.detail}).encode(), [(b"content-type", JSON)])
+
+
+async def _respond(send: Send, status: int, body: bytes, headers: list[tuple[bytes, bytes]]) -> None:
+    if status != 204:
+        headers = [*headers, (b"content-length", str(len(body)).encode())]
+    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
