@@ -1,4 +1,6 @@
-"""Query images: fetched with the lease and served from the server's memory; misses go to Redis."""
+"""The label calls answered outside FastAPI (server.hotpath): the same answers as the routes give.
+
+Also the images: fetched with the lease and served from the server's memory; misses go to Redis."""
 
 import time
 
@@ -53,3 +55,36 @@ def test_the_cache_can_be_turned_off():
         assert annotator.get(body["goal_image_url"]).status_code == 200  # from Redis
         service.broker.redis.delete(keys.image_key(service.settings.key_prefix, q.query_id, "goal"))
         assert annotator.get(body["goal_image_url"]).status_code == 404
+
+
+def test_hot_path_answers_match_the_contract_and_odd_requests_reach_fastapi():
+    with service_context(lease_seconds=5.0) as service:
+        (q,) = service.seed()
+        annotator = service.new_annotator()
+        body = annotator.get("/api/v1/experiments/exp-a/queries/next").json()
+        assert set(body) == {"query_id", "goal_image_url", "left_image_url", "right_image_url",
+                             "lease_expires_at", "progress"}
+        assert body["lease_expires_at"].endswith("Z") or body["lease_expires_at"].endswith("+00:00")
+        url = f"/api/v1/queries/{q.query_id}/label"
+        # not JSON by its content type: FastAPI's own 422 (a list of errors), nothing stored
+        odd = annotator.post(url, content=b'{"choice": "left"}', headers={"content-type": "text/plain"})
+        assert odd.status_code == 422 and isinstance(odd.json()["detail"], list)
+        unknown = annotator.post(url, json={"choice": "up"})
+        assert unknown.status_code == 422 and unknown.json()["detail"][0]["loc"][-1] == "choice"
+        # no or a forged cookie: FastAPI's 401, for the answer and the next query alike
+        stranger = service.new_annotator()
+        stranger.cookies.clear()
+        assert stranger.post(url, json={"choice": "left"}).status_code == 401
+        assert stranger.get("/api/v1/experiments/exp-a/queries/next").status_code == 401
+        stranger.cookies.set("huge_annotator", "forged.value.sig")
+        assert stranger.post(url, json={"choice": "left"}).json()["detail"].startswith("no valid annotator")
+        # the real answer, then a second one: 201 then the service's 409, both {"detail"} shaped
+        first = annotator.post(url, json={"choice": "left", "response_ms": 900})
+        assert first.status_code == 201 and set(first.json()) == {"label_id"}
+        again = annotator.post(url, json={"choice": "left"})
+        assert again.status_code == 409 and again.json() == {"detail": "you have already answered this query"}
+        empty = annotator.get("/api/v1/experiments/exp-a/queries/next")
+        assert empty.status_code == 204 and empty.content == b""
+        # a name that is not a slug is FastAPI's 422; an unknown slug the service's 404
+        assert annotator.get("/api/v1/experiments/Not_A_Slug/queries/next").status_code == 422
+        assert annotator.get("/api/v1/experiments/nope/queries/next").json() == {"detail": "no experiment named 'nope'"}
