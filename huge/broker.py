@@ -26,6 +26,14 @@ class LeasedQuery(NamedTuple):
     query: QueryCreate
 
 
+class Delivery(NamedTuple):
+    """An answered query to complete (its lease entry; None when there is none) and its label's event."""
+
+    experiment: str
+    entry_id: str | None
+    label: LabelPublic
+
+
 class LabelEvent(NamedTuple):
     entry_id: str  # ack_labels takes it
     label: LabelPublic
@@ -79,6 +87,18 @@ class Broker(ABC):
     @abstractmethod
     def publish_label(self, experiment: str, label: LabelPublic) -> str:
         """Append a label (already committed to SQL) to the experiment's label stream."""
+
+    def deliver(self, deliveries: Sequence[Delivery]) -> list[bool]:
+        """Complete each answered query and publish each label event, in one round trip where the
+        broker allows. Returns, per delivery, whether its event was published; raises when the
+        broker is unreachable (then nothing is known to be published)."""
+        published = []
+        for d in deliveries:
+            if d.entry_id:
+                self.complete_query(d.experiment, d.entry_id)
+            self.publish_label(d.experiment, d.label)
+            published.append(True)
+        return published
 
     @abstractmethod
     def read_labels(self, experiment: str, consumer: str, *, count: int = 100,
@@ -225,6 +245,24 @@ class RedisBroker(Broker):
     def publish_label(self, experiment: str, label: LabelPublic) -> str:
         stream = keys.label_stream(self.prefix, experiment)
         return self.redis.xadd(stream, {"label": label.model_dump_json()}).decode()
+
+    def deliver(self, deliveries: Sequence[Delivery]) -> list[bool]:
+        # one MULTI/EXEC round trip: per delivery XACK + XDEL of the query entry (what the complete
+        # script does) and the label's XADD
+        pipe = self.redis.pipeline(transaction=True)
+        for d in deliveries:
+            if d.entry_id:
+                stream = keys.query_stream(self.prefix, d.experiment)
+                pipe.xack(stream, keys.QUERY_GROUP, d.entry_id)
+                pipe.xdel(stream, d.entry_id)
+            pipe.xadd(keys.label_stream(self.prefix, d.experiment), {"label": d.label.model_dump_json()})
+        results = iter(pipe.execute(raise_on_error=False))
+        published = []
+        for d in deliveries:
+            if d.entry_id:
+                next(results), next(results)  # a failed completion only means the query is offered again
+            published.append(not isinstance(next(results), Exception))
+        return published
 
     def read_labels(self, experiment: str, consumer: str, *, count: int = 100,
                     block_seconds: float = 0.0) -> list[LabelEvent]:

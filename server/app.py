@@ -5,6 +5,7 @@ from __future__ import annotations
 import gc
 import logging
 import threading
+import time
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
@@ -111,16 +112,26 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
         except Exception:  # noqa: BLE001 - SQL down: the marks wait for the next round
             log.debug("marking published labels failed", exc_info=True)
 
-    def flush_outbox(stop: threading.Event) -> None:  # published labels get their mark; failed ones go out again
-        while not stop.wait(settings.outbox_interval_seconds):
-            mark_published()
-            try:
-                with sessions() as session:
-                    sent = services.publish_pending(session, broker)
-                if sent:
-                    log.info("published %d labels from the outbox", sent)
-            except Exception:  # noqa: BLE001 - broker or SQL down: try again later
-                log.debug("outbox flush failed", exc_info=True)
+    delivery = services.LabelDelivery(broker, marks)
+
+    def outbox(stop: threading.Event) -> None:
+        """Deliver committed labels as they come; every couple of seconds write the published_at
+        marks and publish the labels whose first publish failed."""
+        next_flush = time.monotonic() + settings.outbox_interval_seconds
+        while not stop.is_set():
+            delivery.run(timeout=0.2)
+            if time.monotonic() >= next_flush:
+                next_flush = time.monotonic() + settings.outbox_interval_seconds
+                mark_published()
+                try:
+                    with sessions() as session:
+                        sent = services.publish_pending(session, broker)
+                    if sent:
+                        log.info("published %d labels from the outbox", sent)
+                except Exception:  # noqa: BLE001 - broker or SQL down: try again later
+                    log.debug("outbox flush failed", exc_info=True)
+        while delivery.run(timeout=0) or delivery.pending():  # what was queued at shutdown
+            pass
 
     @asynccontextmanager
     async def lifespan(_: FastAPI):
@@ -129,7 +140,7 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
         gc.collect()
         gc.freeze()
         stop = threading.Event()  # per lifespan: an app may be started more than once (tests)
-        worker = threading.Thread(target=flush_outbox, args=(stop,), name="outbox", daemon=True)
+        worker = threading.Thread(target=outbox, args=(stop,), name="outbox", daemon=True)
         worker.start()
         yield
         stop.set()
@@ -142,7 +153,7 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
                   description="Crowdsourced state comparisons for HuGE (annotator, trainer and admin APIs).")
     app.state.sessions = sessions
     app.state.server = Server(settings=settings, db=Db(sessions, threads=settings.db_threads), broker=broker,
-                              marks=marks, images=images)
+                              marks=marks, delivery=delivery, images=images)
     app.state.broker = broker
     app.state.signer = CookieSigner(settings.secret_key)
     app.state.annotator_limiter = RateLimiter(settings.rate_limit_per_annotator)

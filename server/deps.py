@@ -22,7 +22,7 @@ from sqlalchemy.orm import sessionmaker
 from huge.broker import Broker
 from server.images import ImageCache
 from server.security import ADMIN_COOKIE, ANNOTATOR_COOKIE, token_matches
-from server.services import PublishedMarks
+from server.services import LabelDelivery, PublishedMarks
 from server.settings import Settings
 
 T = TypeVar("T")
@@ -60,6 +60,7 @@ class Server:
     db: Db
     broker: Broker
     marks: PublishedMarks
+    delivery: LabelDelivery
     images: ImageCache
 
 

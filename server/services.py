@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
+import queue
 import threading
 import time
 from dataclasses import dataclass
@@ -13,7 +14,7 @@ from sqlalchemy import Connection, bindparam, func, insert, select, text, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from huge.broker import Broker
+from huge.broker import Broker, Delivery
 from huge.wire import Choice, LabelPublic
 from server.images import ImageCache
 from server.models import Annotator, Experiment, Label, Query, new_id
@@ -314,11 +315,11 @@ def flush_marks(session: Session, marks: PublishedMarks) -> int:
 
 
 
-def record_label(session: Session, broker: Broker, *, query_id: str, annotator_id: str, choice: Choice,
-                 response_ms: int | None, marks: PublishedMarks | None = None) -> Label:
-    """Commit the label to SQL first (the source of truth), then publish it; a failed publish is
-    retried later by ``publish_pending`` (the rows with published_at NULL are the outbox). With
-    ``marks`` the published_at mark is left to ``flush_marks``, else it is written here.
+def record_label(session: Session, *, query_id: str, annotator_id: str, choice: Choice,
+                 response_ms: int | None, delivery: LabelDelivery) -> Label:
+    """Commit the label to SQL (the source of truth) and hand it to ``delivery``, which completes
+    the query in the broker and publishes the label after the 201 is sent; a publish that fails is
+    retried by ``publish_pending`` (the rows with published_at NULL are the outbox).
 
     The success path is one statement on PostgreSQL (read the lease and insert, durably
     committed), and on SQLite one read of the lease, the insert and the commit. A second answer by
@@ -348,21 +349,50 @@ def record_label(session: Session, broker: Broker, *, query_id: str, annotator_i
         if not _unique_violation(exc):
             raise
         raise Conflict("you have already answered this query") from None
-    experiment_name = _experiment_name(session, row.experiment_id)
-    if row.lease_entry_id:
-        try:
-            broker.complete_query(experiment_name, row.lease_entry_id)
-        except Exception:  # noqa: BLE001 - at worst the query is offered again and gets a 2nd label
-            log.warning("completing query %s in the broker failed", query_id, exc_info=True)
-    try:
-        _publish(session, broker, label, experiment_name, mark=marks is None)
-    except Exception:  # noqa: BLE001 - the label is safe in SQL; the outbox retries the publish
-        session.rollback()
-        log.warning("publishing label %s failed; it stays in the outbox", label.id, exc_info=True)
-        return label
-    if marks is not None:
-        marks.add(label.seq)
+    event = LabelPublic(label_id=label.id, query_id=query_id, choice=choice, response_ms=response_ms,
+                        annotator_id=annotator_id, created_at=label.created_at)
+    delivery.put(label.seq, Delivery(_experiment_name(session, row.experiment_id), row.lease_entry_id, event))
     return label
+
+
+class LabelDelivery:
+    """Committed labels on their way to the broker, delivered by one background thread per server
+    process (``run``): the answer's 201 only waits for SQL, and each batch of labels that arrived
+    meanwhile costs one Redis round trip (complete the queries, publish the events) instead of two
+    per label inside the request. Published labels get their published_at mark through ``marks``;
+    a label whose publish failed, or that was still queued when the process died, is published
+    by the outbox (``publish_pending``) after its grace period, and readers dedupe by label id."""
+
+    def __init__(self, broker: Broker, marks: PublishedMarks, *, batch: int = 500):
+        self.broker, self.marks, self.batch = broker, marks, batch
+        self._queue: queue.SimpleQueue[tuple[int, Delivery]] = queue.SimpleQueue()
+
+    def put(self, seq: int, delivery: Delivery) -> None:
+        self._queue.put((seq, delivery))
+
+    def run(self, *, timeout: float) -> int:
+        """Deliver what is queued (waiting up to ``timeout`` for the first); returns how many were published."""
+        try:
+            items = [self._queue.get(timeout=timeout) if timeout > 0 else self._queue.get_nowait()]
+        except queue.Empty:
+            return 0
+        while len(items) < self.batch:
+            try:
+                items.append(self._queue.get_nowait())
+            except queue.Empty:
+                break
+        try:
+            published = self.broker.deliver([d for _, d in items])
+        except Exception:  # noqa: BLE001 - the labels are safe in SQL; the outbox publishes them later
+            log.warning("delivering %d labels to the broker failed; they stay in the outbox", len(items), exc_info=True)
+            return 0
+        for (seq, _), ok in zip(items, published, strict=True):
+            if ok:
+                self.marks.add(seq)
+        return sum(published)
+
+    def pending(self) -> int:
+        return self._queue.qsize()
 
 
 @dataclass(frozen=True)
@@ -386,21 +416,12 @@ def _unique_violation(exc: IntegrityError) -> bool:
     return getattr(exc.orig, "sqlstate", None) == "23505" or "UNIQUE constraint failed" in str(exc.orig)
 
 
-def _publish(session: Session, broker: Broker, label: Label, experiment: str, *, commit: bool = True,
-             mark: bool = True) -> None:
-    """Publish one label; ``mark`` writes its published_at (in the caller's transaction unless
-    ``commit``). Losing the mark in a crash only means one more publish (readers dedupe), so it
-    need not wait for the WAL flush that the label row itself waited for."""
+def _publish(session: Session, broker: Broker, label: Label, experiment: str) -> None:
+    """Publish one label and write its published_at in the caller's transaction."""
     broker.publish_label(experiment, LabelPublic(label_id=label.id, query_id=label.query_id,
                                                  choice=Choice(label.choice), response_ms=label.response_ms,
                                                  annotator_id=label.annotator_id, created_at=_aware(label.created_at)))
-    if not mark:
-        return
-    if commit:
-        _relaxed_commit(session)
     session.execute(update(Label).where(Label.seq == label.seq).values(published_at=now()))
-    if commit:
-        session.commit()
 
 
 def publish_pending(session: Session, broker: Broker, *, limit: int = 500, grace_seconds: float = 10.0) -> int:
@@ -420,7 +441,7 @@ def publish_pending(session: Session, broker: Broker, *, limit: int = 500, grace
     rows = session.execute(stmt).all()
     try:
         for label, experiment in rows:
-            _publish(session, broker, label, experiment, commit=False)
+            _publish(session, broker, label, experiment)
     finally:
         session.commit()  # once, so the batch's row locks hold until every label went out (or failed)
     return len(rows)

@@ -53,13 +53,12 @@ async def query_image(query_id: str, which: ImageKind, server: ServerDep) -> Res
                         409: {"model": ErrorPublic}, 410: {"model": ErrorPublic}, 413: {"model": ErrorPublic},
                         422: {"model": ErrorPublic}, 429: {"model": ErrorPublic}})
 async def answer(query_id: str, body: LabelCreate, annotator_id: AnnotatorDep, server: ServerDep) -> LabelCreated:
-    """Answer left / right / unknown. Stored in SQL before the 201, then published to the trainer."""
+    """Answer left / right / unknown. Stored in SQL before the 201, published to the trainer after."""
     return await record_answer(server, query_id=query_id, annotator_id=annotator_id, body=body)
 
 
 async def record_answer(server: Server, *, query_id: str, annotator_id: str, body: LabelCreate) -> LabelCreated:
     """The answer call's work (this route and server.hotpath share it)."""
-    label = await server.db.run(services.record_label, broker=server.broker, query_id=query_id,
-                                annotator_id=annotator_id, choice=body.choice, response_ms=body.response_ms,
-                                marks=server.marks)
+    label = await server.db.run(services.record_label, query_id=query_id, annotator_id=annotator_id,
+                                choice=body.choice, response_ms=body.response_ms, delivery=server.delivery)
     return LabelCreated(label_id=label.id)

@@ -14,6 +14,14 @@ from server.security import ANNOTATOR_COOKIE
 from tests.utils.api import BASE, service_context
 
 
+def wait_for(probe, seconds: float = 5.0):
+    """probe() once it is truthy (the server delivers labels in the background), or its last value."""
+    deadline = time.time() + seconds
+    while not (value := probe()) and time.time() < deadline:
+        time.sleep(0.02)
+    return value
+
+
 def count_labels(service):
     with service.app.state.sessions() as session:
         return session.scalar(select(func.count()).select_from(Label))
@@ -52,12 +60,12 @@ def test_a_full_labelling_round_trip(service):
     with service.app.state.sessions() as session:
         row = session.scalar(select(Label).where(Label.id == label_id))
         assert row.choice == "right" and row.response_ms == 1234
-        # published: the outbox thread marks it within a couple of seconds (here: at once)
-        assert services.flush_marks(session, service.app.state.server.marks) == 1
-        session.refresh(row)
-        assert row.published_at is not None
-    events = service.broker.read_labels("exp-a", "trainer")
+    # published after the 201 by the server's delivery thread, which then marks it (here: at once)
+    events = wait_for(lambda: service.broker.read_labels("exp-a", "trainer"))
     assert [(e.label.label_id, e.label.choice) for e in events] == [(label_id, Choice.RIGHT)]
+    with service.app.state.sessions() as session:
+        services.flush_marks(session, service.app.state.server.marks)
+        assert session.scalar(select(Label.published_at).where(Label.id == label_id)) is not None
     assert annotator.get("/api/v1/experiments/exp-a/queries/next").status_code == 204
     assert service.broker.queue_depth("exp-a") == 0
     # answering twice is a conflict, and stores nothing
@@ -172,8 +180,12 @@ def test_a_label_survives_a_broker_failure_and_is_published_later(service, monke
     def down(*args, **kwargs):
         raise ConnectionError("redis down")
 
+    monkeypatch.setattr(service.broker, "deliver", down)
     monkeypatch.setattr(service.broker, "publish_label", down)
     assert annotator.post(f"/api/v1/queries/{q.query_id}/label", json={"choice": "left"}).status_code == 201
+    delivery = service.app.state.server.delivery
+    assert wait_for(lambda: delivery.pending() == 0)  # the delivery thread tried, and failed
+    time.sleep(0.1)
     with service.app.state.sessions() as session:
         assert session.scalar(select(Label)).published_at is None
     monkeypatch.undo()

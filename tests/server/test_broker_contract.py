@@ -7,7 +7,7 @@ import uuid
 
 import pytest
 
-from huge.broker import Broker, InProcessBroker, RedisBroker
+from huge.broker import Broker, Delivery, InProcessBroker, RedisBroker
 from huge.wire import Choice, LabelPublic, QueryCreate
 from tests.utils.services import REDIS_URL, delete_prefix, fresh_prefix, redis_or_fail
 
@@ -173,3 +173,21 @@ def test_experiments_are_announced(make_broker):
     broker.announce_experiment("exp-a", "four_rooms")
     broker.announce_experiment("exp-b", None)
     assert broker.experiments() == {"exp-a": "four_rooms", "exp-b": None}
+
+
+def test_deliver_completes_the_queries_and_publishes_their_labels_in_one_go(make_broker):
+    broker = make_broker()
+    qs = [query(n=i) for i in range(3)] + [query("exp-b")]
+    for q in qs:
+        broker.publish_query(q, {"goal": b"G", "left": b"L", "right": b"R"})
+    leased = [broker.lease_query(q.experiment, f"annotator-{i}") for i, q in enumerate(qs)]
+    labels = [label(q) for q in qs]
+    deliveries = [Delivery(q.experiment, lq.entry_id, lab) for q, lq, lab in zip(qs, leased, labels, strict=True)]
+    deliveries.append(Delivery("exp-a", None, label(query())))  # nothing to complete (e.g. a replayed label)
+    assert broker.deliver(deliveries) == [True] * 5
+    assert broker.queue_depth("exp-a") == 0 and broker.queue_depth("exp-b") == 0
+    assert broker.lease_query("exp-a", "annotator-9") is None
+    got_a = [e.label for e in broker.read_labels("exp-a", "trainer")]
+    assert got_a == labels[:3] + [deliveries[-1].label]
+    assert [e.label for e in broker.read_labels("exp-b", "trainer")] == [labels[3]]
+    assert broker.deliver([]) == []
