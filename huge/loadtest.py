@@ -200,8 +200,13 @@ async def _annotator(client: _Client, experiment: str, stop_at: float, result: L
                 result.latency_ms["image"].append(1000 * (time.perf_counter() - t0))
                 if status != 200:
                     result.error(f"image {status}")
-            if think_seconds:  # a person looks at the pair (0.5x to 1.5x the mean), unless the level ends
-                await asyncio.sleep(min(rng.uniform(0.5, 1.5) * think_seconds, max(0.0, stop_at - time.perf_counter())))
+            if think_seconds:  # a person looks at the pair (0.5x to 1.5x the mean) ...
+                pause = rng.uniform(0.5, 1.5) * think_seconds
+                if time.perf_counter() + pause >= stop_at:
+                    # ... and leaves if the level ends first (answering then, all at once, made a
+                    # burst of one answer per annotator in the level's last millisecond)
+                    break
+                await asyncio.sleep(pause)
             choice = rng.choice(["left", "right", "left", "right", "unknown"])
             t0 = time.perf_counter()
             status, body = await client.request("POST", f"/api/v1/queries/{query['query_id']}/label",
