@@ -151,6 +151,8 @@ class _Client:
                 self.cookie = f"Cookie: {value.strip().split(b';', 1)[0].decode()}\r\n"
             elif name == b"connection" and b"close" in value.lower():
                 close = True
+            elif name == b"transfer-encoding":
+                raise ValueError("a chunked response: this client reads Content-Length bodies only")
         body = await reader.readexactly(length) if length else b""
         self._last_used = time.monotonic()
         if close:

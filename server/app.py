@@ -116,22 +116,26 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
 
     def outbox(stop: threading.Event) -> None:
         """Deliver committed labels as they come; every couple of seconds write the published_at
-        marks and publish the labels whose first publish failed."""
+        marks and publish the labels whose delivery failed (not while deliveries are queued here:
+        a backlog older than the outbox's grace would be published twice)."""
         next_flush = time.monotonic() + settings.outbox_interval_seconds
         while not stop.is_set():
-            delivery.run(timeout=0.2)
-            if time.monotonic() >= next_flush:
-                next_flush = time.monotonic() + settings.outbox_interval_seconds
-                mark_published()
-                try:
-                    with sessions() as session:
-                        sent = services.publish_pending(session, broker)
-                    if sent:
-                        log.info("published %d labels from the outbox", sent)
-                except Exception:  # noqa: BLE001 - broker or SQL down: try again later
-                    log.debug("outbox flush failed", exc_info=True)
+            try:
+                delivery.run(timeout=0.2)
+                if time.monotonic() >= next_flush:
+                    next_flush = time.monotonic() + settings.outbox_interval_seconds
+                    mark_published()
+                    if not delivery.pending():
+                        with sessions() as session:
+                            sent = services.publish_pending(session, broker)
+                        if sent:
+                            log.info("published %d labels from the outbox", sent)
+            except Exception:  # noqa: BLE001 - broker or SQL down, or a bug: log it, keep the thread alive
+                log.warning("the outbox round failed; trying again", exc_info=True)
+                stop.wait(1.0)
         while delivery.run(timeout=0) or delivery.pending():  # what was queued at shutdown
             pass
+        mark_published()
 
     @asynccontextmanager
     async def lifespan(_: FastAPI):
@@ -144,8 +148,10 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
         worker.start()
         yield
         stop.set()
-        worker.join(timeout=10)
-        mark_published()
+        worker.join(timeout=30)
+        if worker.is_alive():
+            log.warning("the outbox thread is still delivering %d labels at shutdown; the next start's outbox "
+                        "publishes what it leaves", delivery.pending())
         await broker.aclose()
         engine.dispose()
 

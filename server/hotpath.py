@@ -24,6 +24,7 @@ from collections.abc import Callable
 
 from fastapi import HTTPException
 from pydantic import ValidationError
+from starlette.requests import cookie_parser
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.deps import Server, annotator_of
@@ -36,7 +37,6 @@ from server.services import ServiceError
 NEXT_PATH = re.compile(r"^/api/v1/experiments/([a-z0-9][a-z0-9_-]{0,63})/queries/next$")
 IMAGE_PATH = re.compile(r"^/api/v1/queries/([^/]+)/images/(goal|left|right)\.png$")
 LABEL_PATH = re.compile(r"^/api/v1/queries/([^/]+)/label$")
-COOKIE = re.compile(rf"(?:^|;)\s*{ANNOTATOR_COOKIE}=([^;\s]+)")
 JSON = b"application/json"
 IMAGE_HEADERS = [(b"content-type", b"image/png"), (b"cache-control", b"private, max-age=3600")]
 
@@ -76,6 +76,8 @@ class HotPaths:
 
     async def _answer(self, scope: Scope, receive: Receive, send: Send, query_id: str) -> None:
         body = await _read_body(receive)
+        if body is None:  # nobody to answer
+            return
         cookie = _cookie(scope)
         try:
             if _header(scope, b"content-type").split(b";")[0].strip() != JSON:
@@ -98,14 +100,18 @@ def _header(scope: Scope, name: bytes) -> bytes:
 
 
 def _cookie(scope: Scope) -> str | None:
-    match = COOKIE.search(_header(scope, b"cookie").decode("latin-1"))
-    return match[1] if match else None
+    """The annotator cookie as Starlette reads it (every Cookie header; the last value wins)."""
+    joined = "; ".join(value.decode("latin-1") for key, value in scope["headers"] if key == b"cookie")
+    return cookie_parser(joined).get(ANNOTATOR_COOKIE) if joined else None
 
 
-async def _read_body(receive: Receive) -> bytes:
+async def _read_body(receive: Receive) -> bytes | None:
+    """The whole request body, or None when the client went away before sending it all."""
     chunks = []
     while True:
         message = await receive()
+        if message["type"] == "http.disconnect":
+            return None
         chunks.append(message.get("body", b""))
         if not message.get("more_body", False):
             return b"".join(chunks)
@@ -126,8 +132,9 @@ def _replay(body: bytes, receive: Receive) -> Receive:
 
 
 async def _error(send: Send, exc: HTTPException | ServiceError) -> None:
-    """The error body FastAPI's handlers write: {"detail": ...}."""
-    await _respond(send, exc.status_code, json.dumps({"detail": exc.detail}).encode(), [(b"content-type", JSON)])
+    """The error body FastAPI's handlers write: {"detail": ...}, rendered as Starlette's JSONResponse does."""
+    body = json.dumps({"detail": exc.detail}, ensure_ascii=False, allow_nan=False, separators=(",", ":"))
+    await _respond(send, exc.status_code, body.encode(), [(b"content-type", JSON)])
 
 
 async def _respond(send: Send, status: int, body: bytes, headers: list[tuple[bytes, bytes]]) -> None:

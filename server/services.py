@@ -349,9 +349,7 @@ def record_label(session: Session, *, query_id: str, annotator_id: str, choice: 
         if not _unique_violation(exc):
             raise
         raise Conflict("you have already answered this query") from None
-    event = LabelPublic(label_id=label.id, query_id=query_id, choice=choice, response_ms=response_ms,
-                        annotator_id=annotator_id, created_at=label.created_at)
-    delivery.put(label.seq, Delivery(_experiment_name(session, row.experiment_id), row.lease_entry_id, event))
+    delivery.put(label.seq, Delivery(_experiment_name(session, row.experiment_id), row.lease_entry_id, _event(label)))
     return label
 
 
@@ -416,22 +414,21 @@ def _unique_violation(exc: IntegrityError) -> bool:
     return getattr(exc.orig, "sqlstate", None) == "23505" or "UNIQUE constraint failed" in str(exc.orig)
 
 
-def _publish(session: Session, broker: Broker, label: Label, experiment: str) -> None:
-    """Publish one label and write its published_at in the caller's transaction."""
-    broker.publish_label(experiment, LabelPublic(label_id=label.id, query_id=label.query_id,
-                                                 choice=Choice(label.choice), response_ms=label.response_ms,
-                                                 annotator_id=label.annotator_id, created_at=_aware(label.created_at)))
-    session.execute(update(Label).where(Label.seq == label.seq).values(published_at=now()))
+def _event(label: Label) -> LabelPublic:
+    return LabelPublic(label_id=label.id, query_id=label.query_id, choice=Choice(label.choice),
+                       response_ms=label.response_ms, annotator_id=label.annotator_id,
+                       created_at=_aware(label.created_at))
 
 
 def publish_pending(session: Session, broker: Broker, *, limit: int = 500, grace_seconds: float = 10.0) -> int:
-    """Publish labels whose publish failed (the outbox). Returns how many went out.
+    """Publish labels whose delivery failed (the outbox), completing their queries too; returns how
+    many went out.
 
-    Only labels older than ``grace_seconds`` are taken, so a request still publishing its own label
-    is never raced; on PostgreSQL the rows are locked (SKIP LOCKED), so two server processes never
-    publish the same label twice."""
+    Only labels older than ``grace_seconds`` are taken, so a label still on its way through a
+    delivery thread is not raced; on PostgreSQL the rows are locked (SKIP LOCKED), so two server
+    processes never publish the same label twice."""
     stmt = (
-        select(Label, Experiment.name).join(Query, Label.query_id == Query.id)
+        select(Label, Experiment.name, Query.lease_entry_id).join(Query, Label.query_id == Query.id)
         .join(Experiment, Query.experiment_id == Experiment.id)
         .where(Label.published_at.is_(None), Label.created_at < now() - dt.timedelta(seconds=grace_seconds))
         .order_by(Label.seq).limit(limit)
@@ -439,12 +436,16 @@ def publish_pending(session: Session, broker: Broker, *, limit: int = 500, grace
     if session.get_bind().dialect.name == "postgresql":
         stmt = stmt.with_for_update(of=Label, skip_locked=True)
     rows = session.execute(stmt).all()
+    if not rows:
+        return 0
     try:
-        for label, experiment in rows:
-            _publish(session, broker, label, experiment)
+        published = broker.deliver([Delivery(name, entry_id, _event(label)) for label, name, entry_id in rows])
+        seqs = [label.seq for (label, _, _), ok in zip(rows, published, strict=True) if ok]
+        if seqs:
+            session.execute(update(Label).where(Label.seq.in_(seqs)).values(published_at=now()))
     finally:
         session.commit()  # once, so the batch's row locks hold until every label went out (or failed)
-    return len(rows)
+    return len(seqs)
 
 
 def labels_after(session: Session, *, experiment: Experiment, after: int, limit: int) -> list[tuple[Label, Query]]:

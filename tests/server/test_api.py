@@ -194,6 +194,7 @@ def test_a_label_survives_a_broker_failure_and_is_published_later(service, monke
         time.sleep(0.3)
     events = service.broker.read_labels("exp-a", "trainer")
     assert len(events) == 1 and events[0].label.query_id == q.query_id
+    assert service.broker.queue_depth("exp-a") == 0  # the outbox completed the answered query too
 
 
 def test_openapi_documents_the_errors(service):

@@ -88,3 +88,21 @@ def test_hot_path_answers_match_the_contract_and_odd_requests_reach_fastapi():
         # a name that is not a slug is FastAPI's 422; an unknown slug the service's 404
         assert annotator.get("/api/v1/experiments/Not_A_Slug/queries/next").status_code == 422
         assert annotator.get("/api/v1/experiments/nope/queries/next").json() == {"detail": "no experiment named 'nope'"}
+
+
+def test_the_last_annotator_cookie_counts_as_in_fastapi():
+    with service_context(lease_seconds=5.0) as service:
+        service.seed(n=2)
+        first, second = service.new_annotator(), service.new_annotator()
+        cookie = lambda c: c.cookies.get("huge_annotator")  # noqa: E731
+        both = f"huge_annotator={cookie(first)}; huge_annotator={cookie(second)}"
+        raw = service.new_annotator()
+        raw.cookies.clear()
+        got = raw.get("/api/v1/experiments/exp-a/queries/next", headers={"cookie": both})
+        me = second.get("/api/v1/annotators/me").json()
+        assert got.status_code == 200 and me["done"] == 0
+        answered = raw.post(f"/api/v1/queries/{got.json()['query_id']}/label", json={"choice": "left"},
+                            headers={"cookie": both})
+        assert answered.status_code == 201
+        assert second.get("/api/v1/annotators/me").json()["done"] == 1
+        assert first.get("/api/v1/annotators/me").json()["done"] == 0
