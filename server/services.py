@@ -171,19 +171,17 @@ answer AS (
     RETURNING seq)
 SELECT answer.seq, lease.experiment_id, lease.lease_entry_id FROM answer CROSS JOIN lease
 """).bindparams(*(bindparam(c, type_=_labels.c[c].type) for c in _LABEL_COLUMNS))
-_upserts: dict[str, Any] = {}  # dialect name -> the lease upsert
+def _sqlite_lease_upsert() -> Any:
+    """INSERT a query row, or on conflict only renew its lease fields (the SQLite path of the lease)."""
+    from sqlalchemy.dialects import sqlite
+
+    stmt = sqlite.insert(_queries)
+    return stmt.on_conflict_do_update(
+        index_elements=[_queries.c.id],
+        set_={c: stmt.excluded[c] for c in ("leased_to", "lease_expires_at", "lease_entry_id")})
 
 
-def _lease_upsert(dialect: str) -> Any:
-    """INSERT a query row, or on conflict only renew its lease fields (PostgreSQL or SQLite)."""
-    if dialect not in _upserts:
-        from sqlalchemy.dialects import postgresql, sqlite
-
-        stmt = (postgresql.insert if dialect == "postgresql" else sqlite.insert)(_queries)
-        _upserts[dialect] = stmt.on_conflict_do_update(
-            index_elements=[_queries.c.id],
-            set_={c: stmt.excluded[c] for c in ("leased_to", "lease_expires_at", "lease_entry_id")})
-    return _upserts[dialect]
+_SQLITE_LEASE = _sqlite_lease_upsert()
 
 
 def _postgres(session: Session) -> bool:
@@ -242,7 +240,7 @@ def lease_next(session: Session, broker: Broker, *, experiment: Experiment | Exp
         done = int(_one_statement(session).execute(_PG_LEASE, {**row, "touch": seen}).scalar_one())
     else:
         connection = session.connection()
-        connection.execute(_lease_upsert(connection.dialect.name), row)
+        connection.execute(_SQLITE_LEASE, row)
         if seen:
             connection.execute(_TOUCH_ANNOTATOR, {"b_id": annotator_id, "b_stamp": stamp})
         done = labels_done(session, annotator_id=annotator_id)

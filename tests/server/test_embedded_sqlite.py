@@ -1,0 +1,45 @@
+"""The embedded mode's server: SQLite and the in-process broker, the same contract as PostgreSQL + Redis."""
+
+import time
+import uuid
+
+from fastapi.testclient import TestClient
+
+from huge.wire import Choice, QueryCreate
+from server import db, services
+from server.app import create_app
+from server.settings import Settings
+
+BASE = "http://testserver"
+
+
+def test_a_labelling_round_trip_on_sqlite(tmp_path):
+    url = f"sqlite:///{tmp_path / 'embedded.db'}"
+    db.upgrade(url)
+    app = create_app(Settings(_env_file=None, env="development", database_url=url, lease_seconds=1.0))
+    broker = app.state.broker
+    with TestClient(app, base_url=BASE) as client:
+        with app.state.sessions() as session:
+            services.ensure_experiment(session, name="exp-e", env="four_rooms")
+        queries = [QueryCreate(query_id=str(uuid.uuid4()), experiment="exp-e", left_state=[0.1, 0.2],
+                               right_state=[0.3, 0.4], goal=[0.8, 0.7], oracle_choice=Choice.LEFT) for _ in range(2)]
+        for q in queries:
+            broker.publish_query(q, {"goal": b"\x89PNG-g", "left": b"\x89PNG-l", "right": b"\x89PNG-r"})
+        assert client.post("/api/v1/annotators").status_code == 201
+        first = client.get("/api/v1/experiments/exp-e/queries/next").json()
+        assert first["progress"] == {"done": 0, "target": 30}
+        assert client.get(first["left_image_url"]).content == b"\x89PNG-l"
+        url_first = f"/api/v1/queries/{first['query_id']}/label"
+        assert client.post(url_first, json={"choice": "right"}).status_code == 201
+        assert client.post(url_first, json={"choice": "right"}).status_code == 409
+        assert client.post(f"/api/v1/queries/{uuid.uuid4()}/label", json={"choice": "left"}).status_code == 404
+        second = client.get("/api/v1/experiments/exp-e/queries/next").json()
+        assert second["progress"]["done"] == 1
+        time.sleep(1.3)  # the lease runs out
+        late = client.post(f"/api/v1/queries/{second['query_id']}/label", json={"choice": "left"})
+        assert late.status_code == 410
+        deadline = time.time() + 5
+        while not (events := broker.read_labels("exp-e", "trainer")) and time.time() < deadline:
+            time.sleep(0.05)
+        assert [e.label.query_id for e in events] == [first["query_id"]]
+        assert broker.queue_depth("exp-e") == 1  # the answered query left the pool; the other is back in it
