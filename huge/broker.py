@@ -135,13 +135,6 @@ return false
 
 _TIMEOUTS = {"socket_timeout": 10.0, "socket_connect_timeout": 5.0}
 
-# Completing a query: acknowledged in the group and deleted from the stream, atomically.
-_COMPLETE_SCRIPT = """
-redis.call('XACK', KEYS[1], ARGV[1], ARGV[2])
-return redis.call('XDEL', KEYS[1], ARGV[2])
-"""
-
-
 class RedisBroker(Broker):
     def __init__(self, url: str, *, prefix: str = "huge", **kwargs: Any) -> None:
         super().__init__(**kwargs)
@@ -153,7 +146,6 @@ class RedisBroker(Broker):
         self.prefix = prefix
         self._groups: set[tuple[str, str]] = set()
         self._lease_script = self.redis.register_script(_LEASE_SCRIPT)
-        self._complete_script = self.redis.register_script(_COMPLETE_SCRIPT)
         self.url = url
         self._aio: tuple[asyncio.AbstractEventLoop, Any] | None = None
 
@@ -213,7 +205,16 @@ class RedisBroker(Broker):
         return LeasedQuery(entry_id.decode(), QueryCreate.model_validate_json(fields[b"query"]))
 
     def complete_query(self, experiment: str, entry_id: str) -> None:
-        self._complete_script(keys=[keys.query_stream(self.prefix, experiment)], args=[keys.QUERY_GROUP, entry_id])
+        pipe = self.redis.pipeline(transaction=True)
+        self._complete(pipe, experiment, entry_id)
+        pipe.execute()
+
+    def _complete(self, pipe: Any, experiment: str, entry_id: str) -> None:
+        """Queue the completion on a MULTI/EXEC pipeline: acknowledged in the group and deleted
+        from the stream, atomically (2 commands)."""
+        stream = keys.query_stream(self.prefix, experiment)
+        pipe.xack(stream, keys.QUERY_GROUP, entry_id)
+        pipe.xdel(stream, entry_id)
 
     def image(self, query_id: str, which: ImageKind | str) -> bytes | None:
         return self.redis.get(keys.image_key(self.prefix, query_id, which))
@@ -247,14 +248,11 @@ class RedisBroker(Broker):
         return self.redis.xadd(stream, {"label": label.model_dump_json()}).decode()
 
     def deliver(self, deliveries: Sequence[Delivery]) -> list[bool]:
-        # one MULTI/EXEC round trip: per delivery XACK + XDEL of the query entry (what the complete
-        # script does) and the label's XADD
+        # one MULTI/EXEC round trip: per delivery the completion and the label's XADD
         pipe = self.redis.pipeline(transaction=True)
         for d in deliveries:
             if d.entry_id:
-                stream = keys.query_stream(self.prefix, d.experiment)
-                pipe.xack(stream, keys.QUERY_GROUP, d.entry_id)
-                pipe.xdel(stream, d.entry_id)
+                self._complete(pipe, d.experiment, d.entry_id)
             pipe.xadd(keys.label_stream(self.prefix, d.experiment), {"label": d.label.model_dump_json()})
         results = iter(pipe.execute(raise_on_error=False))
         published = []

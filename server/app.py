@@ -173,7 +173,7 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
         app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=str(pages.WEBUI / "static")), name="static")
     # innermost of ours: the body limit, per-IP rate limit and CSRF check apply to it too
-    app.add_middleware(HotPaths, server=lambda: app.state.server, state=app.state, images=images)
+    app.add_middleware(HotPaths, state=app.state, images=images)
     app.add_middleware(Guard, ip_limiter=ip_limiter, allowed_origins=settings.allowed_origins)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     return app

@@ -5,7 +5,7 @@ Under load FastAPI's per-request machinery (middleware stack, router, dependency
 parameter parsing) took more of the server's CPU than the work itself, so this plain ASGI layer,
 inside the body-limit, rate-limit and CSRF layers, answers those calls directly:
 
-- ``GET  /api/v1/experiments/{experiment}/queries/next``: ``routes.queries.lease_next``;
+- ``GET  /api/v1/experiments/{experiment}/queries/next``: ``routes.queries.serve_query``;
 - ``GET  /api/v1/queries/{id}/images/{which}.png``: from the ``ImageCache`` the lease filled;
 - ``POST /api/v1/queries/{id}/label``: ``routes.queries.record_answer``.
 
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import re
-from collections.abc import Callable
 
 from fastapi import HTTPException
 from pydantic import ValidationError
@@ -29,7 +28,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.deps import Server, annotator_of
 from server.images import ImageCache
-from server.routes.queries import lease_next, record_answer
+from server.routes.queries import record_answer, serve_query
 from server.schemas import LabelCreate
 from server.security import ANNOTATOR_COOKIE
 from server.services import ServiceError
@@ -44,8 +43,12 @@ IMAGE_HEADERS = [(b"content-type", b"image/png"), (b"cache-control", b"private, 
 class HotPaths:
     """ASGI: the label calls answered directly; everything else passed on to ``app``."""
 
-    def __init__(self, app: ASGIApp, *, server: Callable[[], Server], state, images: ImageCache):
-        self.app, self.server, self.state, self.images = app, server, state, images
+    def __init__(self, app: ASGIApp, *, state, images: ImageCache):
+        self.app, self.state, self.images = app, state, images
+
+    @property
+    def server(self) -> Server:
+        return self.state.server
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] == "http":
@@ -67,7 +70,7 @@ class HotPaths:
             return await self.app(scope, receive, send)
         try:
             annotator_id = annotator_of(self.state, cookie)
-            leased = await lease_next(self.server(), experiment=experiment, annotator_id=annotator_id)
+            leased = await serve_query(self.server, experiment=experiment, annotator_id=annotator_id)
         except (HTTPException, ServiceError) as exc:
             return await _error(send, exc)
         if leased is None:
@@ -89,7 +92,7 @@ class HotPaths:
             return await self.app(scope, _replay(body, receive), send)
         try:
             annotator_id = annotator_of(self.state, cookie)
-            created = await record_answer(self.server(), query_id=query_id, annotator_id=annotator_id, body=answer)
+            created = await record_answer(self.server, query_id=query_id, annotator_id=annotator_id, body=answer)
         except (HTTPException, ServiceError) as exc:
             return await _error(send, exc)
         await _respond(send, 201, created.model_dump_json().encode(), [(b"content-type", JSON)])

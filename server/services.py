@@ -171,6 +171,8 @@ answer AS (
     RETURNING seq)
 SELECT answer.seq, lease.experiment_id, lease.lease_entry_id FROM answer CROSS JOIN lease
 """).bindparams(*(bindparam(c, type_=_labels.c[c].type) for c in _LABEL_COLUMNS))
+
+
 def _sqlite_lease_upsert() -> Any:
     """INSERT a query row, or on conflict only renew its lease fields (the SQLite path of the lease)."""
     from sqlalchemy.dialects import sqlite

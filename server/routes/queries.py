@@ -20,11 +20,11 @@ Slug = Annotated[str, Path(pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$")]
                        404: {"model": ErrorPublic}, 429: {"model": ErrorPublic}})
 async def next_query(experiment: Slug, annotator_id: AnnotatorDep, server: ServerDep) -> QueryPublic | Response:
     """Lease the next query for 30 s (HUGE_LEASE_SECONDS); 204 when none is waiting."""
-    leased = await lease_next(server, experiment=experiment, annotator_id=annotator_id)
+    leased = await serve_query(server, experiment=experiment, annotator_id=annotator_id)
     return Response(status_code=204) if leased is None else leased
 
 
-async def lease_next(server: Server, *, experiment: str, annotator_id: str) -> QueryPublic | None:
+async def serve_query(server: Server, *, experiment: str, annotator_id: str) -> QueryPublic | None:
     """The next-query call's work (this route and server.hotpath share it); None: nothing waiting."""
     served = await server.db.run(services.serve_next, broker=server.broker, experiment=experiment,
                                  annotator_id=annotator_id, images=server.images)
