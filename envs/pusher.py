@@ -256,6 +256,13 @@ class PusherWallsEnv(gym.Env):
         """Distance between the pucks of two goal-space points, along the gaps."""
         return float(route_length(puck_target(achieved), puck_target(goal))[0])
 
+    def reached(self, achieved: np.ndarray, target: np.ndarray) -> bool:
+        """The trainer's stop rule toward a goal or breadcrumb: the puck at the target's puck.
+        (Goals carry a finger position too, but only the puck is the task; a policy that had to
+        place the finger as well would spend its phase there and rarely hand over to exploration.)"""
+        puck = np.asarray(achieved, np.float64)[2:4]
+        return bool(np.linalg.norm(puck - puck_target(target)) < self.success_threshold)
+
     def is_success(self, state: np.ndarray, goal: np.ndarray) -> bool:
         return bool(np.linalg.norm(np.asarray(state, np.float64)[2:4] - puck_target(goal)) < self.success_threshold)
 

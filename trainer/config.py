@@ -75,6 +75,9 @@ class TrainConfig:
     policy_batch: int = 100
     policy_updates_per_episode: int = 50
     grad_clip: float = 5.0
+    policy_average: float = 0.0
+    """Greedy (evaluation) actions from an exponential moving average of the policy's weights with
+    this decay per update (0: the last weights)."""
     buffer_trajectories: int = 20_000
 
     # ---- goal selector (Bradley-Terry) and feedback ---------------------------------------------

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from trainer.explorer import at_target
 from trainer.policy import GoalConditionedPolicy
 
 
@@ -21,7 +22,7 @@ class EvalResult:
 def evaluate(env, policy: GoalConditionedPolicy, *, episodes: int, horizon: int, seed: int,
              reach_threshold: float) -> EvalResult:
     """Greedy episodes toward the true goal; an episode ends when the agent is within
-    ``reach_threshold`` (Euclidean, in goal space: the agent's own stop rule, as in exploration)
+    ``reach_threshold`` (the agent's own stop rule, as in exploration: ``at_target``)
     or at the horizon. Success and distance are then judged by the env's shaped distance."""
     distances, successes, finals, steps = [], [], [], 0
     for i in range(episodes):
@@ -30,7 +31,7 @@ def evaluate(env, policy: GoalConditionedPolicy, *, episodes: int, horizon: int,
         for _ in range(horizon):
             obs, *_ = env.step(policy.act(obs["observation"], goal, None))
             steps += 1
-            if np.linalg.norm(obs["achieved_goal"] - goal) < reach_threshold:
+            if at_target(env, obs["achieved_goal"], goal, reach_threshold):
                 break
         state = obs["observation"]
         finals.append(state)

@@ -99,7 +99,7 @@ class HuGE:
         self.policy = make_policy(
             env.action_space, s_low, s_high, g_low, g_high, hidden=cfg.policy_hidden,
             fourier=cfg.policy_fourier, fourier_scale=cfg.policy_fourier_scale, lr=cfg.policy_lr,
-            grad_clip=cfg.grad_clip, device=self.device)
+            grad_clip=cfg.grad_clip, average_decay=cfg.policy_average, device=self.device)
         self.goal_selector = GoalSelector(
             s_low, s_high, g_low, g_high, hidden=cfg.selector_hidden, fourier=cfg.selector_fourier,
             fourier_scale=cfg.selector_fourier_scale, lr=cfg.selector_lr, grad_clip=cfg.grad_clip,

@@ -3,10 +3,15 @@
 Discrete action spaces get a softmax policy (cross-entropy on the relabelled actions); continuous
 boxes a tanh-squashed Gaussian (negative log-likelihood of the relabelled actions), as in the
 reference code's block tasks. ``make_policy`` picks one from the env's action space.
+
+Greedy actions (evaluation) can come from an exponential moving average of the weights
+(``average_decay`` > 0, Polyak averaging): the last weights of a GCSL policy can swing between
+updates, and the average is the steadier policy to report.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -26,29 +31,67 @@ def make_policy(action_space: spaces.Space, state_low, state_high, goal_low, goa
     raise ValueError(f"the trainer needs a Discrete or a 1-d Box action space, got {action_space}")
 
 
-class GoalConditionedPolicy:
+class _Policy:
+    """What both policies share: the network, Adam with gradient clipping, the weight average."""
+
+    def __init__(self, low, high, out_dim: int, *, hidden, fourier, fourier_scale, lr, grad_clip,
+                 average_decay: float, device: torch.device):
+        if not 0.0 <= average_decay < 1.0:
+            raise ValueError(f"average_decay must be in [0, 1), got {average_decay}")
+        self.net = MLP(low, high, out_dim, tuple(hidden), fourier, fourier_scale).to(device)
+        self.optimizer = adam(self.net.parameters(), lr=lr)
+        self.grad_clip = grad_clip
+        self.device = device
+        self.average_decay = average_decay
+        self.greedy_net = copy.deepcopy(self.net).requires_grad_(False) if average_decay > 0 else self.net
+
+    def _net(self, greedy: bool) -> nn.Module:
+        return self.greedy_net if greedy else self.net
+
+    def _step(self, loss: torch.Tensor) -> float:
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.net.parameters(), self.grad_clip)
+        self.optimizer.step()
+        if self.greedy_net is not self.net:
+            with torch.no_grad():
+                torch._foreach_lerp_(list(self.greedy_net.parameters()), list(self.net.parameters()),
+                                     1.0 - self.average_decay)
+        return float(loss.detach())
+
+    def state_dict(self) -> dict:
+        state = {"net": self.net.state_dict(), "optimizer": self.optimizer.state_dict()}
+        if self.greedy_net is not self.net:
+            state["greedy_net"] = self.greedy_net.state_dict()
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        self.net.load_state_dict(state["net"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        if self.greedy_net is not self.net:
+            self.greedy_net.load_state_dict(state.get("greedy_net", state["net"]))
+
+
+class GoalConditionedPolicy(_Policy):
     """Discrete-action MLP policy; ``update`` is one cross-entropy step on a relabelled batch."""
 
     def __init__(self, state_low, state_high, goal_low, goal_high, num_actions: int, *,
                  hidden=(256, 256), fourier=True, fourier_scale=1.0, lr=5e-4, grad_clip=5.0,
-                 device: torch.device):
-        low = np.concatenate([state_low, goal_low])
-        high = np.concatenate([state_high, goal_high])
-        self.net = MLP(low, high, num_actions, tuple(hidden), fourier, fourier_scale).to(device)
-        self.optimizer = adam(self.net.parameters(), lr=lr)
-        self.grad_clip = grad_clip
-        self.device = device
+                 average_decay=0.0, device: torch.device):
+        super().__init__(np.concatenate([state_low, goal_low]), np.concatenate([state_high, goal_high]),
+                         num_actions, hidden=hidden, fourier=fourier, fourier_scale=fourier_scale, lr=lr,
+                         grad_clip=grad_clip, average_decay=average_decay, device=device)
         self.num_actions = num_actions
 
-    def probabilities(self, state: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """pi(. | s, g) for one state: (num_actions,)."""
+    def probabilities(self, state: np.ndarray, goal: np.ndarray, greedy: bool = False) -> np.ndarray:
+        """pi(. | s, g) for one state: (num_actions,); greedy=True: of the averaged weights."""
         x = torch.as_tensor(np.concatenate([state, goal])[None], dtype=torch.float32, device=self.device)
         with torch.inference_mode():
-            return torch.softmax(self.net(x), dim=-1)[0].cpu().numpy().astype(np.float64)
+            return torch.softmax(self._net(greedy)(x), dim=-1)[0].cpu().numpy().astype(np.float64)
 
     def act(self, state: np.ndarray, goal: np.ndarray, rng: np.random.Generator | None) -> int:
         """Sample an action (or the most likely one when rng is None: greedy evaluation)."""
-        p = self.probabilities(state, goal)
+        p = self.probabilities(state, goal, greedy=rng is None)
         if rng is None:
             return int(np.argmax(p))
         return int(min(np.searchsorted(np.cumsum(p), rng.random() * p.sum()), self.num_actions - 1))
@@ -56,22 +99,10 @@ class GoalConditionedPolicy:
     def update(self, batch: PolicyBatch) -> float:
         x = torch.as_tensor(np.concatenate([batch.observations, batch.goals], axis=1), device=self.device)
         y = torch.as_tensor(batch.actions, device=self.device)
-        loss = nn.functional.cross_entropy(self.net(x), y)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        nn.utils.clip_grad_norm_(self.net.parameters(), self.grad_clip)
-        self.optimizer.step()
-        return float(loss.detach())
-
-    def state_dict(self) -> dict:
-        return {"net": self.net.state_dict(), "optimizer": self.optimizer.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.net.load_state_dict(state["net"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        return self._step(nn.functional.cross_entropy(self.net(x), y))
 
 
-class GaussianPolicy:
+class GaussianPolicy(_Policy):
     """Continuous-action MLP policy: a tanh-squashed diagonal Gaussian over the action box.
 
     ``update`` is one step of negative log-likelihood of the relabelled actions (mapped to (-1, 1)
@@ -81,26 +112,23 @@ class GaussianPolicy:
 
     def __init__(self, state_low, state_high, goal_low, goal_high, action_low, action_high, *,
                  hidden=(256, 256), fourier=True, fourier_scale=1.0, lr=5e-4, grad_clip=5.0,
-                 device: torch.device):
-        low = np.concatenate([state_low, goal_low])
-        high = np.concatenate([state_high, goal_high])
+                 average_decay=0.0, device: torch.device):
         self.dim = len(action_low)
-        self.net = MLP(low, high, 2 * self.dim, tuple(hidden), fourier, fourier_scale).to(device)
-        self.optimizer = adam(self.net.parameters(), lr=lr)
-        self.grad_clip = grad_clip
-        self.device = device
+        super().__init__(np.concatenate([state_low, goal_low]), np.concatenate([state_high, goal_high]),
+                         2 * self.dim, hidden=hidden, fourier=fourier, fourier_scale=fourier_scale, lr=lr,
+                         grad_clip=grad_clip, average_decay=average_decay, device=device)
         self.center = (np.asarray(action_high, np.float64) + np.asarray(action_low, np.float64)) / 2
         self.half = (np.asarray(action_high, np.float64) - np.asarray(action_low, np.float64)) / 2
 
-    def _heads(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, log_std = self.net(x).chunk(2, dim=-1)
+    def _heads(self, x: torch.Tensor, greedy: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self._net(greedy)(x).chunk(2, dim=-1)
         return mean, log_std.clamp(self.LOG_STD_MIN, self.LOG_STD_MAX)
 
     def act(self, state: np.ndarray, goal: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
         """Sample an action (the squashed mean when rng is None: greedy evaluation)."""
         x = torch.as_tensor(np.concatenate([state, goal])[None], dtype=torch.float32, device=self.device)
         with torch.inference_mode():
-            mean, log_std = (t[0].cpu().numpy().astype(np.float64) for t in self._heads(x))
+            mean, log_std = (t[0].cpu().numpy().astype(np.float64) for t in self._heads(x, rng is None))
         pre = mean if rng is None else mean + np.exp(log_std) * rng.standard_normal(self.dim)
         return (self.center + self.half * np.tanh(pre)).astype(np.float32)
 
@@ -111,15 +139,4 @@ class GaussianPolicy:
         mean, log_std = self._heads(x)
         # Gaussian log-density of atanh(a); the tanh Jacobian does not depend on the parameters
         nll = (0.5 * ((pre - mean) / log_std.exp()) ** 2 + log_std + 0.5 * math.log(2 * math.pi)).sum(-1).mean()
-        self.optimizer.zero_grad(set_to_none=True)
-        nll.backward()
-        nn.utils.clip_grad_norm_(self.net.parameters(), self.grad_clip)
-        self.optimizer.step()
-        return float(nll.detach())
-
-    def state_dict(self) -> dict:
-        return {"net": self.net.state_dict(), "optimizer": self.optimizer.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.net.load_state_dict(state["net"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        return self._step(nll)

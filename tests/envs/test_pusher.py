@@ -7,6 +7,7 @@ from gymnasium.utils.env_checker import check_env
 
 from envs import make_env
 from envs.pusher import GAPS, WALL_A_Y, PusherWallsEnv, route_length, scripted_action
+from trainer.explorer import at_target
 
 
 @pytest.fixture
@@ -55,6 +56,15 @@ def test_the_finger_cannot_pass_a_wall(env):
     for _ in range(60):  # straight up into wall A from below (the finger starts under it)
         obs = env.step(3)[0]
     assert obs["observation"][1] < WALL_A_Y
+
+
+def test_the_stop_rule_looks_at_the_puck_only(env):
+    target = env.goal_state(np.array([0.15, 0.22]))
+    state = target.copy()
+    state[0:2] = [-0.2, -0.2]  # the finger far from the target's finger, the puck on the target's puck
+    assert at_target(env, state, target, 0.03)
+    state[2] += 0.05
+    assert not at_target(env, state, target, 0.03)
 
 
 def test_shaped_distance_is_zero_at_the_goal_and_follows_the_gaps(env):

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 import torch
+from gymnasium import spaces
 
 from envs import make_env
 from huge.wire import Choice
@@ -9,7 +10,8 @@ from trainer.breadcrumbs import BreadcrumbSampler, Mode, softmax_sample
 from trainer.buffer import ReplayBuffer
 from trainer.explorer import is_stuck
 from trainer.goal_selector import GoalSelector, bradley_terry_loss
-from trainer.types import Label
+from trainer.policy import make_policy
+from trainer.types import Label, PolicyBatch
 
 
 # ---- Bradley-Terry ------------------------------------------------------------------------------
@@ -158,3 +160,33 @@ def test_gaussian_policy_learns_a_continuous_mapping():
     assert np.abs(greedy - target(s, g)).mean() < 0.05
     sampled = np.array([policy.act(s[0].astype(np.float32), g[0].astype(np.float32), rng) for _ in range(200)])
     assert np.all(np.abs(sampled) <= 1.0) and sampled.std(axis=0).max() < 0.2  # narrow after training
+
+
+@pytest.mark.parametrize("discrete", [True, False])
+def test_greedy_actions_come_from_the_weight_average(discrete):
+    low, high = np.zeros(2, np.float32), np.ones(2, np.float32)
+    space = spaces.Discrete(3) if discrete else spaces.Box(-1, 1, (2,), np.float32)
+    rng = np.random.default_rng(0)
+    kwargs = dict(hidden=(16,), lr=1e-2, device=torch.device("cpu"))
+    plain = make_policy(space, low, high, low, high, **kwargs)
+    assert plain.greedy_net is plain.net  # decay 0: greedy actions from the last weights
+    policy = make_policy(space, low, high, low, high, average_decay=0.9, **kwargs)
+    start = [p.detach().clone() for p in policy.net.parameters()]
+    n = 32
+    actions = rng.integers(0, 3, n) if discrete else rng.uniform(-0.9, 0.9, (n, 2)).astype(np.float32)
+    batch = PolicyBatch(observations=rng.random((n, 2), dtype=np.float32), goals=rng.random((n, 2), dtype=np.float32),
+                        actions=actions)
+    policy.update(batch)
+    for avg, first, now in zip(policy.greedy_net.parameters(), start, policy.net.parameters(), strict=True):
+        assert torch.allclose(avg, 0.9 * first + 0.1 * now, atol=1e-6)
+        assert not avg.requires_grad
+    # greedy actions read the average; a checkpoint keeps it
+    state = policy.state_dict()
+    again = make_policy(space, low, high, low, high, average_decay=0.9, **kwargs)
+    again.load_state_dict(state)
+    s, g = np.array([0.2, 0.7], np.float32), np.array([0.9, 0.1], np.float32)
+    np.testing.assert_allclose(again.act(s, g, None), policy.act(s, g, None))
+    for a, b in zip(again.greedy_net.parameters(), policy.greedy_net.parameters(), strict=True):
+        assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="average_decay"):
+        make_policy(space, low, high, low, high, average_decay=1.0, **kwargs)
