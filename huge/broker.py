@@ -133,16 +133,24 @@ if reply and reply[1][2][1] then return reply[1][2][1] end
 return false
 """
 
-_TIMEOUTS = {"socket_timeout": 10.0, "socket_connect_timeout": 5.0}
+SOCKET_TIMEOUT = 5.0
 
 class RedisBroker(Broker):
-    def __init__(self, url: str, *, prefix: str = "huge", **kwargs: Any) -> None:
+    def __init__(self, url: str, *, prefix: str = "huge", socket_timeout: float = SOCKET_TIMEOUT,
+                 **kwargs: Any) -> None:
         super().__init__(**kwargs)
         import redis
+        from redis.backoff import NoBackoff
+        from redis.retry import Retry
 
-        # timeouts, so a Redis that hangs fails calls instead of wedging the server's SQL threads (label
-        # reads block for at most a second or two)
-        self.redis: Any = redis.Redis.from_url(url, decode_responses=False, **_TIMEOUTS)  # sync|async unions
+        # A Redis that hangs fails a call within two socket timeouts (label reads block for at most a
+        # second or two) instead of wedging the server's SQL threads and its delivery thread:
+        # redis-py's default is 10 retries with backoff, over a minute and a half per call. One
+        # retry, on a fresh connection, is what a Redis restart needs.
+        self.socket_timeout = socket_timeout
+        self.redis: Any = redis.Redis.from_url(url, decode_responses=False, socket_timeout=socket_timeout,
+                                               socket_connect_timeout=socket_timeout,
+                                               retry=Retry(NoBackoff(), 1))  # sync|async unions
         self.prefix = prefix
         self._groups: set[tuple[str, str]] = set()
         self._lease_script = self.redis.register_script(_LEASE_SCRIPT)
@@ -235,11 +243,15 @@ class RedisBroker(Broker):
     def _async_redis(self) -> Any:
         """An asyncio client for the running event loop (a client is bound to the loop it was made in)."""
         import redis.asyncio
+        from redis.asyncio.retry import Retry
+        from redis.backoff import NoBackoff
 
         loop = asyncio.get_running_loop()
         if self._aio is None or self._aio[0] is not loop:
             # a bounded pool that makes a request wait for a free connection instead of failing
-            pool = redis.asyncio.BlockingConnectionPool.from_url(self.url, max_connections=64, timeout=20, **_TIMEOUTS)
+            pool = redis.asyncio.BlockingConnectionPool.from_url(
+                self.url, max_connections=64, timeout=20, socket_timeout=self.socket_timeout,
+                socket_connect_timeout=self.socket_timeout, retry=Retry(NoBackoff(), 1))
             self._aio = (loop, redis.asyncio.Redis(connection_pool=pool))
         return self._aio[1]
 

@@ -1,6 +1,7 @@
 """One contract, two brokers: the Redis broker (real Redis) and the in-process one behave the same."""
 
 import asyncio
+import socket
 import threading
 import time
 import uuid
@@ -166,6 +167,32 @@ def test_ping(make_broker):
 
 def test_redis_broker_reports_an_unreachable_server():
     assert not RedisBroker("redis://127.0.0.1:1/0").ping()
+
+
+def test_a_hung_redis_fails_calls_within_two_socket_timeouts():
+    """A Redis that accepts connections and never answers: each call gives up after one retry
+    (redis-py's default of 10 retries with backoff would hold a server thread for minutes)."""
+    import redis
+
+    with socket.socket() as hung:
+        hung.bind(("127.0.0.1", 0))
+        hung.listen(16)
+        broker = RedisBroker(f"redis://127.0.0.1:{hung.getsockname()[1]}/0", socket_timeout=0.2)
+        t0 = time.monotonic()
+        with pytest.raises(redis.TimeoutError):
+            broker.redis.get("anything")
+        assert time.monotonic() - t0 < 1.5
+
+        async def call_async():
+            try:
+                await broker.image_async("q", "goal")
+            finally:
+                await broker.aclose()
+
+        t0 = time.monotonic()
+        with pytest.raises(redis.TimeoutError):
+            asyncio.run(call_async())
+        assert time.monotonic() - t0 < 1.5
 
 
 def test_experiments_are_announced(make_broker):
