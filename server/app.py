@@ -100,6 +100,7 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
     settings = settings or get_settings()
     engine = db.make_engine(settings.database_url, pool_size=settings.db_threads + 1)  # + the outbox thread
     sessions = db.session_factory(engine)
+    direct = db.DirectStatements(settings.database_url) if engine.dialect.name == "postgresql" else None
     broker = broker or make_broker(settings)
     marks = services.PublishedMarks()
     # an image is asked for right after its query is leased; keep it for two leases' time
@@ -153,12 +154,15 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
             log.warning("the outbox thread is still delivering %d labels at shutdown; the next start's outbox "
                         "publishes what it leaves", delivery.pending())
         await broker.aclose()
+        if direct is not None:
+            direct.close()
         engine.dispose()
 
     app = FastAPI(title="HuGE Crowd", version="0.1.0", lifespan=lifespan,
                   description="Crowdsourced state comparisons for HuGE (annotator, trainer and admin APIs).")
     app.state.sessions = sessions
-    app.state.server = Server(settings=settings, db=Db(sessions, threads=settings.db_threads), broker=broker,
+    app.state.server = Server(settings=settings, db=Db(sessions, threads=settings.db_threads, direct=direct),
+                              broker=broker,
                               marks=marks, delivery=delivery, images=images)
     app.state.broker = broker
     app.state.signer = CookieSigner(settings.secret_key)

@@ -20,6 +20,7 @@ from fastapi import Depends, HTTPException, Request
 from sqlalchemy.orm import sessionmaker
 
 from huge.broker import Broker
+from server.db import DirectStatements
 from server.images import ImageCache
 from server.security import ADMIN_COOKIE, ANNOTATOR_COOKIE, token_matches
 from server.services import LabelDelivery, PublishedMarks
@@ -30,10 +31,11 @@ T = TypeVar("T")
 
 class Db:
     """Runs one unit of database work in a worker thread, in a session of its own; at most
-    ``threads`` at once (the engine's pool has as many connections)."""
+    ``threads`` at once (the engine's pool has as many connections). On PostgreSQL ``direct``
+    runs the lease and answer statements without the session (``server.db.DirectStatements``)."""
 
-    def __init__(self, sessions: sessionmaker, *, threads: int):
-        self.sessions, self.threads = sessions, threads
+    def __init__(self, sessions: sessionmaker, *, threads: int, direct: DirectStatements | None = None):
+        self.sessions, self.threads, self.direct = sessions, threads, direct
         self._limiter: tuple[asyncio.AbstractEventLoop, anyio.CapacityLimiter] | None = None
 
     async def run(self, work: Callable[..., T], /, **kwargs) -> T:

@@ -8,14 +8,16 @@ import queue
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NoReturn
 
-from sqlalchemy import Connection, bindparam, func, insert, select, text, update
+from psycopg.types.json import Json
+from sqlalchemy import JSON, bindparam, func, insert, select, text, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from huge.broker import Broker, Delivery
 from huge.wire import Choice, LabelPublic
+from server.db import DirectStatements, DuplicateRow
 from server.images import ImageCache
 from server.models import Annotator, Experiment, Label, Query, new_id
 
@@ -147,30 +149,33 @@ _INSERT_LABEL = insert(_labels).returning(_labels.c.seq)
 _RELAXED = text("SET LOCAL synchronous_commit TO OFF")
 _QUERY_COLUMNS = ("id", "experiment_id", "left_state", "right_state", "goal", "oracle_choice", "image_keys",
                   "first_served_at", "leased_to", "lease_expires_at", "lease_entry_id")
-# the lease: the query row (or only its lease fields), last_seen_at when due, the annotator's label
-# count; a lease lost in a crash is harmless (see lease_next), so the commit skips the WAL flush
-_PG_LEASE = text(f"""
+# The two statements of every label on PostgreSQL, in psycopg's placeholders: each runs alone and
+# commits itself (``DirectStatements``). The lease: the query row (or only its lease fields),
+# last_seen_at when due, the annotator's label count; a lease lost in a crash is harmless (see
+# lease_next), so the commit skips the WAL flush.
+_PG_LEASE = f"""
 WITH relaxed AS (SELECT set_config('synchronous_commit', 'off', true) AS setting),
 upsert AS (
-    INSERT INTO queries ({", ".join(_QUERY_COLUMNS)}) VALUES ({", ".join(":" + c for c in _QUERY_COLUMNS)})
+    INSERT INTO queries ({", ".join(_QUERY_COLUMNS)}) VALUES ({", ".join(f"%({c})s" for c in _QUERY_COLUMNS)})
     ON CONFLICT (id) DO UPDATE SET leased_to = EXCLUDED.leased_to, lease_expires_at = EXCLUDED.lease_expires_at,
                                    lease_entry_id = EXCLUDED.lease_entry_id
     RETURNING 1),
-touch AS (UPDATE annotators SET last_seen_at = :first_served_at WHERE id = :leased_to AND :touch RETURNING 1)
-SELECT (SELECT count(*) FROM labels WHERE annotator_id = :leased_to) AS done, (SELECT setting FROM relaxed)
-""").bindparams(*(bindparam(c, type_=_queries.c[c].type) for c in _QUERY_COLUMNS))
+touch AS (UPDATE annotators SET last_seen_at = %(first_served_at)s WHERE id = %(leased_to)s AND %(touch)s RETURNING 1)
+SELECT (SELECT count(*) FROM labels WHERE annotator_id = %(leased_to)s) AS done, (SELECT setting FROM relaxed)
+"""
+_JSON_COLUMNS = tuple(c for c in _QUERY_COLUMNS if isinstance(_queries.c[c].type, JSON))
 # the answer: inserted only while this annotator holds the lease (a durable commit); no row back
 # means not found, answered before, or the lease ran out, which ``record_label`` then tells apart
 _LABEL_COLUMNS = ("id", "query_id", "annotator_id", "choice", "response_ms", "created_at")
-_PG_ANSWER = text(f"""
+_PG_ANSWER = f"""
 WITH lease AS (
     SELECT experiment_id, lease_entry_id FROM queries
-    WHERE id = :query_id AND leased_to = :annotator_id AND lease_expires_at >= :created_at),
+    WHERE id = %(query_id)s AND leased_to = %(annotator_id)s AND lease_expires_at >= %(created_at)s),
 answer AS (
-    INSERT INTO labels ({", ".join(_LABEL_COLUMNS)}) SELECT {", ".join(":" + c for c in _LABEL_COLUMNS)} FROM lease
+    INSERT INTO labels ({", ".join(_LABEL_COLUMNS)}) SELECT {", ".join(f"%({c})s" for c in _LABEL_COLUMNS)} FROM lease
     RETURNING seq)
 SELECT answer.seq, lease.experiment_id, lease.lease_entry_id FROM answer CROSS JOIN lease
-""").bindparams(*(bindparam(c, type_=_labels.c[c].type) for c in _LABEL_COLUMNS))
+"""
 
 
 def _sqlite_lease_upsert() -> Any:
@@ -190,12 +195,13 @@ def _postgres(session: Session) -> bool:
     return session.get_bind().dialect.name == "postgresql"
 
 
-def _one_statement(session: Session) -> Connection:
-    """The connection for a single statement that commits itself (autocommit), unless this session
-    already began a transaction (then the caller's commit ends it)."""
-    if session.in_transaction():
-        return session.connection()
-    return session.connection(execution_options={"isolation_level": "AUTOCOMMIT"})
+def _direct(session: Session, direct: DirectStatements | None) -> DirectStatements | None:
+    """The direct statements when this session is on PostgreSQL (the server always passes them there)."""
+    if not _postgres(session):
+        return None
+    if direct is None:
+        raise RuntimeError("on PostgreSQL the lease and the answer run through server.db.DirectStatements")
+    return direct
 
 
 def labels_done(session: Session, *, annotator_id: str) -> int:
@@ -213,14 +219,15 @@ _seen: dict[str, float] = {}
 
 
 def lease_next(session: Session, broker: Broker, *, experiment: Experiment | ExperimentRef,
-               annotator_id: str, images: ImageCache | None = None) -> tuple[Lease, int] | None:
+               annotator_id: str, images: ImageCache | None = None,
+               direct: DirectStatements | None = None) -> tuple[Lease, int] | None:
     """Lease the next query to this annotator; its states go to SQL when first served. Returns the
     lease and how many labels this annotator has given (for the progress count). With ``images``
     the query's PNGs are fetched too (one round trip), for the image requests that follow.
 
     One transaction (one statement on PostgreSQL): an upsert (the query row on its first serving,
     the lease fields every time), the annotator's label count, and at most every 30 s the
-    annotator's last_seen_at. The commit
+    annotator's last_seen_at; on PostgreSQL it runs through ``direct``. The commit
     need not wait for the WAL flush: a lease lost in a crash only means the query is offered again
     (the broker holds the lease); a query row lost that way makes its answer a 404 until it is
     served again (and any later durable commit, such as a label's, flushes the earlier WAL too)."""
@@ -238,8 +245,9 @@ def lease_next(session: Session, broker: Broker, *, experiment: Experiment | Exp
            "leased_to": annotator_id, "lease_expires_at": expires, "lease_entry_id": leased.entry_id}
     monotonic = time.monotonic()
     seen = monotonic - _seen.get(annotator_id, -1e9) >= SEEN_EVERY_SECONDS
-    if _postgres(session):
-        done = int(_one_statement(session).execute(_PG_LEASE, {**row, "touch": seen}).scalar_one())
+    if (statements := _direct(session, direct)) is not None:
+        params = {**row, **{c: Json(row[c]) for c in _JSON_COLUMNS}, "touch": seen}
+        done = int(statements.one(_PG_LEASE, params)[0])
     else:
         connection = session.connection()
         connection.execute(_SQLITE_LEASE, row)
@@ -253,10 +261,10 @@ def lease_next(session: Session, broker: Broker, *, experiment: Experiment | Exp
 
 
 def serve_next(session: Session, broker: Broker, *, experiment: str, annotator_id: str,
-               images: ImageCache | None = None) -> tuple[Lease, int] | None:
+               images: ImageCache | None = None, direct: DirectStatements | None = None) -> tuple[Lease, int] | None:
     """The next-query request's database work: the experiment (cached), then the lease."""
     return lease_next(session, broker, experiment=experiment_ref(session, broker, name=experiment),
-                      annotator_id=annotator_id, images=images)
+                      annotator_id=annotator_id, images=images, direct=direct)
 
 
 def _relaxed_commit(session: Session) -> None:
@@ -316,24 +324,25 @@ def flush_marks(session: Session, marks: PublishedMarks) -> int:
 
 
 def record_label(session: Session, *, query_id: str, annotator_id: str, choice: Choice,
-                 response_ms: int | None, delivery: LabelDelivery) -> Label:
+                 response_ms: int | None, delivery: LabelDelivery, direct: DirectStatements | None = None) -> Label:
     """Commit the label to SQL (the source of truth) and hand it to ``delivery``, which completes
     the query in the broker and publishes the label after the 201 is sent; a publish that fails is
     retried by ``publish_pending`` (the rows with published_at NULL are the outbox).
 
     The success path is one statement on PostgreSQL (read the lease and insert, durably
-    committed), and on SQLite one read of the lease, the insert and the commit. A second answer by
-    the same annotator fails on the unique (query, annotator) constraint: 409."""
+    committed; through ``direct``), and on SQLite one read of the lease, the insert and the
+    commit. A second answer by the same annotator fails on the unique (query, annotator)
+    constraint: 409."""
     label = Label(id=new_id(), query_id=query_id, annotator_id=annotator_id, choice=choice.value,
                   response_ms=response_ms, created_at=now())  # not added to the session: inserted by Core
     values = {"id": label.id, "query_id": query_id, "annotator_id": annotator_id, "choice": label.choice,
               "response_ms": response_ms, "created_at": label.created_at}
     try:
-        if _postgres(session):
-            row = _one_statement(session).execute(_PG_ANSWER, values).one_or_none()
-            if row is None:
-                session.rollback()
+        if (statements := _direct(session, direct)) is not None:
+            found = statements.one(_PG_ANSWER, values)
+            if found is None:
                 _refuse_answer(session, query_id=query_id, annotator_id=annotator_id)
+            row = _Answered(*found)
         else:
             connection = session.connection()
             lease = connection.execute(_LEASE_OF, {"query_id": query_id}).one_or_none()
@@ -344,6 +353,8 @@ def record_label(session: Session, *, query_id: str, annotator_id: str, choice: 
             row = _Answered(seq, lease.experiment_id, lease.lease_entry_id)
         label.seq = row.seq
         session.commit()
+    except DuplicateRow:
+        raise Conflict("you have already answered this query") from None
     except IntegrityError as exc:
         session.rollback()
         if not _unique_violation(exc):
@@ -400,7 +411,7 @@ class _Answered:
     lease_entry_id: str | None
 
 
-def _refuse_answer(session: Session, *, query_id: str, annotator_id: str) -> None:
+def _refuse_answer(session: Session, *, query_id: str, annotator_id: str) -> NoReturn:
     """Why an answer was not taken: no such query (404), answered already (409), or no lease (410)."""
     if session.scalar(select(Query.id).where(Query.id == query_id)) is None:
         raise NotFound(f"no query {query_id!r}")

@@ -344,30 +344,38 @@ def test_published_marks_flush_in_chunks_under_the_parameter_limit(service):
     assert backlog.take() == []
 
 
-def test_leasing_and_answering_are_one_self_committing_statement_each(service):
-    """On PostgreSQL the hot paths cost one round trip each (no BEGIN / COMMIT around them)."""
+def test_leasing_and_answering_are_one_self_committing_statement_each(service, monkeypatch):
+    """On PostgreSQL the hot paths cost one round trip each (no BEGIN / COMMIT around them), on
+    an autocommit psycopg connection of ``DirectStatements``, and none through the session."""
     from sqlalchemy import event
 
     service.seed(n=2)
     annotator = service.new_annotator()
     annotator.get("/api/v1/experiments/exp-a/queries/next")  # the first looks up the experiment (then cached)
     engine = service.app.state.sessions.kw["bind"]
-    seen = []
+    direct = service.app.state.server.db.direct
+    through_session, direct_calls = [], []
 
     def record(conn, _cursor, statement, *_):
-        seen.append((statement.split()[0], conn.connection.dbapi_connection.autocommit))
+        through_session.append(statement.split()[0])
 
+    def spy(sql, params, one=direct.one):
+        direct_calls.append(sql.split()[0])
+        return one(sql, params)
+
+    monkeypatch.setattr(direct, "one", spy)
     event.listen(engine, "before_cursor_execute", record)
     try:
         body = annotator.get("/api/v1/experiments/exp-a/queries/next").json()
-        leased = list(seen)
-        seen.clear()
+        leased = list(direct_calls)
+        direct_calls.clear()
         assert annotator.post(f"/api/v1/queries/{body['query_id']}/label", json={"choice": "left"}).status_code == 201
-        answered = list(seen)
+        answered = list(direct_calls)
     finally:
         event.remove(engine, "before_cursor_execute", record)
     assert body["progress"]["done"] == 0
-    assert leased == [("WITH", True)] and answered == [("WITH", True)]
+    assert leased == ["WITH"] and answered == ["WITH"] and through_session == []
+    assert direct._idle and all(connection.autocommit for connection in direct._idle)
     with service.app.state.sessions() as session:
         annotator_row = session.scalars(select(Annotator)).one()
         assert annotator_row.last_seen_at is not None  # refreshed by the lease
