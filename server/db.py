@@ -58,7 +58,7 @@ class DirectStatements:
         with self._lock:
             connection = self._idle.pop() if self._idle else None
         if connection is None:
-            connection = psycopg.connect(self.dsn, autocommit=True)
+            connection = psycopg.connect(self.dsn, autocommit=True, connect_timeout=10)
         try:
             cursor = connection.execute(sql, params)
             row = cursor.fetchone() if cursor.description else None
