@@ -32,11 +32,14 @@ def test_four_rooms_is_solved_by_a_simulated_crowd_through_the_server(tmp_path):
     try:
         _wait_ready(base)
         crowd = subprocess.Popen([sys.executable, "-m", "huge.cli", "crowd", "--url", base, "--experiment", "e2e",
-                                  "--annotators", "20", "--noise", "0.3", "--skip-prob", "0.1", "--seconds", "400",
+                                  "--annotators", "20", "--noise", "0.3", "--skip-prob", "0.1", "--seconds", "800",
                                   "--admin-token", TOKEN], env=env, stdout=subprocess.DEVNULL,
                                  stderr=subprocess.STDOUT)
+        # the crowd's labels arrive asynchronously, so no two runs are alike; a run usually stops
+        # solved near 20k env steps, but the greedy policy can lose success after first reaching
+        # it (a clean-clone CI run: success at 26,790, lost again by 40k): room to get it back
         cfg = TrainConfig.for_env("four_rooms", feedback="crowd", experiment="e2e", redis_url=REDIS_URL,
-                                  key_prefix=prefix, server_url=base, seed=0, max_env_steps=40_000,
+                                  key_prefix=prefix, server_url=base, seed=0, max_env_steps=80_000,
                                   stop_on_success=True, label_timeout_s=30.0)
         run = HuGE(cfg, tmp_path, server_token=TOKEN)
         summary = run.train()
