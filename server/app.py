@@ -162,8 +162,7 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
                   description="Crowdsourced state comparisons for HuGE (annotator, trainer and admin APIs).")
     app.state.sessions = sessions
     app.state.server = Server(settings=settings, db=Db(sessions, threads=settings.db_threads, direct=direct),
-                              broker=broker,
-                              marks=marks, delivery=delivery, images=images)
+                              broker=broker, marks=marks, delivery=delivery, images=images)
     app.state.broker = broker
     app.state.signer = CookieSigner(settings.secret_key)
     app.state.annotator_limiter = RateLimiter(settings.rate_limit_per_annotator)
