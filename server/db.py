@@ -6,6 +6,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
+import psycopg
 from sqlalchemy import Engine, create_engine, event, make_url
 from sqlalchemy.orm import sessionmaker
 
@@ -53,8 +54,6 @@ class DirectStatements:
     def one(self, sql: str, params: dict[str, Any]) -> tuple | None:
         """Execute ``sql`` (psycopg's %(name)s placeholders) and return its first row, or None (no
         row, or a statement that returns none)."""
-        import psycopg
-
         with self._lock:
             connection = self._idle.pop() if self._idle else None
         if connection is None:
