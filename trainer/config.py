@@ -39,6 +39,10 @@ class TrainConfig:
     """Stop once evaluation success stays >= success_rate_target for success_patience evaluations."""
     success_rate_target: float = 0.9
     success_patience: int = 2
+    confirm_success_rate: float = 0.95
+    """The stop's confirmation (2 x final_eval_episodes fresh episodes) needs at least this success rate
+    (or success_rate_target, if higher): a policy that only just meets the target would pass the streak
+    and then fail the independent final evaluation about a third of the time."""
 
     # ---- exploration (Algorithm 2) --------------------------------------------------------------
     horizon: int | None = None

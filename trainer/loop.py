@@ -288,7 +288,8 @@ class HuGE:
 
     def _should_stop(self) -> bool:
         """With stop_on_success: after a streak of passing evaluations, confirm on 2x final_eval_episodes
-        fresh episodes (a greedy policy can pass 10 episodes by luck and still loop on a few goals)."""
+        fresh episodes, with a margin above the target (a greedy policy can pass 10 episodes by luck and
+        still loop on a few goals)."""
         cfg, c = self.cfg, self.counters
         if not cfg.stop_on_success or c.success_streak < cfg.success_patience:
             return False
@@ -297,7 +298,7 @@ class HuGE:
                                seed=30_000_001 * (cfg.seed + 1) + 1_000 * len(self.history),
                                reach_threshold=self.env.success_threshold)
         c.eval_env_steps += confirm.env_steps
-        if self._solved(confirm):
+        if confirm.success_rate >= max(cfg.success_rate_target, cfg.confirm_success_rate) and self._solved(confirm):
             return True
         c.success_streak = 0
         return False
