@@ -86,6 +86,9 @@ def train(
     server_token: Annotated[str | None, typer.Option(envvar="HUGE_TRAINER_TOKEN", show_default=False,
                                                      help="crowd: the server's trainer (or admin) token.")] = None,
     label_timeout: Annotated[float, typer.Option(min=0.0, help="crowd: max wait per label batch (s).")] = 30.0,
+    workers: Annotated[int | None, typer.Option("--workers", min=0, show_default=False,
+                                                help="Rollout worker processes, each with its own env "
+                                                     "(default 0: episodes run in this process).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Train a goal-conditioned policy with HuGE (or a baseline mode) and write DIR/summary.json."""
@@ -119,14 +122,15 @@ def train(
     overrides.update(mode=str(mode), feedback=feedback, seed=seed, max_env_steps=max_env_steps, max_minutes=max_minutes,
                      stop_on_success=stop_on_success, layout=layout_text, noise_std=noise,
                      mistake_prob=mistake_prob, skip_prob=skip_prob, experiment=experiment, redis_url=redis_url,
-                     server_url=server_url, label_timeout_s=label_timeout)
+                     server_url=server_url, label_timeout_s=label_timeout, rollout_workers=workers)
     try:
         if resume:
             saved = checkpoint_config(out_dir)
             if saved is None:
                 fail(f"--resume: no checkpoint in {out_dir}; run without --resume first")
             cfg = TrainConfig.from_dict({**saved, "max_env_steps": max_env_steps, "max_minutes": max_minutes,
-                                        "stop_on_success": stop_on_success})
+                                        "stop_on_success": stop_on_success,
+                                        "rollout_workers": saved.get("rollout_workers", 0) if workers is None else workers})
         else:
             cfg = TrainConfig.for_env(str(env), **overrides)
         run = HuGE(cfg, out_dir, server_token=server_token)
@@ -421,6 +425,7 @@ def bench_robots(
     jobs: Annotated[int, typer.Option(min=1, max=16, help="Runs side by side.")] = 2,
     out: Annotated[Path, typer.Option()] = Path("runs/bench-robots"),
     reuse: Annotated[bool, typer.Option(help="Rebuild the table from finished runs in --out.")] = False,
+    workers: Annotated[int, typer.Option(min=0, max=64, help="Rollout worker processes per run.")] = 0,
     benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
 ) -> None:
     """HuGE (oracle labels) on the robot tasks within a wall-clock budget, beside the paper's table."""
@@ -435,7 +440,31 @@ def bench_robots(
     except ValueError as exc:
         fail(str(exc))
     run_robot_bench(envs=names, seeds=seed_list, max_minutes=max_minutes, jobs=jobs, out=out,
-                    benchmarks_file=benchmarks_file, console=console, reuse=reuse)
+                    benchmarks_file=benchmarks_file, console=console, reuse=reuse, workers=workers)
+
+
+@bench_app.command("rollouts")
+def bench_rollouts(
+    env: Annotated[EnvName, typer.Option("--env", "-e", help="Environment.")] = EnvName.kitchen,
+    workers: Annotated[str, typer.Option(help="Worker counts to compare, comma-separated (0: no workers).")] = "0,2",
+    episodes: Annotated[int, typer.Option(min=1, max=10_000, help="Episodes per repeat (each kind).")] = 8,
+    repeats: Annotated[int, typer.Option(min=1, max=20)] = 3,
+    benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
+) -> None:
+    """Exploration and evaluation env steps/s without and with rollout worker processes; record in BENCHMARKS.md."""
+    from trainer.rolloutbench import run_rollout_bench
+
+    if env == EnvName.nav2d:
+        fail("bench rollouts needs an env with its own map; nav2d needs --layout")
+    try:
+        counts = [int(x) for x in workers.split(",") if x.strip()]
+    except ValueError:
+        fail(f"--workers expects counts like 0,2,4, got {workers!r}")
+        return
+    if not counts or any(n < 0 or n > 64 for n in counts):
+        fail("each --workers count must be between 0 and 64")
+    run_rollout_bench(env=str(env), workers=counts, episodes=episodes, repeats=repeats,
+                      benchmarks_file=benchmarks_file, console=console)
 
 
 @bench_app.command("envs")

@@ -114,6 +114,9 @@ class TrainConfig:
     """Rewrite the PNG plots every this many evaluations (0: only at the end); huge up uses 1."""
     device: str = "auto"
     threads: int = 1
+    rollout_workers: int = 0
+    """Worker processes that run the episodes (each with its own env), one round of this many
+    exploration episodes at a time; 0 runs them in the trainer's process (trainer/rollouts.py)."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     @classmethod

@@ -19,28 +19,44 @@ class EvalResult:
     env_steps: int
 
 
-def evaluate(env, policy: GoalConditionedPolicy, *, episodes: int, horizon: int, seed: int,
-             reach_threshold: float) -> EvalResult:
-    """Greedy episodes toward the true goal; an episode ends when the agent is within
-    ``reach_threshold`` (the agent's own stop rule, as in exploration: ``at_target``)
-    or at the horizon. Success and distance are then judged by the env's shaped distance."""
-    distances, successes, finals, steps = [], [], [], 0
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed + i)
-        goal = obs["desired_goal"]
-        for _ in range(horizon):
-            obs, *_ = env.step(policy.act(obs["observation"], goal, None))
-            steps += 1
-            if at_target(env, obs["achieved_goal"], goal, reach_threshold):
-                break
-        state = obs["observation"]
-        finals.append(state)
-        distances.append(env.goal_distance(state, goal))
-        successes.append(env.is_success(state, goal))
+@dataclass(frozen=True)
+class EvalEpisode:
+    final_state: np.ndarray
+    distance: float
+    success: bool
+    env_steps: int
+
+
+def evaluate_episode(env, policy: GoalConditionedPolicy, *, seed: int, horizon: int,
+                     reach_threshold: float) -> EvalEpisode:
+    """One greedy episode toward the true goal; it ends when the agent is within ``reach_threshold``
+    (the agent's own stop rule, as in exploration: ``at_target``) or at the horizon. Success and
+    distance are then judged by the env's shaped distance."""
+    obs, _ = env.reset(seed=seed)
+    goal = obs["desired_goal"]
+    steps = 0
+    for _ in range(horizon):
+        obs, *_ = env.step(policy.act(obs["observation"], goal, None))
+        steps += 1
+        if at_target(env, obs["achieved_goal"], goal, reach_threshold):
+            break
+    state = obs["observation"]
+    return EvalEpisode(state, float(env.goal_distance(state, goal)), bool(env.is_success(state, goal)), steps)
+
+
+def summarize(episodes: list[EvalEpisode]) -> EvalResult:
+    distances = [e.distance for e in episodes]
     return EvalResult(
-        success_rate=float(np.mean(successes)),
+        success_rate=float(np.mean([e.success for e in episodes])),
         final_distance=float(np.mean(distances)),
         final_distance_median=float(np.median(distances)),
-        final_states=np.asarray(finals),
-        env_steps=steps,
+        final_states=np.asarray([e.final_state for e in episodes]),
+        env_steps=sum(e.env_steps for e in episodes),
     )
+
+
+def evaluate(env, policy: GoalConditionedPolicy, *, episodes: int, horizon: int, seed: int,
+             reach_threshold: float) -> EvalResult:
+    """``episodes`` greedy episodes, seeded ``seed``, ``seed + 1``, ..."""
+    return summarize([evaluate_episode(env, policy, seed=seed + i, horizon=horizon, reach_threshold=reach_threshold)
+                      for i in range(episodes)])

@@ -24,12 +24,11 @@ from envs import make_env
 from trainer.breadcrumbs import BreadcrumbSampler, Mode
 from trainer.buffer import ReplayBuffer
 from trainer.config import TrainConfig
-from trainer.evaluate import EvalResult, evaluate
-from trainer.explorer import Explorer
+from trainer.evaluate import EvalResult
 from trainer.feedback import FeedbackSource, OracleFeedback, ReplayFeedback
 from trainer.goal_selector import GoalSelector
 from trainer.metrics import MetricsLogger
-from trainer.policy import make_policy
+from trainer.rollouts import Start, build_explorer, build_policy, make_rollouts, stuck_threshold
 from trainer.types import Label, Query
 
 log = logging.getLogger(__name__)
@@ -90,16 +89,12 @@ class HuGE:
         space = env.observation_space
         s_low, s_high = space["observation"].low, space["observation"].high
         g_low, g_high = space["desired_goal"].low, space["desired_goal"].high
-        stuck_threshold = cfg.stuck_threshold if cfg.stuck_threshold is not None else env.stuck_threshold
 
         discrete = isinstance(env.action_space, gym.spaces.Discrete)
         self.buffer = ReplayBuffer(cfg.buffer_trajectories, self.horizon, len(s_low), len(g_low),
-                                   env.achieved_goal, visit_bin=2 * stuck_threshold,
+                                   env.achieved_goal, visit_bin=2 * stuck_threshold(env, cfg),
                                    action_shape=env.action_space.shape, action_dtype=np.int64 if discrete else np.float32)
-        self.policy = make_policy(
-            env.action_space, s_low, s_high, g_low, g_high, hidden=cfg.policy_hidden,
-            fourier=cfg.policy_fourier, fourier_scale=cfg.policy_fourier_scale, lr=cfg.policy_lr,
-            grad_clip=cfg.grad_clip, average_decay=cfg.policy_average, device=self.device)
+        self.policy = build_policy(env, cfg, self.device)
         self.goal_selector = GoalSelector(
             s_low, s_high, g_low, g_high, hidden=cfg.selector_hidden, fourier=cfg.selector_fourier,
             fourier_scale=cfg.selector_fourier_scale, lr=cfg.selector_lr, grad_clip=cfg.grad_clip,
@@ -107,9 +102,8 @@ class HuGE:
             holdout_fraction=cfg.holdout_fraction, device=self.device)
         self.sampler = BreadcrumbSampler(cfg.mode, temperature=cfg.temperature,
                                          true_goal_prob=cfg.true_goal_prob, achieved_goal=env.achieved_goal)
-        self.explorer = Explorer(env, explore_steps=cfg.explore_steps, sticky_prob=cfg.sticky_prob,
-                                 stuck_window=cfg.stuck_window, stuck_threshold=stuck_threshold,
-                                 reach_threshold=env.success_threshold)
+        self.explorer = build_explorer(env, cfg)
+        self.rollouts = make_rollouts(cfg, env, self.explorer)  # this process, or worker processes
         self._broker = broker
         self._server_token = server_token
         self.feedback = self._make_feedback() if cfg.mode == Mode.HUGE else None
@@ -141,58 +135,73 @@ class HuGE:
 
     # =============================================================================================
     def train(self, on_progress: Callable[[Progress], None] | None = None) -> dict[str, Any]:
-        """Run HuGE until the env-step budget is spent (or success, with stop_on_success)."""
+        """Run HuGE until the env-step budget is spent (or success, with stop_on_success).
+
+        Each pass of the loop is one round of episodes: one, or one per rollout worker."""
         cfg, env, rng, c = self.cfg, self.env, self.rng, self.counters
         started = time.perf_counter() - c.wall_seconds
-        while c.env_steps < cfg.max_env_steps and not self._out_of_time(started) and not self._should_stop():
-            # ---- Algorithm 1, line 4: sample the task's goal g ~ p(g) ----------------------------
-            with self._timed("rollout"):
-                obs, _ = env.reset(seed=int(rng.integers(2**31)))
-                goal = self.goal = obs["desired_goal"]
-                random_phase = c.episode < cfg.random_episodes
+        try:
+            while c.env_steps < cfg.max_env_steps and not self._out_of_time(started) and not self._should_stop():
+                # ---- Algorithm 1, line 4: sample the task's goal g ~ p(g) ------------------------
+                with self._timed("rollout"):
+                    seeds = [int(rng.integers(2**31)) for _ in range(self.rollouts.size)]
+                    starts = [Start(seed, env.reset(seed=seed)[0]) for seed in seeds]
+                    goals = [start.obs["desired_goal"] for start in starts]
+                    self.goal = goals[-1]
+                    random_phase = c.episode < cfg.random_episodes
 
-            # ---- Algorithm 2, line 2: pick a breadcrumb g_b among visited states ------------------
-            with self._timed("breadcrumbs"):
-                breadcrumb = goal if random_phase else self.sampler.sample(
-                    goal, self._candidates(), self._score, rng)
-                self.breadcrumbs.append(np.asarray(breadcrumb))
+                # ---- Algorithm 2, line 2: pick a breadcrumb g_b among visited states --------------
+                with self._timed("breadcrumbs"):
+                    breadcrumbs = [goal if random_phase else self.sampler.sample(
+                        goal, self._candidates(), self._score, rng) for goal in goals]
+                    self.breadcrumbs.extend(np.asarray(b) for b in breadcrumbs)
 
-            # ---- Algorithm 2, lines 4-9: go to g_b (until reached / stuck), then explore at random
-            with self._timed("rollout"):
-                trajectory = self.explorer.rollout(
-                    obs, None if random_phase else self.policy, breadcrumb,
-                    policy_budget=self._policy_budget(), rng=rng)
-                self.buffer.add(trajectory)  # relabelled in hindsight when sampled
-                c.env_steps += trajectory.length
-                c.episode += 1
-                self._track_exploration(trajectory, goal)
+                # ---- Algorithm 2, lines 4-9: go to g_b (until reached / stuck), then explore at random
+                with self._timed("rollout"):
+                    trajectories = self.rollouts.explore(
+                        starts, None if random_phase else self.policy, breadcrumbs,
+                        policy_budget=self._policy_budget(), rng=rng)
+                    for trajectory, goal in zip(trajectories, goals, strict=True):
+                        self.buffer.add(trajectory)  # relabelled in hindsight when sampled
+                        c.env_steps += trajectory.length
+                        c.episode += 1
+                        self._track_exploration(trajectory, goal)
+                episodes = len(trajectories)
 
-            # ---- Algorithm 1, line 7: GCSL policy update on hindsight-relabelled data -------------
-            with self._timed("policy_update"):
-                for _ in range(cfg.policy_updates_per_episode):
-                    self._recent["policy_loss"].append(self.policy.update(self.buffer.sample(cfg.policy_batch, rng)))
+                # ---- Algorithm 1, line 7: GCSL policy update on hindsight-relabelled data ---------
+                with self._timed("policy_update"):
+                    for _ in range(cfg.policy_updates_per_episode * episodes):
+                        self._recent["policy_loss"].append(self.policy.update(self.buffer.sample(cfg.policy_batch, rng)))
 
-            # ---- Algorithm 1, lines 8-9: collect comparisons, train the goal selector -------------
-            if self.feedback is not None and c.episode % cfg.label_every == 0:
-                with self._timed("feedback"):
-                    labels = self.feedback.request(self._make_queries())
-                with self._timed("goal_selector_update"):
-                    self._ingest(labels)
+                # ---- Algorithm 1, lines 8-9: collect comparisons, train the goal selector ---------
+                for _ in range(self._crossed(cfg.label_every, episodes) if self.feedback is not None else 0):
+                    with self._timed("feedback"):
+                        labels = self.feedback.request(self._make_queries())
+                    with self._timed("goal_selector_update"):
+                        self._ingest(labels)
 
-            if c.episode % cfg.eval_every == 0:
-                c.wall_seconds = time.perf_counter() - started
-                with self._timed("eval"):
-                    self._evaluate()
-            if c.episode % cfg.checkpoint_every == 0:
-                c.wall_seconds = time.perf_counter() - started
-                with self._timed("checkpoint"):
-                    self.save_checkpoint()
-            if on_progress is not None:
-                on_progress(self._progress())
+                if self._crossed(cfg.eval_every, episodes):
+                    c.wall_seconds = time.perf_counter() - started
+                    with self._timed("eval"):
+                        self._evaluate()
+                if self._crossed(cfg.checkpoint_every, episodes):
+                    c.wall_seconds = time.perf_counter() - started
+                    with self._timed("checkpoint"):
+                        self.save_checkpoint()
+                if on_progress is not None:
+                    on_progress(self._progress())
 
-        c.wall_seconds = time.perf_counter() - started
-        self.save_checkpoint()
-        return self.finish()
+            c.wall_seconds = time.perf_counter() - started
+            self.save_checkpoint()
+            return self.finish()
+        finally:
+            self.rollouts.close()
+
+    def _crossed(self, every: int, episodes: int) -> int:
+        """How many multiples of ``every`` the episode count passed in the last round (0 or 1 when
+        rounds are single episodes: ``episode % every == 0``)."""
+        c = self.counters
+        return c.episode // every - (c.episode - episodes) // every
 
     # =============================================================================================
     def _candidates(self) -> np.ndarray:
@@ -246,9 +255,9 @@ class HuGE:
 
     def _evaluate(self) -> None:
         cfg, c = self.cfg, self.counters
-        result = evaluate(self.env, self.policy, episodes=cfg.eval_episodes, horizon=self.horizon,
-                          seed=10_000_019 * (cfg.seed + 1) + 1_000 * len(self.history),
-                          reach_threshold=self.env.success_threshold)
+        result = self.rollouts.evaluate(self.policy, episodes=cfg.eval_episodes, horizon=self.horizon,
+                                        seed=10_000_019 * (cfg.seed + 1) + 1_000 * len(self.history),
+                                        reach_threshold=self.env.success_threshold)
         c.eval_env_steps += result.env_steps
         self.last_eval = result
         passed = result.success_rate >= cfg.success_rate_target
@@ -294,9 +303,9 @@ class HuGE:
         if not cfg.stop_on_success or c.success_streak < cfg.success_patience:
             return False
         with self._timed("eval"):
-            confirm = evaluate(self.env, self.policy, episodes=2 * cfg.final_eval_episodes, horizon=self.horizon,
-                               seed=30_000_001 * (cfg.seed + 1) + 1_000 * len(self.history),
-                               reach_threshold=self.env.success_threshold)
+            confirm = self.rollouts.evaluate(self.policy, episodes=2 * cfg.final_eval_episodes, horizon=self.horizon,
+                                             seed=30_000_001 * (cfg.seed + 1) + 1_000 * len(self.history),
+                                             reach_threshold=self.env.success_threshold)
         c.eval_env_steps += confirm.env_steps
         if confirm.success_rate >= max(cfg.success_rate_target, cfg.confirm_success_rate) and self._solved(confirm):
             return True
@@ -325,8 +334,8 @@ class HuGE:
     def finish(self) -> dict[str, Any]:
         """Final evaluation on fresh episodes, summary.json and plots."""
         cfg, c = self.cfg, self.counters
-        final = evaluate(self.env, self.policy, episodes=cfg.final_eval_episodes, horizon=self.horizon,
-                         seed=20_000_003 * (cfg.seed + 1), reach_threshold=self.env.success_threshold)
+        final = self.rollouts.evaluate(self.policy, episodes=cfg.final_eval_episodes, horizon=self.horizon,
+                                       seed=20_000_003 * (cfg.seed + 1), reach_threshold=self.env.success_threshold)
         summary = {
             "env": cfg.env, "mode": str(cfg.mode), "seed": cfg.seed, "feedback": cfg.feedback if self.feedback else None,
             "noise_std": cfg.noise_std if cfg.feedback == "oracle" else None,  # a crowd's noise is its own

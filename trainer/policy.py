@@ -59,6 +59,14 @@ class _Policy:
                                      1.0 - self.average_decay)
         return float(loss.detach())
 
+    def acting_weights(self, greedy: bool) -> dict[str, torch.Tensor]:
+        """The weights that act (greedy: the average's), on the CPU, for a rollout worker's copy."""
+        return {k: v.detach().cpu() for k, v in self._net(greedy).state_dict().items()}
+
+    def load_acting_weights(self, weights: dict[str, torch.Tensor]) -> None:
+        """A rollout worker's copy (built without an average) takes the weights it is sent."""
+        self.net.load_state_dict(weights)
+
     def state_dict(self) -> dict:
         state = {"net": self.net.state_dict(), "optimizer": self.optimizer.state_dict()}
         if self.greedy_net is not self.net:

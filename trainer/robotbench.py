@@ -22,7 +22,7 @@ TARGET = {"pusher": 0.11, "block_stacking": 0.05}  # issue 5: within the wall-cl
 
 
 def run_robot_bench(*, envs: list[str], seeds: list[int], max_minutes: float, jobs: int, out: Path,
-                    benchmarks_file: Path, console, reuse: bool = False) -> None:
+                    benchmarks_file: Path, console, reuse: bool = False, workers: int = 0) -> None:
     out.mkdir(parents=True, exist_ok=True)
     runs = []
     for env in envs:
@@ -30,7 +30,7 @@ def run_robot_bench(*, envs: list[str], seeds: list[int], max_minutes: float, jo
             run_dir = out / f"{env}-s{seed}"
             cmd = [sys.executable, "-m", "huge.cli", "train", "--env", env, "--mode", "huge", "--feedback", "oracle",
                    "--seed", str(seed), "--max-env-steps", str(PAPER_BUDGET[env]), "--max-minutes", str(max_minutes),
-                   "--stop-on-success", "--out", str(run_dir), "--quiet"]
+                   "--stop-on-success", "--out", str(run_dir), "--quiet", *(["--workers", str(workers)] if workers else [])]
             runs.append((env, seed, run_dir, cmd))
     console.print(f"bench robots: {len(runs)} runs ({', '.join(envs)} x seeds {seeds}), {jobs} at a time, "
                   f"{max_minutes:g} min each at most")
@@ -65,10 +65,11 @@ def run_robot_bench(*, envs: list[str], seeds: list[int], max_minutes: float, jo
             plot_curves(curves, png, title=f"{env} (HuGE, oracle labels)", threshold=results[env][0]["success_threshold"])
             pngs.append(str(png))
     command = (f"huge bench robots --envs {','.join(envs)} --seeds {','.join(map(str, seeds))} "
-               f"--max-minutes {max_minutes:g} --jobs {jobs}")
+               f"--max-minutes {max_minutes:g} --jobs {jobs}" + (f" --workers {workers}" if workers else ""))
     if reuse:
         elapsed = sum(r["wall_seconds"] for rs in results.values() for r in rs) / max(jobs, 1)
-    section = format_section(results, command=command, elapsed=elapsed, jobs=jobs, max_minutes=max_minutes, pngs=pngs)
+    section = format_section(results, command=command, elapsed=elapsed, jobs=jobs, max_minutes=max_minutes, pngs=pngs,
+                             workers=workers)
     update_benchmarks(benchmarks_file, f"robots:{','.join(envs)}", section)
     console.print(section)
 
@@ -81,7 +82,7 @@ def _cell(values, fmt="{:,.0f}"):
 
 
 def format_section(results: dict[str, list[dict]], *, command: str, elapsed: float, jobs: int, max_minutes: float,
-                   pngs: list[str]) -> str:
+                   pngs: list[str], workers: int = 0) -> str:
     lines = [
         "### robots: HuGE with synthetic (oracle) labels, beside the paper",
         "",
@@ -89,7 +90,7 @@ def format_section(results: dict[str, list[dict]], *, command: str, elapsed: flo
         f"- date: {dt.date.today().isoformat()}; machine: {machine_description()}; {jobs} runs side by side, "
         f"1 torch thread each; about {elapsed / 60:.0f} min in all",
         f"- each run: `huge train --env ENV --mode huge --feedback oracle --seed S --max-env-steps <paper budget> "
-        f"--max-minutes {max_minutes:g} --stop-on-success`; final distance = mean shaped distance of a final "
+        f"--max-minutes {max_minutes:g} --stop-on-success{f' --workers {workers}' if workers else ''}`; final distance = mean shaped distance of a final "
         "20-episode greedy evaluation (the paper's measure; lower is better); per seed values separated by /",
         "",
         "| task | paper HuGE final distance (1 budget, 4 seeds) | ours: final distance | final success "

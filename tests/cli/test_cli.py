@@ -115,6 +115,23 @@ def test_bench_nav_writes_a_table(tmp_path):
     assert bench_file.read_text().count("### nav: four_rooms") == 1
 
 
+def test_train_with_rollout_workers_and_the_rollout_bench(tmp_path):
+    out = tmp_path / "run"
+    result = run("train", "--env", "four_rooms", "--max-env-steps", "300", "--workers", "2", "--out", out, "--quiet",
+                 *TINY)
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["env_steps"] >= 300 and summary["episodes"] % 2 == 0
+    assert run("train", "--workers", "-1", "--out", tmp_path / "bad").exit_code != 0
+
+    bench_file = tmp_path / "BENCH.md"
+    result = run("bench", "rollouts", "--env", "four_rooms", "--workers", "0,1", "--episodes", "2", "--repeats", "1",
+                 "--benchmarks-file", bench_file)
+    assert result.exit_code == 0, result.output
+    text = bench_file.read_text()
+    assert "huge bench rollouts --env four_rooms --workers 0,1" in text and "| 1 | " in text
+
+
 def test_envs_lists_the_registered_envs():
     result = run("envs")
     assert result.exit_code == 0 and "huge/FourRooms-v0" in result.output and "huge/Maze-v0" in result.output
