@@ -8,10 +8,10 @@ import queue
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, NoReturn
+from typing import Any, NoReturn, cast
 
 from psycopg.types.json import Json
-from sqlalchemy import JSON, bindparam, func, insert, select, text, update
+from sqlalchemy import JSON, Table, bindparam, func, insert, select, text, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -139,7 +139,7 @@ def set_demographics(session: Session, *, annotator_id: str, values: dict[str, s
 # building a statement per call and the ORM's unit of work cost more CPU than the SQL round trips.
 # On PostgreSQL each is a single self-committing statement (CTEs), one round trip where BEGIN,
 # the statements and COMMIT took four or five; SQLite (the embedded mode) runs them one by one.
-_queries, _labels, _annotators = Query.__table__, Label.__table__, Annotator.__table__
+_queries, _labels, _annotators = (cast(Table, m.__table__) for m in (Query, Label, Annotator))
 _COUNT_LABELS = select(func.count()).select_from(_labels).where(_labels.c.annotator_id == bindparam("annotator_id"))
 _TOUCH_ANNOTATOR = (update(_annotators).where(_annotators.c.id == bindparam("b_id"))
                     .values(last_seen_at=bindparam("b_stamp")))
@@ -247,7 +247,9 @@ def lease_next(session: Session, broker: Broker, *, experiment: Experiment | Exp
     seen = monotonic - _seen.get(annotator_id, -1e9) >= SEEN_EVERY_SECONDS
     if (statements := _direct(session, direct)) is not None:
         params = {**row, **{c: Json(row[c]) for c in _JSON_COLUMNS}, "touch": seen}
-        done = int(statements.one(_PG_LEASE, params)[0])
+        result = statements.one(_PG_LEASE, params)
+        assert result is not None, "the lease statement returns one row"
+        done = int(result[0])
     else:
         connection = session.connection()
         connection.execute(_SQLITE_LEASE, row)

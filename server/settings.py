@@ -43,10 +43,10 @@ class Settings(BaseSettings):
     """A trainer's run folder (embedded mode): the dashboard shows its curves.png and heatmap.png."""
     labels_target: int = 30
     """Answers per annotator before the thank-you page (they may go on)."""
-    image_cache_mb: float = Field(64, ge=0)
+    image_cache_mb: float = Field(default=64, ge=0)
     """Memory per server process for the PNGs of recently leased queries (fetched with the lease,
     served without a Redis read); 0 turns the cache off."""
-    db_threads: int = Field(16, ge=1, le=64)
+    db_threads: int = Field(default=16, ge=1, le=64)
     """Threads per server process for SQL work, and as many pooled connections (no request waits
     for one). SQL round trips on one machine are short, so a few threads keep the CPU busy; many
     more only fight over the GIL. Mind PostgreSQL's max_connections (100 by default) across
