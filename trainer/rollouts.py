@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import multiprocessing.connection
+import signal
 import traceback
 from dataclasses import dataclass
 
@@ -176,6 +177,7 @@ def make_rollouts(cfg: TrainConfig, env, explorer: Explorer) -> LocalRollouts | 
 
 def _worker_main(conn, cfg: TrainConfig) -> None:
     """A worker's life: build the env, explorer and an acting policy copy, then serve jobs."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the trainer's to handle; it closes us
     try:
         torch.set_num_threads(1)
         env = make_env(cfg.env, layout=cfg.layout)
