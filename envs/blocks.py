@@ -121,6 +121,9 @@ class PickPlaceEnv(gym.Env):
         self.pick_radius = float(pick_radius)
         self.success_threshold = 0.02
         self.stuck_threshold = 0.05
+        # the cup's x, y only record where the last action pointed; no step depends on them, so a
+        # pick that finds nothing changes nothing else and the trainer treats it as standing still
+        self.inert_state_dims = (0, 1)
         self.n = len(self.SHAPES)
         self.targets = np.array([s.target for s in self.SHAPES], np.float64)
         self._client = pybullet.connect(pybullet.DIRECT)

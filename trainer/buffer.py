@@ -22,6 +22,7 @@ class ReplayBuffer:
         visit_bin: float,
         action_shape: tuple[int, ...] = (),
         action_dtype: type = np.int64,
+        inert_dims: tuple[int, ...] = (),
     ):
         self.capacity = capacity
         self.max_length = max_length
@@ -29,6 +30,8 @@ class ReplayBuffer:
         self.states = np.zeros((capacity, max_length + 1, state_dim), np.float32)
         self.goals = np.zeros((capacity, max_length + 1, goal_dim), np.float32)
         self.actions = np.zeros((capacity, max_length, *action_shape), action_dtype)
+        # the state dimensions that say whether a step changed anything (all but the env's inert ones)
+        self.moving_dims = np.setdiff1d(np.arange(state_dim), np.asarray(inert_dims, np.int64))
         self.lengths = np.zeros(capacity, np.int64)
         self.size = 0
         self.next = 0
@@ -55,16 +58,21 @@ class ReplayBuffer:
     def sample(self, batch_size: int, rng: np.random.Generator, *, skip_still: bool = True) -> PolicyBatch:
         """Transitions uniformly over all stored steps; goal = achieved goal at a later t2 in (t1, L].
 
-        With ``skip_still`` a transition that did not change the state (a "stay" action, or a
-        push into a wall) is never used: it cannot be an optimal step toward any other state, and
-        training on it teaches the policy to stop short of its goal.
+        With ``skip_still`` a transition that did not change the state (a "stay" action, a push
+        into a wall, a pick that finds nothing) is never used: it cannot be an optimal step toward
+        any other state, and training on it teaches the policy to stop short of its goal. The env's
+        ``inert_state_dims`` (the block tasks' cup position, which only records where the last
+        action pointed) are left out of that comparison; otherwise every failed pick would count
+        as a step toward whatever the trajectory reached later, and the policy's pick point would
+        regress toward the mean of those random points (56% of a block-stacking buffer).
         """
         lengths = self.lengths[: self.size]
         traj = rng.choice(self.size, size=batch_size, p=lengths / lengths.sum())
         length = lengths[traj]
         t1 = np.floor(rng.random(batch_size) * length).astype(np.int64)
         for _ in range(20 if skip_still else 0):
-            still = np.all(self.states[traj, t1 + 1] == self.states[traj, t1], axis=1)
+            dims = self.moving_dims
+            still = np.all(self.states[traj, t1 + 1][:, dims] == self.states[traj, t1][:, dims], axis=1)
             if not still.any():
                 break
             t1[still] = np.floor(rng.random(int(still.sum())) * length[still]).astype(np.int64)

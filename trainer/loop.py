@@ -93,7 +93,8 @@ class HuGE:
         discrete = isinstance(env.action_space, gym.spaces.Discrete)
         self.buffer = ReplayBuffer(cfg.buffer_trajectories, self.horizon, len(s_low), len(g_low),
                                    env.achieved_goal, visit_bin=2 * stuck_threshold(env, cfg),
-                                   action_shape=env.action_space.shape, action_dtype=np.int64 if discrete else np.float32)
+                                   action_shape=env.action_space.shape, action_dtype=np.int64 if discrete else np.float32,
+                                   inert_dims=tuple(getattr(env, "inert_state_dims", ())))
         self.policy = build_policy(env, cfg, self.device)
         self.goal_selector = GoalSelector(
             s_low, s_high, g_low, g_high, hidden=cfg.selector_hidden, fourier=cfg.selector_fourier,

@@ -190,3 +190,31 @@ def test_greedy_actions_come_from_the_weight_average(discrete):
         assert torch.equal(a, b)
     with pytest.raises(ValueError, match="average_decay"):
         make_policy(space, low, high, low, high, average_decay=1.0, **kwargs)
+
+
+def test_a_pick_that_finds_nothing_is_never_trained_on():
+    """The block tasks' cup position is inert: a failed pick moves only the cup and counts as still."""
+    from envs import make_env
+    from trainer.types import Trajectory
+
+    env = make_env("block_stacking")
+    try:
+        obs, _ = env.reset(seed=0)
+        red = env.positions(obs["observation"])[0][0, :2]
+        actions = [np.array([-0.95, 0.95]), red / 0.2, np.array([0.5, -0.25])]  # miss, pick red, place it
+        states = [obs["observation"]]
+        for action in actions:
+            states.append(env.step(action.astype(np.float32))[0]["observation"])
+        states = np.asarray(states, np.float32)
+        assert not np.array_equal(states[1], states[0])  # the cup moved
+        trajectory = Trajectory(states=states, actions=np.asarray(actions, np.float32), breadcrumb=obs["desired_goal"],
+                                goal=obs["desired_goal"], policy_steps=3, reached_breadcrumb=False, stuck=False)
+        buffer = ReplayBuffer(capacity=2, max_length=10, state_dim=states.shape[1], goal_dim=9,
+                              achieved_goal=env.achieved_goal, visit_bin=0.1, action_shape=(2,),
+                              action_dtype=np.float32, inert_dims=env.inert_state_dims)
+        buffer.add(trajectory)
+        batch = buffer.sample(500, np.random.default_rng(0))
+        assert not np.any(np.all(np.isclose(batch.actions, actions[0]), axis=1))
+        assert np.any(np.all(np.isclose(batch.actions, actions[1]), axis=1))
+    finally:
+        env.close()
