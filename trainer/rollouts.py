@@ -127,9 +127,17 @@ class WorkerRollouts:
 
     def _run(self, jobs: list[tuple], weights: dict | None) -> list:
         """Jobs in order over the workers, at most one in flight per worker; results in job order.
-        Each worker that gets a job first gets the policy's weights (once per call)."""
-        if not self._conns:
-            self._start()
+        Each worker that gets a job first gets the policy's weights (once per call). On any failure
+        the workers are closed (a later call starts fresh ones, with no stale replies in the pipes)."""
+        try:
+            if not self._conns:
+                self._start()
+            return self._dispatch(jobs, weights)
+        except BaseException:
+            self.close()
+            raise
+
+    def _dispatch(self, jobs: list[tuple], weights: dict | None) -> list:
         results: list = [None] * len(jobs)
         busy: dict[int, int] = {}  # worker -> job index
         pending = iter(range(len(jobs)))
