@@ -128,7 +128,9 @@ ENVS: dict[str, EnvSpec] = {
         description="PyBullet: a UR5 with a suction cup stacks red, green, blue at a spot (horizon 10)",
         # half the generic policy rate, as on FourRooms: at 5e-4 the one post-fix seed stacked all
         # three once and lost it (1.67 after an hour); at 2.5e-4 seeds 0, 1 and 3 were solved within
-        # the hour and seed 2 ended at 17/20 (BENCHMARKS.md, robots:block_stacking)
+        # the hour and seed 2 ended at 17/20. Since failed picks are no longer trained on (the cup's
+        # x, y are inert_state_dims), seeds 0-2 are solved in 19-24 min with half a core each
+        # (BENCHMARKS.md, robots:block_stacking)
         train_defaults={**PICK_PLACE_DEFAULTS, "policy_lr": 2.5e-4},
     ),
     "bandu": EnvSpec(
