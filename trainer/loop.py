@@ -136,67 +136,71 @@ class HuGE:
 
     # =============================================================================================
     def train(self, on_progress: Callable[[Progress], None] | None = None) -> dict[str, Any]:
+        """Run HuGE (``_train``), then stop the rollout workers, if any, whatever happened."""
+        try:
+            return self._train(on_progress)
+        finally:
+            self.rollouts.close()
+
+    def _train(self, on_progress: Callable[[Progress], None] | None) -> dict[str, Any]:
         """Run HuGE until the env-step budget is spent (or success, with stop_on_success).
 
         Each pass of the loop is one round of episodes: one, or one per rollout worker."""
         cfg, env, rng, c = self.cfg, self.env, self.rng, self.counters
         started = time.perf_counter() - c.wall_seconds
-        try:
-            while c.env_steps < cfg.max_env_steps and not self._out_of_time(started) and not self._should_stop():
-                # ---- Algorithm 1, line 4: sample the task's goal g ~ p(g) ------------------------
-                with self._timed("rollout"):
-                    seeds = [int(rng.integers(2**31)) for _ in range(self.rollouts.size)]
-                    starts = [Start(seed, env.reset(seed=seed)[0]) for seed in seeds]
-                    goals = [start.obs["desired_goal"] for start in starts]
-                    self.goal = goals[-1]
-                    random_phase = c.episode < cfg.random_episodes
+        while c.env_steps < cfg.max_env_steps and not self._out_of_time(started) and not self._should_stop():
+            # ---- Algorithm 1, line 4: sample the task's goal g ~ p(g) --------------------------------
+            with self._timed("rollout"):
+                seeds = [int(rng.integers(2**31)) for _ in range(self.rollouts.size)]
+                starts = [Start(seed, env.reset(seed=seed)[0]) for seed in seeds]
+                goals = [start.obs["desired_goal"] for start in starts]
+                self.goal = goals[-1]
+                random_phase = c.episode < cfg.random_episodes
 
-                # ---- Algorithm 2, line 2: pick a breadcrumb g_b among visited states --------------
-                with self._timed("breadcrumbs"):
-                    breadcrumbs = [goal if random_phase else self.sampler.sample(
-                        goal, self._candidates(), self._score, rng) for goal in goals]
-                    self.breadcrumbs.extend(np.asarray(b) for b in breadcrumbs)
+            # ---- Algorithm 2, line 2: pick a breadcrumb g_b among visited states ---------------------
+            with self._timed("breadcrumbs"):
+                breadcrumbs = [goal if random_phase else self.sampler.sample(
+                    goal, self._candidates(), self._score, rng) for goal in goals]
+                self.breadcrumbs.extend(np.asarray(b) for b in breadcrumbs)
 
-                # ---- Algorithm 2, lines 4-9: go to g_b (until reached / stuck), then explore at random
-                with self._timed("rollout"):
-                    trajectories = self.rollouts.explore(
-                        starts, None if random_phase else self.policy, breadcrumbs,
-                        policy_budget=self._policy_budget(), rng=rng)
-                    for trajectory, goal in zip(trajectories, goals, strict=True):
-                        self.buffer.add(trajectory)  # relabelled in hindsight when sampled
-                        c.env_steps += trajectory.length
-                        c.episode += 1
-                        self._track_exploration(trajectory, goal)
-                episodes = len(trajectories)
+            # ---- Algorithm 2, lines 4-9: go to g_b (until reached / stuck), then explore at random
+            with self._timed("rollout"):
+                trajectories = self.rollouts.explore(
+                    starts, None if random_phase else self.policy, breadcrumbs,
+                    policy_budget=self._policy_budget(), rng=rng)
+                for trajectory, goal in zip(trajectories, goals, strict=True):
+                    self.buffer.add(trajectory)  # relabelled in hindsight when sampled
+                    c.env_steps += trajectory.length
+                    c.episode += 1
+                    self._track_exploration(trajectory, goal)
+            episodes = len(trajectories)
 
-                # ---- Algorithm 1, line 7: GCSL policy update on hindsight-relabelled data ---------
-                with self._timed("policy_update"):
-                    for _ in range(cfg.policy_updates_per_episode * episodes):
-                        self._recent["policy_loss"].append(self.policy.update(self.buffer.sample(cfg.policy_batch, rng)))
+            # ---- Algorithm 1, line 7: GCSL policy update on hindsight-relabelled data ----------------
+            with self._timed("policy_update"):
+                for _ in range(cfg.policy_updates_per_episode * episodes):
+                    self._recent["policy_loss"].append(self.policy.update(self.buffer.sample(cfg.policy_batch, rng)))
 
-                # ---- Algorithm 1, lines 8-9: collect comparisons, train the goal selector ---------
-                for _ in range(self._crossed(cfg.label_every, episodes) if self.feedback is not None else 0):
-                    with self._timed("feedback"):
-                        labels = self.feedback.request(self._make_queries())
-                    with self._timed("goal_selector_update"):
-                        self._ingest(labels)
+            # ---- Algorithm 1, lines 8-9: collect comparisons, train the goal selector ----------------
+            for _ in range(self._crossed(cfg.label_every, episodes) if self.feedback is not None else 0):
+                with self._timed("feedback"):
+                    labels = self.feedback.request(self._make_queries())
+                with self._timed("goal_selector_update"):
+                    self._ingest(labels)
 
-                if self._crossed(cfg.eval_every, episodes):
-                    c.wall_seconds = time.perf_counter() - started
-                    with self._timed("eval"):
-                        self._evaluate()
-                if self._crossed(cfg.checkpoint_every, episodes):
-                    c.wall_seconds = time.perf_counter() - started
-                    with self._timed("checkpoint"):
-                        self.save_checkpoint()
-                if on_progress is not None:
-                    on_progress(self._progress())
+            if self._crossed(cfg.eval_every, episodes):
+                c.wall_seconds = time.perf_counter() - started
+                with self._timed("eval"):
+                    self._evaluate()
+            if self._crossed(cfg.checkpoint_every, episodes):
+                c.wall_seconds = time.perf_counter() - started
+                with self._timed("checkpoint"):
+                    self.save_checkpoint()
+            if on_progress is not None:
+                on_progress(self._progress())
 
-            c.wall_seconds = time.perf_counter() - started
-            self.save_checkpoint()
-            return self.finish()
-        finally:
-            self.rollouts.close()
+        c.wall_seconds = time.perf_counter() - started
+        self.save_checkpoint()
+        return self.finish()
 
     def _crossed(self, every: int, episodes: int) -> int:
         """How many multiples of ``every`` the episode count passed in the last round (0 or 1 when

@@ -27,7 +27,7 @@ import torch
 
 from envs import make_env
 from trainer.config import TrainConfig
-from trainer.evaluate import EvalEpisode, EvalResult, evaluate_episode, summarize
+from trainer.evaluate import EvalEpisode, EvalResult, evaluate, evaluate_episode, summarize
 from trainer.explorer import Explorer
 from trainer.policy import make_policy
 from trainer.types import Trajectory
@@ -75,8 +75,7 @@ class LocalRollouts:
                 for start, crumb in zip(starts, breadcrumbs, strict=True)]
 
     def evaluate(self, policy, *, episodes: int, horizon: int, seed: int, reach_threshold: float) -> EvalResult:
-        return summarize([evaluate_episode(self.env, policy, seed=seed + i, horizon=horizon,
-                                           reach_threshold=reach_threshold) for i in range(episodes)])
+        return evaluate(self.env, policy, episodes=episodes, horizon=horizon, seed=seed, reach_threshold=reach_threshold)
 
     def close(self) -> None:
         pass
