@@ -70,8 +70,8 @@ class ReplayBuffer:
         traj = rng.choice(self.size, size=batch_size, p=lengths / lengths.sum())
         length = lengths[traj]
         t1 = np.floor(rng.random(batch_size) * length).astype(np.int64)
+        dims = self.moving_dims
         for _ in range(20 if skip_still else 0):
-            dims = self.moving_dims
             still = np.all(self.states[traj, t1 + 1][:, dims] == self.states[traj, t1][:, dims], axis=1)
             if not still.any():
                 break
