@@ -43,6 +43,9 @@ from gymnasium import spaces
 
 WORKSPACE = 0.2  # actions map [-1, 1]^2 to [-WORKSPACE, WORKSPACE]^2
 BOUND = 0.6  # observation bounds for x and y (objects knocked off the stack stay on the table)
+# observation bounds for an object's height (its centre: on the table, in a stack, or in the cup);
+# the networks scale inputs by the bounds, so loose ones blur stacks 5 cm apart into one
+Z_LOW, Z_HIGH = -0.02, 0.3
 HOVER_Z = 0.26  # height of the suction cup when the arm is over a point
 LIFT_GAP = 0.01  # between the cup and a held object
 ROBOT_BASE = (0.0, 0.55, 0.0)
@@ -129,10 +132,10 @@ class PickPlaceEnv(gym.Env):
         self._client = pybullet.connect(pybullet.DIRECT)
         self._build_world()
 
-        state_low = np.concatenate([[-BOUND, -BOUND, 0.0], np.tile([-BOUND, -BOUND, -0.1, -1, -1, -1, -1], self.n)])
-        state_high = np.concatenate([[BOUND, BOUND, 1.0], np.tile([BOUND, BOUND, 1.0, 1, 1, 1, 1], self.n)])
-        goal_low = np.tile([-BOUND, -BOUND, -0.1], self.n)
-        goal_high = np.tile([BOUND, BOUND, 1.0], self.n)
+        state_low = np.concatenate([[-BOUND, -BOUND, 0.0], np.tile([-BOUND, -BOUND, Z_LOW, -1, -1, -1, -1], self.n)])
+        state_high = np.concatenate([[BOUND, BOUND, 1.0], np.tile([BOUND, BOUND, Z_HIGH, 1, 1, 1, 1], self.n)])
+        goal_low = np.tile([-BOUND, -BOUND, Z_LOW], self.n)
+        goal_high = np.tile([BOUND, BOUND, Z_HIGH], self.n)
         self.observation_space = spaces.Dict({
             "observation": spaces.Box(state_low.astype(np.float32), state_high.astype(np.float32), dtype=np.float32),
             "achieved_goal": spaces.Box(goal_low.astype(np.float32), goal_high.astype(np.float32), dtype=np.float32),

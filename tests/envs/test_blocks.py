@@ -26,6 +26,24 @@ def test_passes_gymnasium_check_env(env):
     check_env(env, skip_render_check=True)
 
 
+def test_every_observation_lies_in_the_declared_space(env):
+    """The networks scale inputs by the space's bounds, which are tight in height: built structures,
+    held objects and objects dropped anywhere must still lie inside them."""
+    rng = np.random.default_rng(1)
+    obs, _ = env.reset(seed=0)
+    top = 0.0
+    for t in range(120):
+        action = env.expert_action(obs) if t % 2 else rng.uniform(-1, 1, 2).astype(np.float32)
+        obs, _, _, truncated, _ = env.step(action)
+        assert env.observation_space.contains(obs), f"step {t}: {obs}"
+        top = max(top, float(env.positions(obs["observation"])[0, :, 2].max()))
+        if truncated:
+            obs, _ = env.reset(seed=t)
+    assert env.observation_space.contains(env.reset(seed=0)[0])
+    built = env.goal_state(env.goal)
+    assert env.observation_space["observation"].contains(built)
+    assert top > 0.1  # held objects (and stacks) were seen
+
 @pytest.mark.parametrize("name", sorted(ENVS))
 def test_same_seed_same_trajectory(name):
     a, b = ENVS[name](), ENVS[name]()
