@@ -32,7 +32,7 @@ def test_four_rooms_is_solved_by_a_simulated_crowd_through_the_server(tmp_path):
     try:
         _wait_ready(base)
         crowd = subprocess.Popen([sys.executable, "-m", "huge.cli", "crowd", "--url", base, "--experiment", "e2e",
-                                  "--annotators", "20", "--noise", "0.3", "--skip-prob", "0.1", "--seconds", "800",
+                                  "--annotators", "20", "--noise", "0.3", "--skip-prob", "0.1", "--seconds", "3600",
                                   "--admin-token", TOKEN], env=env, stdout=subprocess.DEVNULL,
                                  stderr=subprocess.STDOUT)
         # the crowd's labels arrive asynchronously, so no two runs are alike; a run usually stops

@@ -39,6 +39,8 @@ def sql_labels(url: str) -> tuple[int, int]:
 
 
 def wait_until(predicate, *, seconds: float, what: str) -> None:
+    """Polls until ``predicate()``; ``seconds`` only guards against a hang, so the limits in this file
+    are several times what a run takes (the same machine can be 3-4x slower on a busy day)."""
     deadline = time.monotonic() + seconds
     while not predicate():
         if time.monotonic() > deadline:
@@ -72,13 +74,13 @@ def test_trainer_uses_every_sql_label_exactly_once_after_a_fault(tmp_path, fault
     try:
         _wait_ready(base)
         crowd = subprocess.Popen(cli + ["crowd", "--url", base, "--experiment", EXPERIMENT, "--annotators", "10",
-                                        "--noise", "0.3", "--skip-prob", "0.1", "--seconds", "900",
+                                        "--noise", "0.3", "--skip-prob", "0.1", "--seconds", "3600",
                                         "--think-s", "1.5",  # slower than the trainer waits: labels queue up
                                         "--admin-token", ADMIN_TOKEN], env=env,
                                  stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
         trainer = subprocess.Popen(train, env=env, stdout=log, stderr=subprocess.STDOUT)
         count = lambda: sql_labels(url)[0]  # noqa: E731
-        wait_until(lambda: count() >= 20, seconds=180, what="the first 20 labels")
+        wait_until(lambda: count() >= 20, seconds=900, what="the first 20 labels")
 
         if fault == "server_restart":  # the server dies mid-run and comes back
             server.kill()
@@ -90,7 +92,7 @@ def test_trainer_uses_every_sql_label_exactly_once_after_a_fault(tmp_path, fault
             broker.redis.flushdb()
         else:  # the trainer is killed (no clean shutdown) after a checkpoint, with labels acked since
             stamp = (out / "checkpoint.pt").stat().st_mtime
-            wait_until(lambda: (out / "checkpoint.pt").stat().st_mtime > stamp, seconds=120, what="a checkpoint")
+            wait_until(lambda: (out / "checkpoint.pt").stat().st_mtime > stamp, seconds=600, what="a checkpoint")
             time.sleep(3)
             trainer.send_signal(signal.SIGKILL)
             trainer.wait()
@@ -98,8 +100,8 @@ def test_trainer_uses_every_sql_label_exactly_once_after_a_fault(tmp_path, fault
             trainer = subprocess.Popen(cli + ["train", "--resume", "--out", str(out), "--max-env-steps", str(budget),
                                               "--quiet"], env=env, stdout=log, stderr=subprocess.STDOUT)
         before = count()
-        wait_until(lambda: count() >= before + 20, seconds=120, what=f"labels after the {fault}")
-        assert trainer.wait(timeout=400) == 0, (tmp_path / "trainer.log").read_text()[-3000:]
+        wait_until(lambda: count() >= before + 20, seconds=600, what=f"labels after the {fault}")
+        assert trainer.wait(timeout=1800) == 0, (tmp_path / "trainer.log").read_text()[-3000:]
         summary = json.loads((out / "summary.json").read_text())
         assert summary["env_steps"] >= budget  # training went on to the end of its budget
         assert summary["labels_used"] >= before  # and used labels given after the fault
@@ -109,7 +111,7 @@ def test_trainer_uses_every_sql_label_exactly_once_after_a_fault(tmp_path, fault
         crowd.wait()
         time.sleep(2)  # requests in flight when the crowd died finish on the server
         final = subprocess.run(cli + ["train", "--resume", "--out", str(out), "--max-env-steps", str(budget),
-                                      "--quiet"], env=env, stdout=log, stderr=subprocess.STDOUT, timeout=200)
+                                      "--quiet"], env=env, stdout=log, stderr=subprocess.STDOUT, timeout=900)
         assert final.returncode == 0
         summary = json.loads((out / "summary.json").read_text())
         total, unknown = sql_labels(url)
