@@ -75,10 +75,10 @@ def run_robot_bench(*, envs: list[str], seeds: list[int], max_minutes: float, jo
 
 
 def _cell(values, fmt="{:,.0f}"):
-    values = [v for v in values if v is not None]
-    if not values:
+    """Per-seed values joined by " / "; a seed without one (never successful) keeps its place as "-"."""
+    if all(v is None for v in values):
         return "-"
-    return " / ".join(fmt.format(v) for v in values)
+    return " / ".join("-" if v is None else fmt.format(v) for v in values)
 
 
 def format_section(results: dict[str, list[dict]], *, command: str, elapsed: float, jobs: int, max_minutes: float,

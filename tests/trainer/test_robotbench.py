@@ -16,5 +16,5 @@ def test_table_puts_the_paper_beside_each_seed_and_judges_the_targets():
     rows = {line.split("|")[1].strip(): line for line in text.splitlines() if line.startswith("| ")}
     assert "0 (2,500,000)" in rows["block_stacking"] and "0.000 / 0.200" in rows["block_stacking"]
     assert "<= 0.05: missed" in rows["block_stacking"]  # one seed over the target is a miss
-    assert "14,000 / -" not in rows["block_stacking"] and "14,000" in rows["block_stacking"]
+    assert "| 14,000 / - |" in rows["block_stacking"]  # a seed never successful keeps its place
     assert "0.67 (10,000,000)" in rows["kitchen"] and "record how far 1 h gets" in rows["kitchen"]
