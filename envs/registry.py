@@ -129,9 +129,9 @@ ENVS: dict[str, EnvSpec] = {
         # half the generic policy rate, as on FourRooms: at 5e-4 the one post-fix seed stacked all
         # three once and lost it (1.67 after an hour); at 2.5e-4 seeds 0, 1 and 3 were solved within
         # the hour and seed 2 ended at 17/20. Since failed picks are no longer trained on (the cup's
-        # x, y are inert_state_dims), seeds 0-2 are solved in 19-24 min with half a core each; seed 3,
-        # which stacked in the wrong order, is solved in 20 min since the height bounds are tight
-        # (BENCHMARKS.md, robots:block_stacking)
+        # x, y are inert_state_dims), seeds 0-2 are solved in 19-24 min with half a core each. With
+        # tight height bounds, seed 3 (it had stacked in the wrong order) is solved in 20 min, and
+        # seed 1 now stacks in the wrong order (BENCHMARKS.md, robots:block_stacking)
         train_defaults={**PICK_PLACE_DEFAULTS, "policy_lr": 2.5e-4},
     ),
     "bandu": EnvSpec(

@@ -44,6 +44,7 @@ def test_every_observation_lies_in_the_declared_space(env):
     assert env.observation_space["observation"].contains(built)
     assert top > 0.1  # held objects (and stacks) were seen
 
+
 @pytest.mark.parametrize("name", sorted(ENVS))
 def test_same_seed_same_trajectory(name):
     a, b = ENVS[name](), ENVS[name]()
