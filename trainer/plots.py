@@ -27,16 +27,14 @@ def write_run_plots(run: HuGE) -> None:
 def plot_curves(runs: dict[str, list[dict]], path: Path, *, title: str, threshold: float | None = None) -> None:
     """Success rate and final distance against env steps, one line per run."""
     fig, (ax_s, ax_d) = plt.subplots(1, 2, figsize=(11, 4))
-    groups = list(dict.fromkeys(name.split(" ")[0] for name in runs))  # runs named "MODE sSEED" share a colour
-    colours = {g: f"C{i}" for i, g in enumerate(groups)}
+    styles = line_groups(list(runs))
     labelled: set[str] = set()
     for name, rows in runs.items():
         if not rows:
             continue
-        group = name.split(" ")[0] if len(groups) < len(runs) else name
+        group, colour = styles[name]
         label = group if group not in labelled else None
         labelled.add(group)
-        colour = colours.get(group)
         steps = [r["time/env_steps"] for r in rows]
         ax_s.plot(steps, [r["eval/success_rate"] for r in rows], label=label, lw=1.1, color=colour, alpha=0.8)
         ax_d.plot(steps, [max(r["eval/final_distance"], 1e-3) for r in rows], label=label, lw=1.1, color=colour,
@@ -54,6 +52,16 @@ def plot_curves(runs: dict[str, list[dict]], path: Path, *, title: str, threshol
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def line_groups(names: list[str]) -> dict[str, tuple[str, str]]:
+    """Each run's legend group and colour. Runs named "MODE sSEED" share their mode's colour when
+    several modes are compared; the seeds of a single mode get a colour each."""
+    modes = list(dict.fromkeys(name.split(" ")[0] for name in names))
+    by_mode = 1 < len(modes) < len(names)
+    groups = {name: name.split(" ")[0] if by_mode else name for name in names}
+    colours = {g: f"C{i % 10}" for i, g in enumerate(dict.fromkeys(groups.values()))}
+    return {name: (group, colours[group]) for name, group in groups.items()}
 
 
 def plot_heatmap(run: HuGE, path: Path, resolution: int = 120) -> None:

@@ -1,5 +1,6 @@
-"""The robot benchmark's table: paper figures beside ours, targets judged per seed."""
+"""The robot benchmark's table (paper figures beside ours, targets judged per seed) and its curves' colours."""
 
+from trainer.plots import line_groups
 from trainer.robotbench import format_section
 
 
@@ -18,3 +19,11 @@ def test_table_puts_the_paper_beside_each_seed_and_judges_the_targets():
     assert "<= 0.05: missed" in rows["block_stacking"]  # one seed over the target is a miss
     assert "| 14,000 / - |" in rows["block_stacking"]  # a seed never successful keeps its place
     assert "0.67 (10,000,000)" in rows["kitchen"] and "record how far 1 h gets" in rows["kitchen"]
+
+
+def test_the_seeds_of_one_mode_get_a_colour_each_and_modes_share_one_when_compared():
+    seeds = line_groups(["huge s0", "huge s1", "huge s2"])
+    assert len({colour for _, colour in seeds.values()}) == 3
+    modes = line_groups(["huge s0", "huge s1", "gcsl s0", "gcsl s1"])
+    assert modes["huge s0"] == modes["huge s1"] == ("huge", "C0")
+    assert modes["gcsl s0"] == modes["gcsl s1"] == ("gcsl", "C1")
