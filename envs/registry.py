@@ -131,8 +131,10 @@ ENVS: dict[str, EnvSpec] = {
         # the hour and seed 2 ended at 17/20. Since failed picks are no longer trained on (the cup's
         # x, y are inert_state_dims), seeds 0-2 are solved in 19-24 min with half a core each. With
         # tight height bounds, seed 3 (it had stacked in the wrong order) is solved in 20 min, and
-        # seed 1 now stacks in the wrong order (BENCHMARKS.md, robots:block_stacking)
-        train_defaults={**PICK_PLACE_DEFAULTS, "policy_lr": 2.5e-4},
+        # seed 1 then stacked in the wrong order. Fourier scale 3 on the policy's inputs: stacks 5 cm
+        # apart differ by 0.3 in scaled units, which scale 1 barely turns into different features;
+        # seed 1 is then solved in 16 min (BENCHMARKS.md, robots:block_stacking)
+        train_defaults={**PICK_PLACE_DEFAULTS, "policy_lr": 2.5e-4, "policy_fourier_scale": 3.0},
     ),
     "bandu": EnvSpec(
         name="bandu",
