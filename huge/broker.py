@@ -24,6 +24,7 @@ from huge.wire import LabelPublic, QueryCreate
 class LeasedQuery(NamedTuple):
     entry_id: str  # the broker's id of this delivery; complete_query takes it
     query: QueryCreate
+    images: Mapping[str, bytes] = {}  # noqa: RUF012 - the PNGs still stored, when leased with images=True
 
 
 class Delivery(NamedTuple):
@@ -59,8 +60,14 @@ class Broker(ABC):
         """Store the query's PNGs (keys goal, left, right) and put the query in its experiment's pool."""
 
     @abstractmethod
-    def lease_query(self, experiment: str, consumer: str) -> LeasedQuery | None:
-        """The next waiting query (or one whose lease expired), leased to ``consumer``; None if none."""
+    def lease_query(self, experiment: str, consumer: str, *, images: bool = False) -> LeasedQuery | None:
+        """The next waiting query (or one whose lease expired), leased to ``consumer``; None if none.
+        With ``images`` its PNGs come along (``LeasedQuery.images``), in the same round trip where
+        the broker allows: the server serves them from memory."""
+
+    async def lease_query_async(self, experiment: str, consumer: str, *, images: bool = False) -> LeasedQuery | None:
+        """``lease_query`` for an event loop (the server's next-query call on PostgreSQL)."""
+        return await asyncio.to_thread(self.lease_query, experiment, consumer, images=images)
 
     @abstractmethod
     def complete_query(self, experiment: str, entry_id: str) -> None:
@@ -123,15 +130,41 @@ class Broker(ABC):
 # Leasing in one round trip: a query whose lease ran out (idle in the group's pending list for
 # longer than the lease) is claimed first, else the next one never delivered. Entries deleted
 # meanwhile come back from XAUTOCLAIM as nil (Redis 6.2) or not at all (7+).
+# With ARGV[4] (the head of the image keys) the query's three PNGs come back too, by the query_id
+# in the entry's JSON: {entry id, fields, goal, left, right}, a PNG no longer stored as nil.
 _LEASE_SCRIPT = """
+local function leased(entry)
+    if not ARGV[4] then return entry end
+    local fields = entry[2]
+    for i = 1, #fields, 2 do
+        if fields[i] == 'query' then
+            local head = ARGV[4] .. cjson.decode(fields[i + 1])['query_id'] .. ':'
+            local pngs = redis.call('MGET', head .. 'goal', head .. 'left', head .. 'right')
+            return {entry[1], fields, pngs[1], pngs[2], pngs[3]}
+        end
+    end
+    return entry
+end
 local claimed = redis.call('XAUTOCLAIM', KEYS[1], ARGV[1], ARGV[2], ARGV[3], '0-0', 'COUNT', 1)
 for _, entry in ipairs(claimed[2]) do
-    if entry and entry[2] then return entry end
+    if entry and entry[2] then return leased(entry) end
 end
 local reply = redis.call('XREADGROUP', 'GROUP', ARGV[1], ARGV[2], 'COUNT', 1, 'STREAMS', KEYS[1], '>')
-if reply and reply[1][2][1] then return reply[1][2][1] end
+if reply and reply[1][2][1] then return leased(reply[1][2][1]) end
 return false
 """
+# (the image keys are not declared in KEYS: fine on one Redis, not on a Redis Cluster)
+
+
+def _leased(reply: Any) -> LeasedQuery | None:
+    """The lease script's reply: nothing, {entry id, fields} or {entry id, fields, goal, left, right}."""
+    if not reply:
+        return None
+    entry_id, fields, *pngs = reply
+    fields = dict(zip(fields[::2], fields[1::2], strict=True))
+    images = {which.value: png for which, png in zip(ImageKind, pngs, strict=False) if png is not None}
+    return LeasedQuery(entry_id.decode(), QueryCreate.model_validate_json(fields[b"query"]), images)
+
 
 SOCKET_TIMEOUT = 5.0
 
@@ -156,6 +189,7 @@ class RedisBroker(Broker):
         self._lease_script = self.redis.register_script(_LEASE_SCRIPT)
         self.url = url
         self._aio: tuple[asyncio.AbstractEventLoop, Any] | None = None
+        self._aio_lease_script: Any = None
 
     def _group(self, stream: str, group: str) -> None:
         if (stream, group) in self._groups:
@@ -200,17 +234,42 @@ class RedisBroker(Broker):
             self._group(stream, group)
             return action()
 
-    def lease_query(self, experiment: str, consumer: str) -> LeasedQuery | None:
+    def lease_query(self, experiment: str, consumer: str, *, images: bool = False) -> LeasedQuery | None:
         stream = keys.query_stream(self.prefix, experiment)
-        return self._grouped(stream, keys.QUERY_GROUP, lambda: self._lease(stream, consumer))
+        args = self._lease_args(consumer, images)
+        return self._grouped(stream, keys.QUERY_GROUP,
+                             lambda: _leased(self._lease_script(keys=[stream], args=args)))
 
-    def _lease(self, stream: str, consumer: str) -> LeasedQuery | None:
-        entry = self._lease_script(keys=[stream], args=[keys.QUERY_GROUP, consumer, int(self.lease_seconds * 1000)])
-        if not entry:
-            return None
-        entry_id, fields = entry
-        fields = dict(zip(fields[::2], fields[1::2], strict=True))
-        return LeasedQuery(entry_id.decode(), QueryCreate.model_validate_json(fields[b"query"]))
+    async def lease_query_async(self, experiment: str, consumer: str, *, images: bool = False) -> LeasedQuery | None:
+        import redis
+
+        stream = keys.query_stream(self.prefix, experiment)
+        args = self._lease_args(consumer, images)
+        aio, script = self._async_redis(), self._aio_lease_script
+        if (stream, keys.QUERY_GROUP) not in self._groups:
+            await self._group_async(aio, stream, keys.QUERY_GROUP)
+        try:
+            return _leased(await script(keys=[stream], args=args))
+        except redis.ResponseError as exc:  # Redis lost the group (restart, flush): recreate it once
+            if "NOGROUP" not in str(exc):
+                raise
+            self._groups.discard((stream, keys.QUERY_GROUP))
+            await self._group_async(aio, stream, keys.QUERY_GROUP)
+            return _leased(await script(keys=[stream], args=args))
+
+    def _lease_args(self, consumer: str, images: bool) -> list[str | int]:
+        args: list[str | int] = [keys.QUERY_GROUP, consumer, int(self.lease_seconds * 1000)]
+        return [*args, keys.image_key_head(self.prefix)] if images else args
+
+    async def _group_async(self, aio: Any, stream: str, group: str) -> None:
+        import redis
+
+        try:
+            await aio.xgroup_create(stream, group, id="0", mkstream=True)
+        except redis.ResponseError as exc:
+            if "BUSYGROUP" not in str(exc):
+                raise
+        self._groups.add((stream, group))
 
     def complete_query(self, experiment: str, entry_id: str) -> None:
         pipe = self.redis.pipeline(transaction=True)
@@ -241,7 +300,8 @@ class RedisBroker(Broker):
         self._aio = None
 
     def _async_redis(self) -> Any:
-        """An asyncio client for the running event loop (a client is bound to the loop it was made in)."""
+        """An asyncio client for the running event loop (a client is bound to the loop it was made in),
+        and its handle on the lease script (``_aio_lease_script``)."""
         import redis.asyncio
         from redis.asyncio.retry import Retry
         from redis.backoff import NoBackoff
@@ -252,7 +312,8 @@ class RedisBroker(Broker):
             pool = redis.asyncio.BlockingConnectionPool.from_url(
                 self.url, max_connections=64, timeout=20, socket_timeout=self.socket_timeout,
                 socket_connect_timeout=self.socket_timeout, retry=Retry(NoBackoff(), 1))
-            self._aio = (loop, redis.asyncio.Redis(connection_pool=pool))
+            client = redis.asyncio.Redis(connection_pool=pool)
+            self._aio, self._aio_lease_script = (loop, client), client.register_script(_LEASE_SCRIPT)
         return self._aio[1]
 
     def publish_label(self, experiment: str, label: LabelPublic) -> str:
@@ -348,7 +409,7 @@ class InProcessBroker(Broker):
                 self._images[keys.image_key("mem", query.query_id, which)] = (png, expires)
             self._pools.setdefault(query.experiment, _Pool()).entries[self._next_id()] = query
 
-    def lease_query(self, experiment: str, consumer: str) -> LeasedQuery | None:
+    def lease_query(self, experiment: str, consumer: str, *, images: bool = False) -> LeasedQuery | None:
         now = time.monotonic()
         with self._lock:
             pool = self._pools.get(experiment)
@@ -358,8 +419,11 @@ class InProcessBroker(Broker):
                 lease = pool.leases.get(entry_id)
                 if lease is None or lease[1] <= now:
                     pool.leases[entry_id] = (consumer, now + self.lease_seconds)
-                    return LeasedQuery(entry_id, query)
+                    return LeasedQuery(entry_id, query, self.images(query.query_id) if images else {})
         return None
+
+    async def lease_query_async(self, experiment: str, consumer: str, *, images: bool = False) -> LeasedQuery | None:
+        return self.lease_query(experiment, consumer, images=images)  # in memory, under a lock held for microseconds
 
     def complete_query(self, experiment: str, entry_id: str) -> None:
         with self._lock:

@@ -27,5 +27,10 @@ def label_stream(prefix: str, experiment: str) -> str:
     return f"{prefix}:exp:{experiment}:labels"
 
 
+def image_key_head(prefix: str) -> str:
+    """What every image key starts with; the lease script appends ``{query_id}:{which}``."""
+    return f"{prefix}:img:"
+
+
 def image_key(prefix: str, query_id: str, which: ImageKind | str) -> str:
-    return f"{prefix}:img:{query_id}:{ImageKind(which)}"
+    return f"{image_key_head(prefix)}{query_id}:{ImageKind(which)}"

@@ -100,7 +100,7 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
     settings = settings or get_settings()
     engine = db.make_engine(settings.database_url, pool_size=settings.db_threads + 1)  # + the outbox thread
     sessions = db.session_factory(engine)
-    direct = db.DirectStatements(settings.database_url) if engine.dialect.name == "postgresql" else None
+    direct = db.DirectStatements(settings.database_url, max_async=settings.db_threads) if engine.dialect.name == "postgresql" else None
     broker = broker or make_broker(settings)
     marks = services.PublishedMarks()
     # an image is asked for right after its query is leased; keep it for two leases' time
@@ -155,6 +155,7 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
                         "publishes what it leaves", delivery.pending())
         await broker.aclose()
         if direct is not None:
+            await direct.aclose()
             direct.close()
         engine.dispose()
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import threading
 from pathlib import Path
 from typing import Any
@@ -41,15 +43,19 @@ class DirectStatements:
     the two statements of every label: the lease and the answer. Through a SQLAlchemy session the
     same statement cost about 490 us of CPU on this machine, here about 130 (BENCHMARKS.md).
 
-    Connections are opened on demand, one per thread that is executing at the moment (so at most
-    the server's SQL threads), and reused; psycopg prepares a statement after a few executions.
-    A connection that broke (PostgreSQL restarted) is dropped together with every idle one, so only
-    the statements in flight at that moment fail, as with SQLAlchemy's pool."""
+    ``one`` runs in the calling thread, ``one_async`` on the running event loop (the server: no
+    worker thread per request, whose hop cost more CPU than the statement). Connections are opened
+    on demand, one per statement executing at the moment (on a loop at most ``max_async``), and
+    reused; psycopg prepares a statement after a few executions. A connection that broke
+    (PostgreSQL restarted) is dropped together with every idle one, so only the statements in
+    flight at that moment fail, as with SQLAlchemy's pool."""
 
-    def __init__(self, url: str):
+    def __init__(self, url: str, *, max_async: int = 16):
         self.dsn = make_url(url).set(drivername="postgresql").render_as_string(hide_password=False)
+        self.max_async = max_async
         self._idle: list[Any] = []
         self._lock = threading.Lock()
+        self._aio: _AsyncConnections | None = None
 
     def one(self, sql: str, params: dict[str, Any]) -> tuple | None:
         """Execute ``sql`` (psycopg's %(name)s placeholders) and return its first row, or None (no
@@ -84,6 +90,52 @@ class DirectStatements:
             idle, self._idle = self._idle, []
         for connection in idle:
             connection.close()
+
+    async def one_async(self, sql: str, params: dict[str, Any]) -> tuple | None:
+        """``one`` on the running event loop, through psycopg's asyncio connections."""
+        aio = self._connections_for_this_loop()
+        async with aio.slots:
+            connection = aio.idle.pop() if aio.idle else await psycopg.AsyncConnection.connect(
+                self.dsn, autocommit=True, connect_timeout=10)
+            try:
+                cursor = await connection.execute(sql, params)
+                row = await cursor.fetchone() if cursor.description else None
+            except psycopg.errors.UniqueViolation as exc:
+                aio.idle.append(connection)
+                raise DuplicateRow(str(exc)) from None
+            except BaseException:  # a broken connection, or a cancelled task: its state is unknown
+                await _close_quietly(connection)
+                if connection.broken:
+                    await self.aclose()
+                raise
+            aio.idle.append(connection)
+            return row
+
+    def _connections_for_this_loop(self) -> _AsyncConnections:
+        """Asyncio connections belong to one event loop (a server process has one; tests start several)."""
+        loop = asyncio.get_running_loop()
+        if self._aio is None or self._aio.loop is not loop:
+            self._aio = _AsyncConnections(loop, asyncio.Semaphore(self.max_async))
+        return self._aio
+
+    async def aclose(self) -> None:
+        """Close the idle asyncio connections of the running loop (at shutdown; after a broken one)."""
+        if self._aio is None or self._aio.loop is not asyncio.get_running_loop():
+            return
+        idle, self._aio.idle = self._aio.idle, []
+        for connection in idle:
+            await _close_quietly(connection)
+
+
+class _AsyncConnections:
+    def __init__(self, loop: asyncio.AbstractEventLoop, slots: asyncio.Semaphore):
+        self.loop, self.slots = loop, slots
+        self.idle: list[Any] = []
+
+
+async def _close_quietly(connection: Any) -> None:
+    with contextlib.suppress(Exception):  # dropping a connection that may be broken already
+        await connection.close()
 
 
 def session_factory(engine: Engine) -> sessionmaker:

@@ -23,7 +23,7 @@ from huge.broker import Broker
 from server.db import DirectStatements
 from server.images import ImageCache
 from server.security import ADMIN_COOKIE, ANNOTATOR_COOKIE, token_matches
-from server.services import LabelDelivery, PublishedMarks
+from server.services import LabelDelivery, PublishedMarks, database_key
 from server.settings import Settings
 
 T = TypeVar("T")
@@ -32,10 +32,12 @@ T = TypeVar("T")
 class Db:
     """Runs one unit of database work in a worker thread, in a session of its own; at most
     ``threads`` at once (the engine's pool has as many connections). On PostgreSQL ``direct``
-    runs the lease and answer statements without the session (``server.db.DirectStatements``)."""
+    runs the lease and answer statements on the event loop, without a session or a worker thread
+    (``server.db.DirectStatements``)."""
 
     def __init__(self, sessions: sessionmaker, *, threads: int, direct: DirectStatements | None = None):
         self.sessions, self.threads, self.direct = sessions, threads, direct
+        self.key = database_key(sessions.kw["bind"])  # what the services' caches know this database by
         self._limiter: tuple[asyncio.AbstractEventLoop, anyio.CapacityLimiter] | None = None
 
     async def run(self, work: Callable[..., T], /, **kwargs) -> T:

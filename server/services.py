@@ -8,18 +8,21 @@ import queue
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, NoReturn, cast
+from typing import TYPE_CHECKING, Any, NoReturn, cast
 
 from psycopg.types.json import Json
-from sqlalchemy import JSON, Table, bindparam, func, insert, select, text, update
+from sqlalchemy import JSON, Engine, Table, bindparam, func, insert, select, text, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from huge.broker import Broker, Delivery
+from huge.broker import Broker, Delivery, LeasedQuery
 from huge.wire import Choice, LabelPublic
 from server.db import DirectStatements, DuplicateRow
 from server.images import ImageCache
 from server.models import Annotator, Experiment, Label, Query, new_id
+
+if TYPE_CHECKING:
+    from server.deps import Db
 
 log = logging.getLogger(__name__)
 
@@ -87,32 +90,51 @@ class ExperimentRef:
     name: str
 
 
-_experiments: dict[tuple[str, str], ExperimentRef] = {}  # (database, name) -> id; experiments are never renamed
+# experiments are never renamed: cached per process, by database (tests run several) and name or id
+_experiments: dict[tuple[str, str], ExperimentRef] = {}
+_experiment_names: dict[tuple[str, int], str] = {}
 
 
 def experiment_ref(session: Session, broker: Broker, *, name: str) -> ExperimentRef:
     """An experiment's id and name for the hot paths (leasing, answering), cached per process."""
-    key = (_database_key(session), name)
-    ref = _experiments.get(key)
+    database = _database_key(session)
+    ref = cached_experiment(database, name)
     if ref is None:
         row = get_experiment(session, broker, name=name)
-        ref = _experiments[key] = ExperimentRef(row.id, row.name)
+        ref = _remember(database, ExperimentRef(row.id, row.name))
     return ref
 
 
-def _experiment_name(session: Session, experiment_id: int) -> str:
+def cached_experiment(database: str, name: str) -> ExperimentRef | None:
+    return _experiments.get((database, name))
+
+
+def cached_experiment_name(database: str, experiment_id: int) -> str | None:
+    return _experiment_names.get((database, experiment_id))
+
+
+def _remember(database: str, ref: ExperimentRef) -> ExperimentRef:
+    _experiments[(database, ref.name)] = ref
+    _experiment_names[(database, ref.id)] = ref.name
+    return ref
+
+
+def experiment_name(session: Session, *, experiment_id: int) -> str:
     database = _database_key(session)
-    for (db_key, name), ref in list(_experiments.items()):
-        if db_key == database and ref.id == experiment_id:
-            return name
-    name = session.execute(select(Experiment.name).where(Experiment.id == experiment_id)).scalar_one()
-    _experiments[(database, name)] = ExperimentRef(experiment_id, name)
+    name = cached_experiment_name(database, experiment_id)
+    if name is None:
+        name = session.execute(select(Experiment.name).where(Experiment.id == experiment_id)).scalar_one()
+        _remember(database, ExperimentRef(experiment_id, name))
     return name
 
 
+def database_key(engine: Engine) -> str:
+    """What the caches above know a database by."""
+    return str(engine.url)
+
+
 def _database_key(session: Session) -> str:
-    bind = session.get_bind()
-    return str(bind.engine.url)
+    return database_key(session.get_bind().engine)
 
 
 def active_experiments(session: Session, broker: Broker) -> list[Experiment]:
@@ -191,19 +213,6 @@ def _sqlite_lease_upsert() -> Any:
 _SQLITE_LEASE = _sqlite_lease_upsert()
 
 
-def _postgres(session: Session) -> bool:
-    return session.get_bind().dialect.name == "postgresql"
-
-
-def _direct(session: Session, direct: DirectStatements | None) -> DirectStatements | None:
-    """The direct statements when this session is on PostgreSQL (the server always passes them there)."""
-    if not _postgres(session):
-        return None
-    if direct is None:
-        raise RuntimeError("on PostgreSQL the lease and the answer run through server.db.DirectStatements")
-    return direct
-
-
 def labels_done(session: Session, *, annotator_id: str) -> int:
     return int(session.connection().execute(_COUNT_LABELS, {"annotator_id": annotator_id}).scalar() or 0)
 
@@ -219,54 +228,82 @@ _seen: dict[str, float] = {}
 
 
 def lease_next(session: Session, broker: Broker, *, experiment: Experiment | ExperimentRef,
-               annotator_id: str, images: ImageCache | None = None,
-               direct: DirectStatements | None = None) -> tuple[Lease, int] | None:
+               annotator_id: str, images: ImageCache | None = None) -> tuple[Lease, int] | None:
     """Lease the next query to this annotator; its states go to SQL when first served. Returns the
     lease and how many labels this annotator has given (for the progress count). With ``images``
-    the query's PNGs are fetched too (one round trip), for the image requests that follow.
+    the query's PNGs come with the lease (one round trip), for the image requests that follow.
 
-    One transaction (one statement on PostgreSQL): an upsert (the query row on its first serving,
-    the lease fields every time), the annotator's label count, and at most every 30 s the
-    annotator's last_seen_at; on PostgreSQL it runs through ``direct``. The commit
-    need not wait for the WAL flush: a lease lost in a crash only means the query is offered again
-    (the broker holds the lease); a query row lost that way makes its answer a 404 until it is
-    served again (and any later durable commit, such as a label's, flushes the earlier WAL too)."""
-    leased = broker.lease_query(experiment.name, annotator_id)
+    One transaction: an upsert (the query row on its first serving, the lease fields every
+    time), at most every 30 s the annotator's last_seen_at, and the annotator's label count. This
+    is the SQLite path (the embedded mode); on PostgreSQL ``lease_next_pg`` does the same in one
+    statement."""
+    leased = broker.lease_query(experiment.name, annotator_id, images=images is not None)
     if leased is None:
         return None
+    row, lease, seen_at = _lease_row(leased, experiment=experiment, annotator_id=annotator_id,
+                                     lease_seconds=broker.lease_seconds, images=images)
+    connection = session.connection()
+    connection.execute(_SQLITE_LEASE, row)
+    if seen_at is not None:
+        connection.execute(_TOUCH_ANNOTATOR, {"b_id": annotator_id, "b_stamp": row["first_served_at"]})
+    done = labels_done(session, annotator_id=annotator_id)
+    session.commit()
+    _mark_seen(annotator_id, seen_at)
+    return lease, done
+
+
+async def lease_next_pg(direct: DirectStatements, broker: Broker, *, experiment: ExperimentRef, annotator_id: str,
+                        images: ImageCache | None = None) -> tuple[Lease, int] | None:
+    """``lease_next`` on PostgreSQL, on the event loop: the broker's lease (with the images) and one
+    self-committing statement (``_PG_LEASE``). That commit need not wait for the WAL flush: a lease
+    lost in a crash only means the query is offered again (the broker holds the lease); a query row
+    lost that way makes its answer a 404 until it is served again (and any later durable commit,
+    such as a label's, flushes the earlier WAL too)."""
+    leased = await broker.lease_query_async(experiment.name, annotator_id, images=images is not None)
+    if leased is None:
+        return None
+    row, lease, seen_at = _lease_row(leased, experiment=experiment, annotator_id=annotator_id,
+                                     lease_seconds=broker.lease_seconds, images=images)
+    params = {**row, **{c: Json(row[c]) for c in _JSON_COLUMNS}, "touch": seen_at is not None}
+    result = await direct.one_async(_PG_LEASE, params)
+    assert result is not None, "the lease statement returns one row"
+    _mark_seen(annotator_id, seen_at)
+    return lease, int(result[0])
+
+
+def _lease_row(leased: LeasedQuery, *, experiment: Experiment | ExperimentRef, annotator_id: str,
+               lease_seconds: float, images: ImageCache | None) -> tuple[dict[str, Any], Lease, float | None]:
+    """The query row of a lease just taken (its PNGs kept in ``images``), the lease, and the
+    moment to remember as this annotator's last_seen_at refresh (None: not due)."""
     q = leased.query
     if images is not None:
-        images.put(q.query_id, broker.images(q.query_id))
+        images.put(q.query_id, dict(leased.images))
     stamp = now()
-    expires = stamp + dt.timedelta(seconds=broker.lease_seconds)
+    expires = stamp + dt.timedelta(seconds=lease_seconds)
     row = {"id": q.query_id, "experiment_id": experiment.id, "left_state": q.left_state, "right_state": q.right_state,
            "goal": q.goal, "oracle_choice": q.oracle_choice.value if q.oracle_choice else None,
            "image_keys": {k: f"{q.query_id}:{k}" for k in ("goal", "left", "right")}, "first_served_at": stamp,
            "leased_to": annotator_id, "lease_expires_at": expires, "lease_entry_id": leased.entry_id}
     monotonic = time.monotonic()
-    seen = monotonic - _seen.get(annotator_id, -1e9) >= SEEN_EVERY_SECONDS
-    if (statements := _direct(session, direct)) is not None:
-        params = {**row, **{c: Json(row[c]) for c in _JSON_COLUMNS}, "touch": seen}
-        result = statements.one(_PG_LEASE, params)
-        assert result is not None, "the lease statement returns one row"
-        done = int(result[0])
-    else:
-        connection = session.connection()
-        connection.execute(_SQLITE_LEASE, row)
-        if seen:
-            connection.execute(_TOUCH_ANNOTATOR, {"b_id": annotator_id, "b_stamp": stamp})
-        done = labels_done(session, annotator_id=annotator_id)
-    session.commit()
-    if seen:
-        _seen[annotator_id] = monotonic
-    return Lease(q.query_id, expires), done
+    due = monotonic - _seen.get(annotator_id, -1e9) >= SEEN_EVERY_SECONDS
+    return row, Lease(q.query_id, expires), monotonic if due else None
 
 
-def serve_next(session: Session, broker: Broker, *, experiment: str, annotator_id: str,
-               images: ImageCache | None = None, direct: DirectStatements | None = None) -> tuple[Lease, int] | None:
-    """The next-query request's database work: the experiment (cached), then the lease."""
-    return lease_next(session, broker, experiment=experiment_ref(session, broker, name=experiment),
-                      annotator_id=annotator_id, images=images, direct=direct)
+def _mark_seen(annotator_id: str, seen_at: float | None) -> None:
+    if seen_at is not None:
+        _seen[annotator_id] = seen_at
+
+
+async def serve_next(db: Db, broker: Broker, *, experiment: str, annotator_id: str,
+                     images: ImageCache | None = None) -> tuple[Lease, int] | None:
+    """The next-query request: the experiment (cached after its first use), then the lease, on
+    PostgreSQL on the event loop, on SQLite in a worker thread."""
+    ref = cached_experiment(db.key, experiment)
+    if ref is None:
+        ref = await db.run(experiment_ref, broker=broker, name=experiment)
+    if db.direct is None:
+        return await db.run(lease_next, broker=broker, experiment=ref, annotator_id=annotator_id, images=images)
+    return await lease_next_pg(db.direct, broker, experiment=ref, annotator_id=annotator_id, images=images)
 
 
 def _relaxed_commit(session: Session) -> None:
@@ -326,44 +363,64 @@ def flush_marks(session: Session, marks: PublishedMarks) -> int:
 
 
 def record_label(session: Session, *, query_id: str, annotator_id: str, choice: Choice,
-                 response_ms: int | None, delivery: LabelDelivery, direct: DirectStatements | None = None) -> Label:
+                 response_ms: int | None, delivery: LabelDelivery) -> Label:
     """Commit the label to SQL (the source of truth) and hand it to ``delivery``, which completes
     the query in the broker and publishes the label after the 201 is sent; a publish that fails is
     retried by ``publish_pending`` (the rows with published_at NULL are the outbox).
 
-    The success path is one statement on PostgreSQL (read the lease and insert, durably
-    committed; through ``direct``), and on SQLite one read of the lease, the insert and the
-    commit. A second answer by the same annotator fails on the unique (query, annotator)
-    constraint: 409."""
-    label = Label(id=new_id(), query_id=query_id, annotator_id=annotator_id, choice=choice.value,
-                  response_ms=response_ms, created_at=now())  # not added to the session: inserted by Core
-    values = {"id": label.id, "query_id": query_id, "annotator_id": annotator_id, "choice": label.choice,
-              "response_ms": response_ms, "created_at": label.created_at}
+    One transaction: read the lease, insert, commit. This is the SQLite path (the embedded mode);
+    on PostgreSQL ``answer`` does the same in one durably committed statement. A second answer by
+    the same annotator fails on the unique (query, annotator) constraint: 409."""
+    label, values = _new_label(query_id=query_id, annotator_id=annotator_id, choice=choice, response_ms=response_ms)
     try:
-        if (statements := _direct(session, direct)) is not None:
-            found = statements.one(_PG_ANSWER, values)
-            if found is None:
-                _refuse_answer(session, query_id=query_id, annotator_id=annotator_id)
-            row = _Answered(*found)
-        else:
-            connection = session.connection()
-            lease = connection.execute(_LEASE_OF, {"query_id": query_id}).one_or_none()
-            expires = None if lease is None else _aware(lease.lease_expires_at)
-            if lease is None or lease.leased_to != annotator_id or expires is None or expires < label.created_at:
-                _refuse_answer(session, query_id=query_id, annotator_id=annotator_id)
-            seq = connection.execute(_INSERT_LABEL, values).scalar_one()
-            row = _Answered(seq, lease.experiment_id, lease.lease_entry_id)
-        label.seq = row.seq
+        connection = session.connection()
+        lease = connection.execute(_LEASE_OF, {"query_id": query_id}).one_or_none()
+        expires = None if lease is None else _aware(lease.lease_expires_at)
+        if lease is None or lease.leased_to != annotator_id or expires is None or expires < label.created_at:
+            _refuse_answer(session, query_id=query_id, annotator_id=annotator_id)
+        label.seq = connection.execute(_INSERT_LABEL, values).scalar_one()
         session.commit()
-    except DuplicateRow:
-        raise Conflict("you have already answered this query") from None
     except IntegrityError as exc:
         session.rollback()
         if not _unique_violation(exc):
             raise
         raise Conflict("you have already answered this query") from None
-    delivery.put(label.seq, Delivery(_experiment_name(session, row.experiment_id), row.lease_entry_id, _event(label)))
+    name = experiment_name(session, experiment_id=lease.experiment_id)
+    delivery.put(label.seq, Delivery(name, lease.lease_entry_id, _event(label)))
     return label
+
+
+async def answer(db: Db, delivery: LabelDelivery, *, query_id: str, annotator_id: str, choice: Choice,
+                 response_ms: int | None) -> Label:
+    """The answer request: ``record_label``, on PostgreSQL as one statement on the event loop
+    (``_PG_ANSWER``: inserted only while this annotator holds the lease), on SQLite in a worker
+    thread. When the statement takes nothing, a worker thread finds out why (404, 409 or 410)."""
+    if db.direct is None:
+        return await db.run(record_label, query_id=query_id, annotator_id=annotator_id, choice=choice,
+                            response_ms=response_ms, delivery=delivery)
+    label, values = _new_label(query_id=query_id, annotator_id=annotator_id, choice=choice, response_ms=response_ms)
+    try:
+        found = await db.direct.one_async(_PG_ANSWER, values)
+    except DuplicateRow:
+        raise Conflict("you have already answered this query") from None
+    if found is None:
+        await db.run(_refuse_answer, query_id=query_id, annotator_id=annotator_id)
+    label.seq, experiment_id, entry_id = found
+    name = cached_experiment_name(db.key, experiment_id)
+    if name is None:
+        name = await db.run(experiment_name, experiment_id=experiment_id)
+    delivery.put(label.seq, Delivery(name, entry_id, _event(label)))
+    return label
+
+
+def _new_label(*, query_id: str, annotator_id: str, choice: Choice,
+               response_ms: int | None) -> tuple[Label, dict[str, Any]]:
+    """A label (not added to any session: inserted by Core or psycopg) and its row's values."""
+    label = Label(id=new_id(), query_id=query_id, annotator_id=annotator_id, choice=choice.value,
+                  response_ms=response_ms, created_at=now())
+    values = {"id": label.id, "query_id": query_id, "annotator_id": annotator_id, "choice": label.choice,
+              "response_ms": response_ms, "created_at": label.created_at}
+    return label, values
 
 
 class LabelDelivery:
@@ -404,13 +461,6 @@ class LabelDelivery:
 
     def pending(self) -> int:
         return self._queue.qsize()
-
-
-@dataclass(frozen=True)
-class _Answered:
-    seq: int
-    experiment_id: int
-    lease_entry_id: str | None
 
 
 def _refuse_answer(session: Session, *, query_id: str, annotator_id: str) -> NoReturn:

@@ -26,8 +26,8 @@ async def next_query(experiment: Slug, annotator_id: AnnotatorDep, server: Serve
 
 async def serve_query(server: Server, *, experiment: str, annotator_id: str) -> QueryPublic | None:
     """The next-query call's work (this route and server.hotpath share it); None: nothing waiting."""
-    served = await server.db.run(services.serve_next, broker=server.broker, experiment=experiment,
-                                 annotator_id=annotator_id, images=server.images, direct=server.db.direct)
+    served = await services.serve_next(server.db, server.broker, experiment=experiment, annotator_id=annotator_id,
+                                       images=server.images)
     if served is None:
         return None
     query, done = served
@@ -59,7 +59,6 @@ async def answer(query_id: str, body: LabelCreate, annotator_id: AnnotatorDep, s
 
 async def record_answer(server: Server, *, query_id: str, annotator_id: str, body: LabelCreate) -> LabelCreated:
     """The answer call's work (this route and server.hotpath share it)."""
-    label = await server.db.run(services.record_label, query_id=query_id, annotator_id=annotator_id,
-                                choice=body.choice, response_ms=body.response_ms, delivery=server.delivery,
-                                direct=server.db.direct)
+    label = await services.answer(server.db, server.delivery, query_id=query_id, annotator_id=annotator_id,
+                                  choice=body.choice, response_ms=body.response_ms)
     return LabelCreated(label_id=label.id)

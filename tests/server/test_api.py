@@ -346,7 +346,8 @@ def test_published_marks_flush_in_chunks_under_the_parameter_limit(service):
 
 def test_leasing_and_answering_are_one_self_committing_statement_each(service, monkeypatch):
     """On PostgreSQL the hot paths cost one round trip each (no BEGIN / COMMIT around them), on
-    an autocommit psycopg connection of ``DirectStatements``, and none through the session."""
+    an autocommit asyncio psycopg connection of ``DirectStatements`` (no worker thread), and none
+    through the session."""
     from sqlalchemy import event
 
     service.seed(n=2)
@@ -359,11 +360,11 @@ def test_leasing_and_answering_are_one_self_committing_statement_each(service, m
     def record(conn, _cursor, statement, *_):
         through_session.append(statement.split()[0])
 
-    def spy(sql, params, one=direct.one):
+    async def spy(sql, params, one=direct.one_async):
         direct_calls.append(sql.split()[0])
-        return one(sql, params)
+        return await one(sql, params)
 
-    monkeypatch.setattr(direct, "one", spy)
+    monkeypatch.setattr(direct, "one_async", spy)
     event.listen(engine, "before_cursor_execute", record)
     try:
         body = annotator.get("/api/v1/experiments/exp-a/queries/next").json()
@@ -375,7 +376,7 @@ def test_leasing_and_answering_are_one_self_committing_statement_each(service, m
         event.remove(engine, "before_cursor_execute", record)
     assert body["progress"]["done"] == 0
     assert leased == ["WITH"] and answered == ["WITH"] and through_session == []
-    assert direct._idle and all(connection.autocommit for connection in direct._idle)
+    assert direct._aio.idle and all(connection.autocommit for connection in direct._aio.idle)
     with service.app.state.sessions() as session:
         annotator_row = session.scalars(select(Annotator)).one()
         assert annotator_row.last_seen_at is not None  # refreshed by the lease

@@ -127,6 +127,52 @@ def test_images_by_query_and_kind_with_a_ttl(make_broker):
     assert asyncio.run(broker.image_async(q.query_id, "left")) is None
 
 
+def test_a_lease_brings_the_query_images_when_asked(make_broker):
+    """What the server does: lease with the PNGs in one round trip, on an event loop or not;
+    a lease whose time ran out is claimed again with its images too."""
+    broker = make_broker()
+    pngs = {"goal": b"\x89PNG goal", "left": b"\x89PNG left", "right": b"\x89PNG right"}
+    qs = [query(n=i) for i in range(4)]
+    broker.publish_query(qs[0], pngs)
+    broker.publish_query(qs[1], {"goal": pngs["goal"]})  # the others expired or were never stored
+    broker.publish_query(qs[2], pngs)
+    broker.publish_query(qs[3], pngs)
+    first = broker.lease_query("exp-a", "a", images=True)
+    assert first is not None and first.query == qs[0] and dict(first.images) == pngs
+    second = asyncio.run(broker.lease_query_async("exp-a", "b", images=True))
+    assert second is not None and second.query == qs[1] and dict(second.images) == {"goal": pngs["goal"]}
+    third = asyncio.run(broker.lease_query_async("exp-a", "c"))
+    assert third is not None and third.query == qs[2] and dict(third.images) == {}
+    slow = broker.lease_query("exp-a", "slow")
+    assert slow is not None and slow.query == qs[3] and dict(slow.images) == {}
+    assert asyncio.run(broker.lease_query_async("exp-a", "d", images=True)) is None
+    time.sleep(LEASE + 0.2)
+    for leased in (first, second, third):
+        broker.complete_query("exp-a", leased.entry_id)
+    again = asyncio.run(broker.lease_query_async("exp-a", "e", images=True))
+    assert again is not None and again.query == qs[3] and dict(again.images) == pngs
+
+
+def test_an_asyncio_lease_recreates_a_lost_consumer_group():
+    """After a Redis flush or restart the stream and its group are gone; the next lease makes them again."""
+    client = redis_or_fail()
+    prefix = fresh_prefix()
+    broker = RedisBroker(REDIS_URL, prefix=prefix, lease_seconds=LEASE)
+    try:
+        async def lease():
+            return await broker.lease_query_async("exp-a", "a", images=True)
+
+        broker.publish_query(query(), {})
+        assert asyncio.run(lease()) is not None
+        delete_prefix(client, prefix)  # the stream and its group with it; the broker still thinks it has the group
+        q = query(n=1)
+        broker.publish_query(q, {"left": b"\x89PNG left"})  # the stream again, without the group
+        leased = asyncio.run(lease())
+        assert leased is not None and leased.query == q and dict(leased.images) == {"left": b"\x89PNG left"}
+    finally:
+        delete_prefix(client, prefix)
+
+
 def test_labels_are_delivered_at_least_once_until_acked(make_broker):
     broker = make_broker()
     q = query()

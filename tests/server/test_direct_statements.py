@@ -1,6 +1,8 @@
 """DirectStatements: the lease and answer statements straight through psycopg, on the real PostgreSQL."""
 
+import asyncio
 import threading
+import time
 
 import psycopg
 import pytest
@@ -62,3 +64,50 @@ def test_connections_killed_by_the_server_are_dropped_and_replaced(direct):
     assert direct._idle == []
     assert direct.one("SELECT 1", {}) == (1,)
     assert direct._idle[0].info.backend_pid not in pids
+
+
+def test_asyncio_statements_commit_reuse_and_tell_duplicates(direct):
+    async def run():
+        assert await direct.one_async("INSERT INTO t VALUES (%(id)s, 'a') RETURNING id", {"id": 1}) == (1,)
+        with pytest.raises(DuplicateRow):
+            await direct.one_async("INSERT INTO t VALUES (1, 'b')", {})
+        assert await direct.one_async("SELECT count(*) FROM t", {}) == (1,)
+        rows = await asyncio.gather(*(direct.one_async("SELECT pg_sleep(0.1), %(i)s", {"i": i}) for i in range(5)))
+        assert [row[1] for row in rows] == list(range(5))
+        idle = list(direct._aio.idle)
+        assert len(idle) == 5 and all(connection.autocommit for connection in idle)
+        await direct.aclose()
+        assert direct._aio.idle == [] and all(connection.closed for connection in idle)
+
+    asyncio.run(run())
+    with psycopg.connect(direct.dsn) as other:  # committed: another connection sees the row
+        assert other.execute("SELECT note FROM t").fetchall() == [("a",)]
+
+
+def test_asyncio_statements_are_bounded_and_drop_broken_or_cancelled_connections(direct):
+    direct.max_async = 2
+
+    async def run():
+        started = time.monotonic()
+        await asyncio.gather(*(direct.one_async("SELECT pg_sleep(0.2)", {}) for _ in range(4)))
+        assert time.monotonic() - started >= 0.4, "two at a time: four 0.2 s statements take two rounds"
+        assert len(direct._aio.idle) == 2
+        # a statement cancelled midway (a client gone, a shutdown): its connection is not reused
+        task = asyncio.ensure_future(direct.one_async("SELECT pg_sleep(5)", {}))
+        await asyncio.sleep(0.3)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        assert len(direct._aio.idle) == 1
+        # PostgreSQL restarted: the statement in flight fails, the idle connections go, fresh ones follow
+        pids = [connection.info.backend_pid for connection in direct._aio.idle]
+        with psycopg.connect(PG_ADMIN_DSN, autocommit=True) as admin:
+            for pid in pids:
+                admin.execute("SELECT pg_terminate_backend(%s)", (pid,))
+        with pytest.raises(psycopg.OperationalError):
+            await direct.one_async("SELECT 1", {})
+        assert direct._aio.idle == []
+        assert await direct.one_async("SELECT 1", {}) == (1,)
+        assert direct._aio.idle[0].info.backend_pid not in pids
+
+    asyncio.run(run())
