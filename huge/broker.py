@@ -87,8 +87,13 @@ class Broker(ABC):
         """``image`` for an event loop (the server's image route: no worker thread per image)."""
         return await asyncio.to_thread(self.image, query_id, which)
 
+    async def warm_async(self, connections: int) -> None:
+        """Open up to ``connections`` connections for the running event loop now (a server's start),
+        not in the first burst of requests."""
+        return None  # nothing to open unless an implementation keeps loop-bound clients
+
     async def aclose(self) -> None:
-        """Close what ``image_async`` opened on the running event loop (the server's shutdown)."""
+        """Close what the ``..._async`` calls opened on the running event loop (the server's shutdown)."""
         return None  # nothing to close unless an implementation keeps loop-bound clients
 
     @abstractmethod
@@ -293,6 +298,11 @@ class RedisBroker(Broker):
 
     async def image_async(self, query_id: str, which: ImageKind | str) -> bytes | None:
         return await self._async_redis().get(keys.image_key(self.prefix, query_id, which))
+
+    async def warm_async(self, connections: int) -> None:
+        aio = self._async_redis()
+        await asyncio.gather(*(aio.ping() for _ in range(connections)))  # each takes a connection of its own
+        await aio.script_load(_LEASE_SCRIPT)
 
     async def aclose(self) -> None:
         if self._aio is not None and self._aio[0] is asyncio.get_running_loop():

@@ -89,6 +89,19 @@ async def _reject(send: Send, status: int, detail: str) -> None:
     await send({"type": "http.response.body", "body": body})
 
 
+async def _warm(direct: db.DirectStatements | None, broker: Broker, *, connections: int) -> None:
+    """Connect to PostgreSQL and Redis before the first request; if either is down the server still
+    starts (``/readyz`` says what is missing) and connects on demand."""
+    for what, warm in (("PostgreSQL", direct.warm_async() if direct else None),
+                       ("Redis", broker.warm_async(connections))):
+        if warm is None:
+            continue
+        try:
+            await warm
+        except Exception as exc:  # noqa: BLE001 - reported, and retried by the first requests
+            log.warning("could not connect to %s at startup (%s); connecting on demand", what, exc)
+
+
 def make_broker(settings: Settings) -> Broker:
     kwargs = {"lease_seconds": settings.lease_seconds, "image_ttl_seconds": settings.image_ttl_seconds}
     if settings.redis_url:
@@ -147,6 +160,7 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
         stop = threading.Event()  # per lifespan: an app may be started more than once (tests)
         worker = threading.Thread(target=outbox, args=(stop,), name="outbox", daemon=True)
         worker.start()
+        await _warm(direct, broker, connections=settings.db_threads)
         yield
         stop.set()
         worker.join(timeout=30)
@@ -159,8 +173,8 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
             direct.close()
         engine.dispose()
 
-    app = FastAPI(title="HuGE Crowd", version="0.1.0", lifespan=lifespan,
-                  description="Crowdsourced state comparisons for HuGE (annotator, trainer and admin APIs).")
+    app = App(title="HuGE Crowd", version="0.1.0", lifespan=lifespan,
+              description="Crowdsourced state comparisons for HuGE (annotator, trainer and admin APIs).")
     app.state.sessions = sessions
     app.state.server = Server(settings=settings, db=Db(sessions, threads=settings.db_threads, direct=direct),
                               broker=broker, marks=marks, delivery=delivery, images=images)
@@ -176,8 +190,22 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
     for module in (queries, annotators, experiments, health, admin, pages, dashboard):  # hot routes first: matched in order
         app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=str(pages.WEBUI / "static")), name="static")
-    # innermost of ours: the body limit, per-IP rate limit and CSRF check apply to it too
-    app.add_middleware(HotPaths, state=app.state, images=images)
-    app.add_middleware(Guard, ip_limiter=ip_limiter, allowed_origins=settings.allowed_origins)
-    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    # the hot paths innermost of ours: the body limit, per-IP rate limit and CSRF check apply to them too
+    app.front = BodyLimit(Guard(HotPaths(app.fastapi, state=app.state, images=images), ip_limiter=ip_limiter,
+                                allowed_origins=settings.allowed_origins), max_bytes=settings.max_body_bytes)
     return app
+
+
+class App(FastAPI):
+    """FastAPI behind our own layers (``front``: body limit, per-IP rate limit and CSRF check, then
+    the hot paths), which run before FastAPI's own middleware: the label calls skip its
+    per-request layers (telemetry, error pages), about 4% of the server's CPU per label."""
+
+    front: ASGIApp
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        await self.front(scope, receive, send)
+
+    async def fastapi(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """The FastAPI app itself (its middleware, routing, the routes), behind ``front``."""
+        await super().__call__(scope, receive, send)

@@ -111,6 +111,17 @@ class DirectStatements:
             aio.idle.append(connection)
             return row
 
+    async def warm_async(self) -> None:
+        """Open every asyncio connection now (a server's start) rather than in the first burst of
+        requests, where connecting made the first second's answers wait several times longer."""
+        aio = self._connections_for_this_loop()
+        missing = self.max_async - len(aio.idle)
+        opened = await asyncio.gather(*(psycopg.AsyncConnection.connect(self.dsn, autocommit=True, connect_timeout=10)
+                                        for _ in range(missing)), return_exceptions=True)
+        aio.idle.extend(c for c in opened if not isinstance(c, BaseException))
+        if failed := next((c for c in opened if isinstance(c, BaseException)), None):
+            raise failed
+
     def _connections_for_this_loop(self) -> _AsyncConnections:
         """Asyncio connections belong to one event loop (a server process has one; tests start several)."""
         loop = asyncio.get_running_loop()
