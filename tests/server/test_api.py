@@ -33,6 +33,26 @@ def test_health_and_readiness(service):
     assert ready.status_code == 200 and ready.json()["sql"] and ready.json()["broker"]
 
 
+def test_the_server_connects_at_startup_and_starts_without_redis(caplog):
+    """Its PostgreSQL connections are open before the first request; with Redis down it still
+    starts, logs why, and is not ready until Redis answers."""
+    from fastapi.testclient import TestClient
+
+    from server.app import create_app
+
+    with service_context(lease_seconds=1.0, db_threads=3) as service:
+        idle = service.app.state.server.db.direct._aio.idle
+        assert len(idle) == 3 and all(connection.autocommit for connection in idle)
+        no_redis = service.settings.model_copy(update={"redis_url": "redis://127.0.0.1:1/0"})
+        with TestClient(create_app(no_redis), base_url=BASE) as client:
+            assert client.get("/healthz").status_code == 200
+            ready = client.get("/readyz")
+            assert ready.status_code == 503 and ready.json() == {"status": "not ready", "sql": True, "broker": False}
+    messages = [record.getMessage() for record in caplog.records]
+    assert any("could not connect to Redis at startup" in m for m in messages)
+    assert not any("could not connect to PostgreSQL" in m for m in messages)
+
+
 def test_annotator_cookie_is_signed_httponly_samesite(service):
     response = service.client.post("/api/v1/annotators", json={"prolific_pid": "P1", "study_id": "S1"})
     assert response.status_code == 201
