@@ -306,7 +306,7 @@ class RedisBroker(Broker):
 
     async def aclose(self) -> None:
         if self._aio is not None and self._aio[0] is asyncio.get_running_loop():
-            await self._aio[1].aclose()
+            await self._aio[1].aclose(close_connection_pool=True)  # a pool passed in is not closed by default
         self._aio = None
 
     def _async_redis(self) -> Any:

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import asyncio
 import gc
 import logging
 import threading
 import time
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, HTTPException, Request
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -38,20 +39,26 @@ class BodyLimit:
         length = next((value for name, value in scope["headers"] if name == b"content-length"), None)
         if length is not None and int(length) > self.max_bytes:
             return await _reject(send, 413, f"request body over {self.max_bytes} bytes")
-        seen = 0
+        seen, started = 0, False
 
         async def limited() -> Message:
             nonlocal seen
             message = await receive()
             seen += len(message.get("body", b""))
             if seen > self.max_bytes:
-                raise _TooLarge()
+                raise _TooLarge(self.max_bytes)
             return message
 
+        async def sending(message: Message) -> None:
+            nonlocal started
+            started = started or message["type"] == "http.response.start"
+            await send(message)
+
         try:
-            await self.app(scope, limited, send)
+            await self.app(scope, limited, sending)
         except _TooLarge:
-            await _reject(send, 413, f"request body over {self.max_bytes} bytes")
+            if not started:  # else the app has answered (FastAPI's handler: 413), or failed midway
+                await _reject(send, 413, f"request body over {self.max_bytes} bytes")
 
 
 class Guard:
@@ -78,8 +85,11 @@ class Guard:
         return await self.app(scope, receive, send)
 
 
-class _TooLarge(Exception):
-    pass
+class _TooLarge(HTTPException):
+    """Raised from ``receive``: a route that reads the body itself gets FastAPI's 413 response."""
+
+    def __init__(self, max_bytes: int):
+        super().__init__(413, f"request body over {max_bytes} bytes")
 
 
 async def _reject(send: Send, status: int, detail: str) -> None:
@@ -89,17 +99,22 @@ async def _reject(send: Send, status: int, detail: str) -> None:
     await send({"type": "http.response.body", "body": body})
 
 
-async def _warm(direct: db.DirectStatements | None, broker: Broker, *, connections: int) -> None:
-    """Connect to PostgreSQL and Redis before the first request; if either is down the server still
-    starts (``/readyz`` says what is missing) and connects on demand."""
-    for what, warm in (("PostgreSQL", direct.warm_async() if direct else None),
-                       ("Redis", broker.warm_async(connections))):
-        if warm is None:
-            continue
-        try:
-            await warm
-        except Exception as exc:  # noqa: BLE001 - reported, and retried by the first requests
-            log.warning("could not connect to %s at startup (%s); connecting on demand", what, exc)
+async def _warm(direct: db.DirectStatements | None, broker: Broker, *, connections: int,
+                timeout: float = 5.0) -> None:
+    """Connect to PostgreSQL and Redis before the first request, both at once and for at most
+    ``timeout`` seconds; if either is down or slow the server still starts (``/readyz`` says what
+    is missing) and connects on demand."""
+    warming = {"Redis": broker.warm_async(connections)}
+    if direct is not None:
+        warming["PostgreSQL"] = direct.warm_async()
+    tasks = {what: asyncio.ensure_future(warm) for what, warm in warming.items()}
+    await asyncio.wait(tasks.values(), timeout=timeout)
+    for what, task in tasks.items():
+        if not task.done():
+            task.cancel()
+            log.warning("connecting to %s at startup took over %.0f s; connecting on demand", what, timeout)
+        elif task.exception() is not None:
+            log.warning("could not connect to %s at startup (%s); connecting on demand", what, task.exception())
 
 
 def make_broker(settings: Settings) -> Broker:
@@ -157,10 +172,10 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
         # full passes, which otherwise walk every module, model and route on each run
         gc.collect()
         gc.freeze()
+        await _warm(direct, broker, connections=settings.db_threads)
         stop = threading.Event()  # per lifespan: an app may be started more than once (tests)
         worker = threading.Thread(target=outbox, args=(stop,), name="outbox", daemon=True)
         worker.start()
-        await _warm(direct, broker, connections=settings.db_threads)
         yield
         stop.set()
         worker.join(timeout=30)
@@ -170,7 +185,6 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
         await broker.aclose()
         if direct is not None:
             await direct.aclose()
-            direct.close()
         engine.dispose()
 
     app = App(title="HuGE Crowd", version="0.1.0", lifespan=lifespan,

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import threading
 from pathlib import Path
 from typing import Any
 
@@ -43,84 +42,51 @@ class DirectStatements:
     the two statements of every label: the lease and the answer. Through a SQLAlchemy session the
     same statement cost about 490 us of CPU on this machine, here about 130 (BENCHMARKS.md).
 
-    ``one`` runs in the calling thread, ``one_async`` on the running event loop (the server: no
-    worker thread per request, whose hop cost more CPU than the statement). Connections are opened
-    on demand, one per statement executing at the moment (on a loop at most ``max_async``), and
-    reused; psycopg prepares a statement after a few executions. A connection that broke
-    (PostgreSQL restarted) is dropped together with every idle one, so only the statements in
-    flight at that moment fail, as with SQLAlchemy's pool."""
+    They run on the event loop (psycopg's asyncio connections): a worker-thread hop per request
+    cost more CPU than the statement. Connections are opened at startup (``warm_async``) or on
+    demand, at most ``max_async`` per loop, and reused; psycopg prepares a statement after a few
+    executions. A connection that broke (PostgreSQL restarted) is dropped together with every idle
+    one, so only the statements in flight at that moment fail; a connection whose statement was
+    cancelled is dropped too (its state is unknown)."""
 
     def __init__(self, url: str, *, max_async: int = 16):
         self.dsn = make_url(url).set(drivername="postgresql").render_as_string(hide_password=False)
         self.max_async = max_async
-        self._idle: list[Any] = []
-        self._lock = threading.Lock()
         self._aio: _AsyncConnections | None = None
 
-    def one(self, sql: str, params: dict[str, Any]) -> tuple | None:
+    async def one_async(self, sql: str, params: dict[str, Any]) -> tuple | None:
         """Execute ``sql`` (psycopg's %(name)s placeholders) and return its first row, or None (no
         row, or a statement that returns none)."""
-        with self._lock:
-            connection = self._idle.pop() if self._idle else None
-        if connection is None:
-            connection = psycopg.connect(self.dsn, autocommit=True, connect_timeout=10)
-        try:
-            cursor = connection.execute(sql, params)
-            row = cursor.fetchone() if cursor.description else None
-        except psycopg.errors.UniqueViolation as exc:
-            self._put_back(connection)
-            raise DuplicateRow(str(exc)) from None
-        except BaseException:
-            if connection.broken or connection.closed:
-                connection.close()
-                self.close()
-            else:
-                self._put_back(connection)
-            raise
-        self._put_back(connection)
-        return row
-
-    def _put_back(self, connection: Any) -> None:
-        with self._lock:
-            self._idle.append(connection)
-
-    def close(self) -> None:
-        """Close the idle connections (at shutdown; and after a broken one, so none is reused)."""
-        with self._lock:
-            idle, self._idle = self._idle, []
-        for connection in idle:
-            connection.close()
-
-    async def one_async(self, sql: str, params: dict[str, Any]) -> tuple | None:
-        """``one`` on the running event loop, through psycopg's asyncio connections."""
         aio = self._connections_for_this_loop()
         async with aio.slots:
-            connection = aio.idle.pop() if aio.idle else await psycopg.AsyncConnection.connect(
-                self.dsn, autocommit=True, connect_timeout=10)
+            connection = aio.idle.pop() if aio.idle else await self._connect()
             try:
                 cursor = await connection.execute(sql, params)
                 row = await cursor.fetchone() if cursor.description else None
             except psycopg.errors.UniqueViolation as exc:
                 aio.idle.append(connection)
                 raise DuplicateRow(str(exc)) from None
-            except BaseException:  # a broken connection, or a cancelled task: its state is unknown
+            except BaseException:  # a broken connection, or a cancelled task
+                broken = connection.broken  # read before closing: a closed connection is never "broken"
                 await _close_quietly(connection)
-                if connection.broken:
+                if broken:  # the server restarted: every idle connection is dead too
                     await self.aclose()
                 raise
             aio.idle.append(connection)
             return row
 
     async def warm_async(self) -> None:
-        """Open every asyncio connection now (a server's start) rather than in the first burst of
+        """Open every connection now (a server's start) rather than in the first burst of
         requests, where connecting made the first second's answers wait several times longer."""
         aio = self._connections_for_this_loop()
         missing = self.max_async - len(aio.idle)
-        opened = await asyncio.gather(*(psycopg.AsyncConnection.connect(self.dsn, autocommit=True, connect_timeout=10)
-                                        for _ in range(missing)), return_exceptions=True)
+        opened = await asyncio.gather(*(self._connect() for _ in range(missing)), return_exceptions=True)
         aio.idle.extend(c for c in opened if not isinstance(c, BaseException))
         if failed := next((c for c in opened if isinstance(c, BaseException)), None):
             raise failed
+
+    async def _connect(self) -> Any:
+        return await psycopg.AsyncConnection.connect(self.dsn, autocommit=True, connect_timeout=10)
 
     def _connections_for_this_loop(self) -> _AsyncConnections:
         """Asyncio connections belong to one event loop (a server process has one; tests start several)."""
@@ -130,7 +96,7 @@ class DirectStatements:
         return self._aio
 
     async def aclose(self) -> None:
-        """Close the idle asyncio connections of the running loop (at shutdown; after a broken one)."""
+        """Close the idle connections of the running loop (at shutdown; after a broken one)."""
         if self._aio is None or self._aio.loop is not asyncio.get_running_loop():
             return
         idle, self._aio.idle = self._aio.idle, []

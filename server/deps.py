@@ -1,7 +1,8 @@
 """FastAPI dependencies; the ``Annotated`` aliases say what a route needs.
 
 The cheap ones (settings, broker, cookie checks) are ``async def`` so FastAPI calls them on the event
-loop instead of sending each to the threadpool. Database work goes through ``Db.run``: one threadpool
+loop instead of sending each to the threadpool. On PostgreSQL the lease and the answer run on the
+event loop too (``Db.direct``); other database work goes through ``Db.run``: one threadpool
 call per request that opens a session, does the work and closes it, so a request never holds a
 pooled connection while it waits for a thread (with a generator dependency the session is closed in
 a later threadpool call, and under load every thread could wait for a connection that only a queued

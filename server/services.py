@@ -157,10 +157,11 @@ def set_demographics(session: Session, *, annotator_id: str, values: dict[str, s
     session.commit()
 
 
-# The hot paths (leasing, answering) run statements built once, on the session's Core connection:
-# building a statement per call and the ORM's unit of work cost more CPU than the SQL round trips.
-# On PostgreSQL each is a single self-committing statement (CTEs), one round trip where BEGIN,
-# the statements and COMMIT took four or five; SQLite (the embedded mode) runs them one by one.
+# The hot paths (leasing, answering) run statements built once: building a statement per call and
+# the ORM's unit of work cost more CPU than the SQL round trips. On PostgreSQL each is a single
+# self-committing statement (CTEs) on the event loop, one round trip where BEGIN, the statements
+# and COMMIT took four or five; SQLite (the embedded mode) runs them one by one on the session's
+# Core connection.
 _queries, _labels, _annotators = (cast(Table, m.__table__) for m in (Query, Label, Annotator))
 _COUNT_LABELS = select(func.count()).select_from(_labels).where(_labels.c.annotator_id == bindparam("annotator_id"))
 _TOUCH_ANNOTATOR = (update(_annotators).where(_annotators.c.id == bindparam("b_id"))
@@ -174,7 +175,7 @@ _QUERY_COLUMNS = ("id", "experiment_id", "left_state", "right_state", "goal", "o
 # The two statements of every label on PostgreSQL, in psycopg's placeholders: each runs alone and
 # commits itself (``DirectStatements``). The lease: the query row (or only its lease fields),
 # last_seen_at when due, the annotator's label count; a lease lost in a crash is harmless (see
-# lease_next), so the commit skips the WAL flush.
+# lease_next_pg), so the commit skips the WAL flush.
 _PG_LEASE = f"""
 WITH relaxed AS (SELECT set_config('synchronous_commit', 'off', true) AS setting),
 upsert AS (
@@ -187,7 +188,7 @@ SELECT (SELECT count(*) FROM labels WHERE annotator_id = %(leased_to)s) AS done,
 """
 _JSON_COLUMNS = tuple(c for c in _QUERY_COLUMNS if isinstance(_queries.c[c].type, JSON))
 # the answer: inserted only while this annotator holds the lease (a durable commit); no row back
-# means not found, answered before, or the lease ran out, which ``record_label`` then tells apart
+# means not found, answered before, or the lease ran out, which ``answer`` then tells apart
 _LABEL_COLUMNS = ("id", "query_id", "annotator_id", "choice", "response_ms", "created_at")
 _PG_ANSWER = f"""
 WITH lease AS (
@@ -237,6 +238,8 @@ def lease_next(session: Session, broker: Broker, *, experiment: Experiment | Exp
     time), at most every 30 s the annotator's last_seen_at, and the annotator's label count. This
     is the SQLite path (the embedded mode); on PostgreSQL ``lease_next_pg`` does the same in one
     statement."""
+    if session.get_bind().dialect.name != "sqlite":
+        raise RuntimeError("lease_next is the SQLite path; on PostgreSQL the server leases with lease_next_pg")
     leased = broker.lease_query(experiment.name, annotator_id, images=images is not None)
     if leased is None:
         return None
@@ -298,6 +301,8 @@ async def serve_next(db: Db, broker: Broker, *, experiment: str, annotator_id: s
                      images: ImageCache | None = None) -> tuple[Lease, int] | None:
     """The next-query request: the experiment (cached after its first use), then the lease, on
     PostgreSQL on the event loop, on SQLite in a worker thread."""
+    if images is not None and images.max_bytes <= 0:  # the cache is off: no PNGs with the lease
+        images = None
     ref = cached_experiment(db.key, experiment)
     if ref is None:
         ref = await db.run(experiment_ref, broker=broker, name=experiment)

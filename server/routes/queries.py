@@ -41,7 +41,7 @@ async def serve_query(server: Server, *, experiment: str, annotator_id: str) -> 
             responses={200: {"content": {"image/png": {}}}, 404: {"model": ErrorPublic}})
 async def query_image(query_id: str, which: ImageKind, server: ServerDep) -> Response:
     """A query's goal, left or right image. (Images of recently leased queries are answered from
-    memory before this route: server.images.CachedImages.)"""
+    memory before this route: server.images.ImageCache, server.hotpath.)"""
     png = await server.broker.image_async(query_id, which)
     if png is None:
         raise HTTPException(404, f"no {which} image for query {query_id!r} (unknown or expired)")

@@ -125,6 +125,11 @@ def test_bad_requests(service):
                           json={"choice": "left"}).status_code == 404
     big = annotator.post(f"/api/v1/queries/{q.query_id}/label", json={"choice": "left", "pad": "x" * 10_000})
     assert big.status_code == 413
+    # the same without a Content-Length (chunked): to the hot path, and to a route that reads its body itself
+    for path in (f"/api/v1/queries/{q.query_id}/label", "/admin/login"):
+        chunked = annotator.post(path, content=iter([b'{"choice": "left", "pad": "', b"x" * 10_000, b'"}']),
+                                 headers={"content-type": "application/json"})
+        assert chunked.status_code == 413 and "request body over" in chunked.json()["detail"], path
     assert annotator.get(f"/api/v1/queries/{q.query_id}/images/middle.png").status_code == 422
     assert count_labels(service) == 0
 
