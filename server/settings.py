@@ -48,9 +48,10 @@ class Settings(BaseSettings):
     served without a Redis read); 0 turns the cache off."""
     db_threads: int = Field(default=16, ge=1, le=64)
     """Threads per server process for SQL work, and as many pooled connections (no request waits
-    for one). SQL round trips on one machine are short, so a few threads keep the CPU busy; many
-    more only fight over the GIL. Mind PostgreSQL's max_connections (100 by default) across
-    all server processes."""
+    for one); on PostgreSQL also the number of asyncio connections for the lease and answer
+    calls (opened at startup). SQL round trips on one machine are short, so a few threads keep
+    the CPU busy; many more only fight over the GIL. Mind PostgreSQL's max_connections (100 by
+    default): a server process may hold up to 2 x this + 1."""
 
     @model_validator(mode="after")
     def _refuse_default_secrets(self) -> Settings:
