@@ -32,13 +32,14 @@ class BodyLimit:
 
     def __init__(self, app: ASGIApp, max_bytes: int):
         self.app, self.max_bytes = app, max_bytes
+        self.detail = f"request body over {max_bytes} bytes"
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         length = next((value for name, value in scope["headers"] if name == b"content-length"), None)
         if length is not None and int(length) > self.max_bytes:
-            return await _reject(send, 413, f"request body over {self.max_bytes} bytes")
+            return await _reject(send, 413, self.detail)
         seen, started = 0, False
 
         async def limited() -> Message:
@@ -46,7 +47,7 @@ class BodyLimit:
             message = await receive()
             seen += len(message.get("body", b""))
             if seen > self.max_bytes:
-                raise _TooLarge(self.max_bytes)
+                raise _TooLarge(self.detail)
             return message
 
         async def sending(message: Message) -> None:
@@ -58,7 +59,7 @@ class BodyLimit:
             await self.app(scope, limited, sending)
         except _TooLarge:
             if not started:  # else the app has answered (FastAPI's handler: 413), or failed midway
-                await _reject(send, 413, f"request body over {self.max_bytes} bytes")
+                await _reject(send, 413, self.detail)
 
 
 class Guard:
@@ -88,8 +89,8 @@ class Guard:
 class _TooLarge(HTTPException):
     """Raised from ``receive``: a route that reads the body itself gets FastAPI's 413 response."""
 
-    def __init__(self, max_bytes: int):
-        super().__init__(413, f"request body over {max_bytes} bytes")
+    def __init__(self, detail: str):
+        super().__init__(413, detail)
 
 
 async def _reject(send: Send, status: int, detail: str) -> None:

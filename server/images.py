@@ -12,6 +12,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Mapping
 
 
 class ImageCache:
@@ -24,7 +25,7 @@ class ImageCache:
         self._items: OrderedDict[tuple[str, str], tuple[bytes, float]] = OrderedDict()
         self._bytes = 0
 
-    def put(self, query_id: str, images: dict[str, bytes]) -> None:
+    def put(self, query_id: str, images: Mapping[str, bytes]) -> None:
         if self.max_bytes <= 0:
             return
         expires = time.monotonic() + self.keep_seconds

@@ -280,7 +280,7 @@ def _lease_row(leased: LeasedQuery, *, experiment: Experiment | ExperimentRef, a
     moment to remember as this annotator's last_seen_at refresh (None: not due)."""
     q = leased.query
     if images is not None:
-        images.put(q.query_id, dict(leased.images))
+        images.put(q.query_id, leased.images)
     stamp = now()
     expires = stamp + dt.timedelta(seconds=lease_seconds)
     row = {"id": q.query_id, "experiment_id": experiment.id, "left_state": q.left_state, "right_state": q.right_state,
