@@ -1,10 +1,12 @@
 """PusherWalls (MuJoCo): a round finger pushes a puck around two walls to a goal on a table.
 
-World units are metres; the table is 0.6 x 0.6 m centred at the origin, seen from above
-(x to the right, y up in images). Two walls cut it into three bands the puck must cross in turn:
-wall A along y = -0.05 from the left edge to x = 0.1 (gap on the right), wall B along y = 0.10
-from x = -0.1 to the right edge (gap on the left). The puck starts in the bottom band, the goal
-is in the top band, so the puck goes right, up through gap A, left, up through gap B, right.
+World units are metres; the table is 0.8 x 0.4 m centred at the origin, seen from above (x to the
+right, y up in images). The layout follows the paper's pusher (the reference's Sawyer push with
+walls): two walls cut the table into three regions the puck must cross in turn. Wall 1 stands at
+x = -0.12 from the bottom edge up to y = 0.05 (a 0.15 m gap above it), wall 2 at x = 0.12 from
+the top edge down to y = -0.05 (a 0.15 m gap below it). The puck starts left of wall 1 and the
+goal is right of wall 2, so the puck goes up, right over the end of wall 1, down the corridor,
+right under the end of wall 2, and up to the goal.
 
 State (``observation``): finger x, y and puck x, y. Goals live in the same space (as in GCSL's
 pusher): the desired goal is the puck on its target with the finger just below it, so hindsight
@@ -31,27 +33,32 @@ from envs.offscreen import OffscreenRenderer
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen on CPU; osmesa also works (libosmesa6)
 
-HALF = 0.3  # the table is [-HALF, HALF]^2
-WALL_A_Y, WALL_A_X = -0.05, (-HALF, 0.10)
-WALL_B_Y, WALL_B_X = 0.10, (-0.10, HALF)
+HALF_X, HALF_Y = 0.4, 0.2  # the table is [-HALF_X, HALF_X] x [-HALF_Y, HALF_Y]
+HALF = np.array([HALF_X, HALF_Y])
+WALL_1_X, WALL_1_Y = -0.12, (-HALF_Y, 0.05)  # from the bottom edge up; the gap is above it
+WALL_2_X, WALL_2_Y = 0.12, (-0.05, HALF_Y)  # from the top edge down; the gap is below it
 WALL_HALF_THICKNESS = 0.012
-GAPS = np.array([[0.20, WALL_A_Y], [-0.20, WALL_B_Y]])  # waypoints: the middle of each gap
+GAPS = np.array([[WALL_1_X, 0.125], [WALL_2_X, -0.125]])  # waypoints: the middle of each gap
 FINGER_RADIUS, PUCK_RADIUS = 0.02, 0.03
 ACTIONS = np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1], [1, 1], [1, -1], [-1, 1], [-1, -1]], dtype=np.float64)
-START_FINGER = np.array([-0.15, -0.25])
-START_PUCK = np.array([-0.10, -0.17])
-GOAL = np.array([0.15, 0.22])
+START_FINGER = np.array([-0.32, -0.15])
+START_PUCK = np.array([-0.22, -0.05])
+GOAL = np.array([0.22, 0.0])
+# the scripted expert's stops for the puck: up beside wall 1, over its end, down the corridor, under wall 2
+VIA_UP, VIA_OVER, VIA_DOWN, VIA_UNDER = (np.array(p) for p in ([-0.21, 0.12], [0.0, 0.12], [0.0, -0.12], [0.23, -0.12]))
 
 
 def _mjcf(image_size: int) -> str:
-    def wall(name, x0, x1, y):
-        return (f'<geom name="{name}" type="box" pos="{(x0 + x1) / 2} {y} 0.03" '
-                f'size="{(x1 - x0) / 2} {WALL_HALF_THICKNESS} 0.03" rgba="0.18 0.19 0.24 1"/>')
+    def box(name, cx, cy, sx, sy):
+        return (f'<geom name="{name}" type="box" pos="{cx} {cy} 0.03" size="{sx} {sy} 0.03" '
+                f'rgba="0.18 0.19 0.24 1"/>')
 
-    border = "".join(
-        f'<geom name="border{i}" type="box" pos="{x} {y} 0.03" size="{sx} {sy} 0.03" rgba="0.18 0.19 0.24 1"/>'
-        for i, (x, y, sx, sy) in enumerate([(0, HALF + 0.01, HALF + 0.02, 0.01), (0, -HALF - 0.01, HALF + 0.02, 0.01),
-                                            (HALF + 0.01, 0, 0.01, HALF + 0.02), (-HALF - 0.01, 0, 0.01, HALF + 0.02)]))
+    def wall(name, x, y0, y1):
+        return box(name, x, (y0 + y1) / 2, WALL_HALF_THICKNESS, (y1 - y0) / 2)
+
+    border = "".join(box(f"border{i}", x, y, sx, sy) for i, (x, y, sx, sy) in enumerate([
+        (0, HALF_Y + 0.01, HALF_X + 0.02, 0.01), (0, -HALF_Y - 0.01, HALF_X + 0.02, 0.01),
+        (HALF_X + 0.01, 0, 0.01, HALF_Y + 0.02), (-HALF_X - 0.01, 0, 0.01, HALF_Y + 0.02)]))
     return f"""
 <mujoco model="pusher_walls">
   <option timestep="0.005" gravity="0 0 0"/>
@@ -59,11 +66,11 @@ def _mjcf(image_size: int) -> str:
     <headlight ambient="0.6 0.6 0.6" diffuse="0.4 0.4 0.4" specular="0 0 0"/></visual>
   <default><geom friction="0.3 0.005 0.0001" solref="0.005 1"/></default>
   <worldbody>
-    <geom name="table" type="plane" size="{HALF + 0.02} {HALF + 0.02} 0.01" rgba="0.95 0.94 0.91 1"
+    <geom name="table" type="plane" size="{HALF_X + 0.02} {HALF_Y + 0.02} 0.01" rgba="0.95 0.94 0.91 1"
           contype="0" conaffinity="0"/>
     {border}
-    {wall("wall_a", *WALL_A_X, WALL_A_Y)}
-    {wall("wall_b", *WALL_B_X, WALL_B_Y)}
+    {wall("wall_1", WALL_1_X, *WALL_1_Y)}
+    {wall("wall_2", WALL_2_X, *WALL_2_Y)}
     <site name="goal" type="cylinder" pos="{GOAL[0]} {GOAL[1]} 0.001" size="{PUCK_RADIUS} 0.001"
           rgba="0.18 0.67 0.27 0.9"/>
     <body name="puck" pos="0 0 0.02">
@@ -76,11 +83,11 @@ def _mjcf(image_size: int) -> str:
       <joint name="finger_y" type="slide" axis="0 1 0" damping="20"/>
       <geom name="finger" type="cylinder" size="{FINGER_RADIUS} 0.03" mass="0.5" rgba="0.16 0.39 0.86 1"/>
     </body>
-    <camera name="top" pos="0 0 1.25" xyaxes="1 0 0 0 1 0" fovy="30"/>
+    <camera name="top" pos="0 0 1.63" xyaxes="1 0 0 0 1 0" fovy="30"/>
   </worldbody>
   <actuator>
-    <position name="finger_x" joint="finger_x" kp="300" ctrlrange="-{HALF} {HALF}" ctrllimited="true"/>
-    <position name="finger_y" joint="finger_y" kp="300" ctrlrange="-{HALF} {HALF}" ctrllimited="true"/>
+    <position name="finger_x" joint="finger_x" kp="300" ctrlrange="-{HALF_X} {HALF_X}" ctrllimited="true"/>
+    <position name="finger_y" joint="finger_y" kp="300" ctrlrange="-{HALF_Y} {HALF_Y}" ctrllimited="true"/>
   </actuator>
 </mujoco>
 """
@@ -92,22 +99,22 @@ def puck_target(goal: np.ndarray) -> np.ndarray:
     return goal[2:4] if goal.shape[-1] == 4 else goal[:2]
 
 
-def band(y: np.ndarray) -> np.ndarray:
-    """0 below wall A, 1 between the walls, 2 above wall B."""
-    return (y >= WALL_A_Y).astype(int) + (y >= WALL_B_Y).astype(int)
+def region(x: np.ndarray) -> np.ndarray:
+    """0 left of wall 1, 1 in the corridor between the walls, 2 right of wall 2."""
+    return (x >= WALL_1_X).astype(int) + (x >= WALL_2_X).astype(int)
 
 
 def route_length(points: np.ndarray, goal: np.ndarray) -> np.ndarray:
-    """Length of the way from each point (N, 2) to the goal through the gaps between the bands."""
+    """Length of the way from each point (N, 2) to the goal through the gaps between the regions."""
     points = np.atleast_2d(points)
     goal = np.asarray(goal, dtype=np.float64)
-    bp, bg = band(points[:, 1]), int(band(np.array([goal[1]]))[0])
+    rp, rg = region(points[:, 0]), int(region(np.array([goal[0]]))[0])
     out = np.empty(len(points))
-    for i, (p, b) in enumerate(zip(points, bp, strict=True)):
-        if b == bg:
+    for i, (p, r) in enumerate(zip(points, rp, strict=True)):
+        if r == rg:
             out[i] = np.linalg.norm(p - goal)
             continue
-        gaps = GAPS[b:bg] if b < bg else GAPS[bg:b][::-1]
+        gaps = GAPS[r:rg] if r < rg else GAPS[rg:r][::-1]
         way = np.vstack([p, gaps, goal])
         out[i] = np.linalg.norm(np.diff(way, axis=0), axis=1).sum()
     return out
@@ -121,21 +128,27 @@ def _direction_action(vector: np.ndarray) -> int:
     return 1 + int(np.argmax(dirs @ (vector / np.linalg.norm(vector))))
 
 
-def scripted_action(state: np.ndarray, goal: np.ndarray) -> int:
-    """A scripted expert: get behind the puck (as seen from its next waypoint), then push.
+def _puck_stop(puck: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """Where the scripted expert pushes the puck next (for the default layout, goal right of wall 2)."""
+    x, y = puck
+    r = int(region(np.array([x]))[0])
+    if r == 0:
+        return VIA_UP if y < 0.11 else VIA_OVER
+    if r == 1:
+        if y > 0.0 and x < -0.03:
+            return VIA_OVER
+        return VIA_DOWN if y > -0.11 else VIA_UNDER
+    return VIA_UNDER if (y < -0.09 and x < 0.2) else goal
 
-    The puck's next waypoint is a point just past the next gap, or the goal in the goal's band.
-    The finger goes round the puck (never through it) to the pushing spot, then pushes along the
-    line to the waypoint, correcting sideways drift by re-aiming every step."""
+
+def scripted_action(state: np.ndarray, goal: np.ndarray) -> int:
+    """A scripted expert: get behind the puck (as seen from its next stop), then push.
+
+    The puck's stops run up beside wall 1, over its end, down the corridor, under the end of
+    wall 2, then to the goal. The finger goes round the puck (never through it) to the pushing
+    spot, then pushes along the line to the stop, correcting sideways drift by re-aiming every step."""
     finger, puck = np.asarray(state[0:2], np.float64), np.asarray(state[2:4], np.float64)
-    goal = puck_target(goal)
-    b, bg = int(band(np.array([puck[1]]))[0]), int(band(np.array([goal[1]]))[0])
-    if b < bg:
-        target = GAPS[b] + np.array([0.0, 0.05])
-    elif b > bg:
-        target = GAPS[b - 1] - np.array([0.0, 0.05])
-    else:
-        target = goal
+    target = _puck_stop(puck, puck_target(goal))
     to_target = target - puck
     if np.linalg.norm(to_target) < 0.01:
         return 0
@@ -152,7 +165,7 @@ def scripted_action(state: np.ndarray, goal: np.ndarray) -> int:
     if ahead > -0.5 * contact and np.linalg.norm(rel) < contact + 0.03:
         perp = np.array([-u[1], u[0]])
         side = perp if rel @ perp >= 0 else -perp
-        waypoint = puck + side * (contact + 0.02) - u * 0.5 * contact
+        waypoint = puck + side * (contact + 0.015) - u * (contact + 0.004)
         return _direction_action(waypoint - finger)
     return _direction_action(spot - finger)
 
@@ -160,7 +173,7 @@ def scripted_action(state: np.ndarray, goal: np.ndarray) -> int:
 class PusherWallsEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, *, max_episode_steps: int = 150, step_size: float = 0.02, image_size: int = 160,
+    def __init__(self, *, max_episode_steps: int = 150, step_size: float = 0.02, image_size: int = 192,
                  start_noise: float = 0.01, goal_noise: float = 0.01, render_mode: str | None = None):
         import mujoco
 
@@ -176,7 +189,7 @@ class PusherWallsEnv(gym.Env):
         self.stuck_threshold = 0.5 * self.step_size
         self.substeps = 20  # 0.1 s of physics per env step
         self._goal_site = self.model.site("goal").id
-        low = np.full(4, -HALF, np.float32)
+        low = -np.tile(HALF, 2).astype(np.float32)
         state_box = spaces.Box(low, -low, dtype=np.float32)
         self.observation_space = spaces.Dict({"observation": state_box, "achieved_goal": state_box,
                                               "desired_goal": state_box})

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from envs import make_env
-from envs.pusher import GAPS, WALL_A_Y, PusherWallsEnv, route_length, scripted_action
+from envs import make_env, pusher
+from envs.pusher import GAPS, GOAL, START_PUCK, PusherWallsEnv, route_length, scripted_action
 from trainer.explorer import at_target
 
 
@@ -53,30 +53,30 @@ def test_render_state_of_a_stored_state_equals_the_live_image(env):
 
 def test_the_finger_cannot_pass_a_wall(env):
     obs, _ = env.reset(seed=0)
-    for _ in range(60):  # straight up into wall A from below (the finger starts under it)
-        obs = env.step(3)[0]
-    assert obs["observation"][1] < WALL_A_Y
+    for _ in range(60):  # straight right into wall 1 (the finger starts left of it, below its end)
+        obs = env.step(1)[0]
+    assert obs["observation"][0] < pusher.WALL_1_X - pusher.WALL_HALF_THICKNESS
 
 
 def test_the_stop_rule_looks_at_the_puck_only(env):
-    target = env.goal_state(np.array([0.15, 0.22]))
+    target = env.goal_state(GOAL)
     state = target.copy()
-    state[0:2] = [-0.2, -0.2]  # the finger far from the target's finger, the puck on the target's puck
+    state[0:2] = [-0.3, -0.15]  # the finger far from the target's finger, the puck on the target's puck
     assert at_target(env, state, target, 0.03)
     state[2] += 0.05
     assert not at_target(env, state, target, 0.03)
 
 
 def test_shaped_distance_is_zero_at_the_goal_and_follows_the_gaps(env):
-    goal = np.array([0.15, 0.22])
-    at_goal = np.array([0.15, 0.17, 0.15, 0.22])  # puck on the goal, finger touching it
+    goal = GOAL
+    at_goal = np.array([0.22, -0.05, 0.22, 0.0])  # puck on the goal, finger touching it
     assert env.goal_distance(at_goal, goal) == pytest.approx(0.0)
     assert env.is_success(at_goal, goal)
     # the route is continuous where the puck crosses a gap, and longer than the straight line
-    below, above = GAPS[0] - [0, 1e-6], GAPS[0] + [0, 1e-6]
-    assert route_length(below, goal)[0] == pytest.approx(route_length(above, goal)[0], abs=1e-5)
-    start = np.array([-0.1, -0.17])
-    assert route_length(start, goal)[0] > np.linalg.norm(start - goal) + 0.3
+    for gap in GAPS:
+        before, after = gap - [1e-6, 0], gap + [1e-6, 0]
+        assert route_length(before, goal)[0] == pytest.approx(route_length(after, goal)[0], abs=1e-5)
+    assert route_length(START_PUCK, goal)[0] > np.linalg.norm(START_PUCK - goal) + 0.2
 
 
 def test_the_scripted_expert_solves_it_and_the_distance_falls_along_its_way(env):
