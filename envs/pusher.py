@@ -66,6 +66,7 @@ def _mjcf(image_size: int) -> str:
     <headlight ambient="0.6 0.6 0.6" diffuse="0.4 0.4 0.4" specular="0 0 0"/></visual>
   <default><geom friction="0.3 0.005 0.0001" solref="0.005 1"/></default>
   <worldbody>
+    <geom name="floor" type="plane" pos="0 0 -0.002" size="1 1 0.01" rgba="0.80 0.80 0.78 1" contype="0" conaffinity="0"/>
     <geom name="table" type="plane" size="{HALF_X + 0.02} {HALF_Y + 0.02} 0.01" rgba="0.95 0.94 0.91 1"
           contype="0" conaffinity="0"/>
     {border}
