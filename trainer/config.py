@@ -76,6 +76,10 @@ class TrainConfig:
     policy_fourier: bool = True
     policy_fourier_scale: float = 1.0
     policy_lr: float = 5e-4
+    policy_lr_final: float | None = None
+    """Optional linear decay of the policy's learning rate, from policy_lr at the first env step to
+    this value at max_env_steps (None: constant). A late, small rate keeps the greedy policy from
+    swinging between solving the task and not once the data has converged."""
     policy_batch: int = 100
     policy_updates_per_episode: int = 50
     grad_clip: float = 5.0

@@ -177,6 +177,7 @@ class HuGE:
 
             # ---- Algorithm 1, line 7: GCSL policy update on hindsight-relabelled data ----------------
             with self._timed("policy_update"):
+                self.policy.set_lr(self._policy_lr())
                 for _ in range(cfg.policy_updates_per_episode * episodes):
                     self._recent["policy_loss"].append(self.policy.update(self.buffer.sample(cfg.policy_batch, rng)))
 
@@ -201,6 +202,14 @@ class HuGE:
         c.wall_seconds = time.perf_counter() - started
         self.save_checkpoint()
         return self.finish()
+
+    def _policy_lr(self) -> float:
+        """policy_lr, or its linear decay toward policy_lr_final over the env-step budget."""
+        cfg = self.cfg
+        if cfg.policy_lr_final is None:
+            return cfg.policy_lr
+        progress = min(1.0, self.counters.env_steps / max(cfg.max_env_steps, 1))
+        return cfg.policy_lr + (cfg.policy_lr_final - cfg.policy_lr) * progress
 
     def _crossed(self, every: int, episodes: int) -> int:
         """How many multiples of ``every`` the episode count passed in the last round (0 or 1 when

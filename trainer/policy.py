@@ -45,6 +45,10 @@ class _Policy:
         self.average_decay = average_decay
         self.greedy_net = copy.deepcopy(self.net).requires_grad_(False) if average_decay > 0 else self.net
 
+    def set_lr(self, lr: float) -> None:
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+
     def _net(self, greedy: bool) -> nn.Module:
         return self.greedy_net if greedy else self.net
 

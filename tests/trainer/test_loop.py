@@ -95,3 +95,20 @@ def test_a_wall_clock_budget_stops_the_run(tmp_path):
     summary = HuGE(tiny_config(max_env_steps=10_000_000, max_minutes=0.02), tmp_path).train()
     assert 0 < summary["env_steps"] < 10_000_000
     assert summary["max_minutes"] == 0.02 and (tmp_path / "summary.json").exists()
+
+
+def test_policy_rate_decays_linearly_over_the_budget(tmp_path):
+    run = HuGE(tiny_config(max_env_steps=1000, policy_lr=4e-4, policy_lr_final=1e-4), tmp_path / "decay")
+    rates = []
+    for steps in (0, 500, 1000, 2000):
+        run.counters.env_steps = steps
+        rates.append(run._policy_lr())
+    assert rates == pytest.approx([4e-4, 2.5e-4, 1e-4, 1e-4])
+    run.counters.env_steps = 0
+    summary = run.train()
+    # the last round of updates ran just before the budget was spent: close to the final rate
+    assert run.policy.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4, abs=3e-5)
+    assert summary["env_steps"] >= 1000
+    constant = HuGE(tiny_config(max_env_steps=300, policy_lr=4e-4), tmp_path / "constant")
+    constant.train()
+    assert constant.policy.optimizer.param_groups[0]["lr"] == pytest.approx(4e-4)
