@@ -204,11 +204,12 @@ class HuGE:
         return self.finish()
 
     def _policy_lr(self) -> float:
-        """policy_lr, or its linear decay toward policy_lr_final over the env-step budget."""
+        """policy_lr, or its linear decay toward policy_lr_final over policy_lr_decay_steps env steps."""
         cfg = self.cfg
         if cfg.policy_lr_final is None:
             return cfg.policy_lr
-        progress = min(1.0, self.counters.env_steps / max(cfg.max_env_steps, 1))
+        span = cfg.policy_lr_decay_steps or cfg.max_env_steps
+        progress = min(1.0, self.counters.env_steps / max(span, 1))
         return cfg.policy_lr + (cfg.policy_lr_final - cfg.policy_lr) * progress
 
     def _crossed(self, every: int, episodes: int) -> int:

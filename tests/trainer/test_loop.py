@@ -109,6 +109,10 @@ def test_policy_rate_decays_linearly_over_the_budget(tmp_path):
     # the last round of updates ran just before the budget was spent: close to the final rate
     assert run.policy.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4, abs=3e-5)
     assert summary["env_steps"] >= 1000
+    fixed = HuGE(tiny_config(max_env_steps=1000, policy_lr=4e-4, policy_lr_final=1e-4, policy_lr_decay_steps=4000),
+                 tmp_path / "fixed")
+    fixed.counters.env_steps = 1000
+    assert fixed._policy_lr() == pytest.approx(3.25e-4)
     constant = HuGE(tiny_config(max_env_steps=300, policy_lr=4e-4), tmp_path / "constant")
     constant.train()
     assert constant.policy.optimizer.param_groups[0]["lr"] == pytest.approx(4e-4)
