@@ -98,11 +98,9 @@ ENVS: dict[str, EnvSpec] = {
             "eval_every": 20,
             "eval_episodes": 5,
             "true_goal_prob": 0.1,
-            # the policy's rate decays linearly from 5e-4 to 1e-4 over 1M env steps (the paper's budget): at a
-            # constant 5e-4 seed 3's greedy policy flipped between success 1 and 0 for its last
-            # 23 min (0.176); a constant 2.5e-4 learned too slowly for the hour (BENCHMARKS.md)
-            "policy_lr_final": 1e-4,
-            "policy_lr_decay_steps": 1_000_000,
+            # the policy's rate stays constant: a decay 5e-4 -> 1e-4 over 1M env steps
+            # (--set policy_lr_final=0.0001) solved seed 3 in 59 min, which the constant rate misses,
+            # but seed 0 then needed 475k env steps to a first pass instead of 335k (BENCHMARKS.md)
         },
     ),
     "kitchen": EnvSpec(
