@@ -78,8 +78,8 @@ class TrainConfig:
     policy_lr: float = 5e-4
     policy_lr_final: float | None = None
     """Optional linear decay of the policy's learning rate, from policy_lr at the first env step to
-    this value after policy_lr_decay_steps env steps (None: constant). A late, small rate keeps the
-    greedy policy from swinging between solving the task and not once the data has converged."""
+    this value after policy_lr_decay_steps env steps (None: constant). Meant for a greedy policy that
+    swings between solving the task and not late in a run (the pusher's tries: BENCHMARKS.md)."""
     policy_lr_decay_steps: int | None = None
     """Env steps of that decay; None takes max_env_steps. Give it explicitly when a run may be
     resumed with a larger budget, so that the schedule does not change on the way."""
