@@ -77,11 +77,14 @@ class TrainConfig:
     policy_fourier_scale: float = 1.0
     policy_lr: float = 5e-4
     policy_lr_final: float | None = None
-    """Optional linear decay of the policy's learning rate, from policy_lr at the first env step to
-    this value after policy_lr_decay_steps env steps (None: constant). Meant for a greedy policy that
-    swings between solving the task and not late in a run (the pusher's tries: BENCHMARKS.md)."""
+    """Optional linear decay of the policy's learning rate, from policy_lr at env step
+    policy_lr_decay_start to this value policy_lr_decay_steps env steps later (None: constant).
+    Meant for a greedy policy that swings between solving the task and not late in a run (the
+    pusher's tries: BENCHMARKS.md)."""
+    policy_lr_decay_start: int = 0
+    """Env step at which that decay begins; the rate is policy_lr until then."""
     policy_lr_decay_steps: int | None = None
-    """Env steps of that decay; None takes max_env_steps. Give it explicitly when a run may be
+    """Env steps of that decay; None: until max_env_steps. Give it explicitly when a run may be
     resumed with a larger budget, so that the schedule does not change on the way."""
     policy_batch: int = 100
     policy_updates_per_episode: int = 50

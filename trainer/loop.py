@@ -204,12 +204,14 @@ class HuGE:
         return self.finish()
 
     def _policy_lr(self) -> float:
-        """policy_lr, or its linear decay toward policy_lr_final over policy_lr_decay_steps env steps."""
+        """policy_lr, or its linear decay toward policy_lr_final over policy_lr_decay_steps env steps
+        from policy_lr_decay_start on."""
         cfg = self.cfg
         if cfg.policy_lr_final is None:
             return cfg.policy_lr
-        span = cfg.policy_lr_decay_steps or cfg.max_env_steps
-        progress = min(1.0, self.counters.env_steps / max(span, 1))
+        start = cfg.policy_lr_decay_start
+        span = cfg.policy_lr_decay_steps or cfg.max_env_steps - start
+        progress = min(1.0, max(0.0, (self.counters.env_steps - start) / max(span, 1)))
         return cfg.policy_lr + (cfg.policy_lr_final - cfg.policy_lr) * progress
 
     def _crossed(self, every: int, episodes: int) -> int:

@@ -113,6 +113,13 @@ def test_policy_rate_decays_linearly_over_the_budget(tmp_path):
                  tmp_path / "fixed")
     fixed.counters.env_steps = 1000
     assert fixed._policy_lr() == pytest.approx(3.25e-4)
+    late = HuGE(tiny_config(max_env_steps=1000, policy_lr=4e-4, policy_lr_final=1e-4, policy_lr_decay_start=600),
+                tmp_path / "late")
+    late_rates = []
+    for steps in (0, 600, 800, 1000, 1500):
+        late.counters.env_steps = steps
+        late_rates.append(late._policy_lr())
+    assert late_rates == pytest.approx([4e-4, 4e-4, 2.5e-4, 1e-4, 1e-4])
     constant = HuGE(tiny_config(max_env_steps=300, policy_lr=4e-4), tmp_path / "constant")
     constant.train()
     assert constant.policy.optimizer.param_groups[0]["lr"] == pytest.approx(4e-4)
