@@ -429,7 +429,7 @@ def bench_robots(
     benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
 ) -> None:
     """HuGE (oracle labels) on the robot tasks within a wall-clock budget, beside the paper's table."""
-    from trainer.robotbench import PAPER_BUDGET, run_robot_bench
+    from trainer.robotbench import PAPER_BUDGET, ReusedRunMismatch, run_robot_bench
 
     names = [e.strip() for e in envs.split(",") if e.strip()]
     unknown = [n for n in names if n not in PAPER_BUDGET]
@@ -439,8 +439,11 @@ def bench_robots(
         seed_list = _parse_seeds(seeds)
     except ValueError as exc:
         fail(str(exc))
-    run_robot_bench(envs=names, seeds=seed_list, max_minutes=max_minutes, jobs=jobs, out=out,
-                    benchmarks_file=benchmarks_file, console=console, reuse=reuse, workers=workers)
+    try:
+        run_robot_bench(envs=names, seeds=seed_list, max_minutes=max_minutes, jobs=jobs, out=out,
+                        benchmarks_file=benchmarks_file, console=console, reuse=reuse, workers=workers)
+    except ReusedRunMismatch as exc:
+        fail(str(exc))
 
 
 @bench_app.command("rollouts")

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from trainer.bench import _run_one, machine_description, update_benchmarks
+from trainer.config import TrainConfig
 from trainer.metrics import read_metrics
 from trainer.plots import plot_curves
 
@@ -19,6 +20,38 @@ from trainer.plots import plot_curves
 PAPER_HUGE = {"pusher": 0.11, "kitchen": 0.67, "block_stacking": 0.0, "bandu": 0.36}
 PAPER_BUDGET = {"pusher": 1_000_000, "kitchen": 10_000_000, "block_stacking": 2_500_000, "bandu": 2_500_000}
 TARGET = {"pusher": 0.11, "block_stacking": 0.05}  # issue 5: within the wall-clock budget, per seed
+
+
+class ReusedRunMismatch(ValueError):
+    """--reuse found a finished run trained under another configuration than the bench's command gives."""
+
+
+def config_differences(saved: dict, expected: TrainConfig) -> list[str]:
+    """Fields where a run's saved configuration differs from ``expected``, as "name: saved (bench: expected)".
+    A field the run does not record (it predates the field) counts as its default."""
+    want = json.loads(json.dumps(expected.to_dict()))
+    defaults = json.loads(json.dumps(TrainConfig(env=expected.env).to_dict()))
+    have = json.loads(json.dumps(saved, default=str))
+    return [f"{name}: {have.get(name, defaults[name])!r} (bench: {value!r})" for name, value in want.items()
+            if have.get(name, defaults[name]) != value]
+
+
+def check_reused_run(env: str, seed: int, run_dir: Path, summary: dict, *, max_minutes: float, workers: int) -> None:
+    """Refuse to put a run in the table that the bench's own command would not have trained."""
+    from trainer.loop import checkpoint_config
+
+    saved = summary.get("config") or checkpoint_config(run_dir)
+    if saved is None:
+        raise ReusedRunMismatch(f"--reuse: {run_dir} has a summary but neither its configuration nor a checkpoint; "
+                                "rerun it without --reuse")
+    expected = TrainConfig.for_env(env, mode="huge", feedback="oracle", seed=seed, max_env_steps=PAPER_BUDGET[env],
+                                   max_minutes=max_minutes, stop_on_success=True, rollout_workers=workers)
+    differences = config_differences(saved, expected)
+    if differences:
+        raise ReusedRunMismatch(
+            f"--reuse: {run_dir} was trained under another configuration than this bench's command gives: "
+            f"{'; '.join(differences)}. Rerun it without --reuse, or change the env's defaults (envs/registry.py) "
+            "if that configuration is the one to report")
 
 
 def run_robot_bench(*, envs: list[str], seeds: list[int], max_minutes: float, jobs: int, out: Path,
@@ -34,6 +67,12 @@ def run_robot_bench(*, envs: list[str], seeds: list[int], max_minutes: float, jo
             runs.append((env, seed, run_dir, cmd))
     console.print(f"bench robots: {len(runs)} runs ({', '.join(envs)} x seeds {seeds}), {jobs} at a time, "
                   f"{max_minutes:g} min each at most")
+    if reuse:  # before anything runs: a table is built from one configuration or not at all
+        for env, seed, run_dir, _cmd in runs:
+            summary_path = run_dir / "summary.json"
+            if summary_path.exists():
+                check_reused_run(env, seed, run_dir, json.loads(summary_path.read_text()), max_minutes=max_minutes,
+                                 workers=workers)
     started = time.perf_counter()
 
     def launch(item):

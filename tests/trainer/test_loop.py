@@ -24,6 +24,7 @@ def test_counts_real_env_steps_and_writes_the_summary(tmp_path):
                 "wall_seconds", "mode", "env", "seed"):
         assert key in saved
     assert saved["labels_used"] > 0
+    assert saved["config"] == json.loads(json.dumps(run.cfg.to_dict()))  # what --reuse checks a run against
     for name in ("metrics.csv", "curves.png", "heatmap.png", "checkpoint.pt"):
         assert (tmp_path / name).exists(), name
     assert any(p.name.startswith("events.out.tfevents") for p in (tmp_path / "tb").iterdir())

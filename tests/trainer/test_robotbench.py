@@ -1,7 +1,14 @@
 """The robot benchmark's table (paper figures beside ours, targets judged per seed) and its curves' colours."""
 
+import json
+from io import StringIO
+
+import pytest
+from rich.console import Console
+
+from trainer.config import TrainConfig
 from trainer.plots import line_groups
-from trainer.robotbench import format_section
+from trainer.robotbench import PAPER_BUDGET, ReusedRunMismatch, format_section, run_robot_bench
 
 
 def summary(seed, distance, success, steps_to_success):
@@ -27,3 +34,33 @@ def test_the_seeds_of_one_mode_get_a_colour_each_and_modes_share_one_when_compar
     modes = line_groups(["huge s0", "huge s1", "gcsl s0", "gcsl s1"])
     assert modes["huge s0"] == modes["huge s1"] == ("huge", "C0")
     assert modes["gcsl s0"] == modes["gcsl s1"] == ("gcsl", "C1")
+
+
+def bench_config(**changes):
+    cfg = TrainConfig.for_env("pusher", mode="huge", feedback="oracle", seed=0, max_env_steps=PAPER_BUDGET["pusher"],
+                              max_minutes=60, stop_on_success=True, **changes)
+    return json.loads(json.dumps(cfg.to_dict()))
+
+
+def test_reuse_refuses_a_run_trained_under_another_configuration(tmp_path):
+    benchmarks = tmp_path / "BENCHMARKS.md"
+    benchmarks.write_text("# Benchmarks\n")
+    run_dir = tmp_path / "pusher-s0"
+    run_dir.mkdir()
+    record = {**summary(0, 0.02, 1.0, 15_000), "success_threshold": 0.03}
+    saved = bench_config(policy_lr_final=1e-4)
+    del saved["policy_average"]  # a field the run predates counts as its default
+    (run_dir / "summary.json").write_text(json.dumps({**record, "config": saved}))
+    console = Console(file=StringIO())
+    with pytest.raises(ReusedRunMismatch) as caught:
+        run_robot_bench(envs=["pusher"], seeds=[0], max_minutes=60, jobs=1, out=tmp_path, benchmarks_file=benchmarks,
+                        console=console, reuse=True)
+    assert "policy_lr_final: 0.0001 (bench: None)" in str(caught.value)
+    assert "policy_average" not in str(caught.value)
+    assert benchmarks.read_text() == "# Benchmarks\n"  # nothing written from a mixed table
+    (run_dir / "summary.json").write_text(json.dumps({**record, "config": bench_config()}))
+    (run_dir / "metrics.csv").write_text("time/env_steps,time/wall_seconds,eval/success_rate,eval/final_distance,"
+                                         "explore/breadcrumb_distance\n7000,700,0.0,0.5,0.3\n15000,1500,1.0,0.02,0.01\n")
+    run_robot_bench(envs=["pusher"], seeds=[0], max_minutes=60, jobs=1, out=tmp_path, benchmarks_file=benchmarks,
+                    console=console, reuse=True)
+    assert "| pusher | 0.11 (1,000,000) | 0.020 (mean 0.020) |" in benchmarks.read_text()
