@@ -98,9 +98,12 @@ ENVS: dict[str, EnvSpec] = {
             "eval_every": 20,
             "eval_episodes": 5,
             "true_goal_prob": 0.1,
-            # the policy's rate stays constant: a decay 5e-4 -> 1e-4 over 1M env steps
-            # (--set policy_lr_final=0.0001) solved seed 3 in 59 min, which the constant rate misses,
-            # but seed 0 then needed 475k env steps to a first pass instead of 335k (BENCHMARKS.md)
+            # the policy's rate: constant for 400k env steps (where three of four seeds learn the task),
+            # then down to 1e-4 over 500k more, which keeps the greedy policy from flipping in and out
+            # of solving it; a decay from the first step slowed seed 0 down (BENCHMARKS.md)
+            "policy_lr_final": 1e-4,
+            "policy_lr_decay_start": 400_000,
+            "policy_lr_decay_steps": 500_000,
         },
     ),
     "kitchen": EnvSpec(
