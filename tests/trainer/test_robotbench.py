@@ -48,14 +48,14 @@ def test_reuse_refuses_a_run_trained_under_another_configuration(tmp_path):
     run_dir = tmp_path / "pusher-s0"
     run_dir.mkdir()
     record = {**summary(0, 0.02, 1.0, 15_000), "success_threshold": 0.03}
-    saved = bench_config(policy_lr_final=1e-4)
+    saved = bench_config(policy_batch=77)
     del saved["policy_average"]  # a field the run predates counts as its default
     (run_dir / "summary.json").write_text(json.dumps({**record, "config": saved}))
     console = Console(file=StringIO())
     with pytest.raises(ReusedRunMismatch) as caught:
         run_robot_bench(envs=["pusher"], seeds=[0], max_minutes=60, jobs=1, out=tmp_path, benchmarks_file=benchmarks,
                         console=console, reuse=True)
-    assert "policy_lr_final: 0.0001 (bench: None)" in str(caught.value)
+    assert f"policy_batch: 77 (bench: {bench_config()['policy_batch']})" in str(caught.value)
     assert "policy_average" not in str(caught.value)
     assert benchmarks.read_text() == "# Benchmarks\n"  # nothing written from a mixed table
     (run_dir / "summary.json").write_text(json.dumps({**record, "config": bench_config()}))
