@@ -7,6 +7,7 @@ ARG TORCH_INDEX_URL=""
 RUN pip install ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"} "torch==2.13.0"
 WORKDIR /app
 COPY pyproject.toml README.md alembic.ini ./
+COPY contract contract
 COPY huge huge
 COPY envs envs
 COPY server server

@@ -211,7 +211,7 @@ def bench_nav(
     reuse: Annotated[bool, typer.Option(help="Rebuild the table from runs already in --out (no training).")] = False,
 ) -> None:
     """Run modes x seeds side by side; write the paper-style table to BENCHMARKS.md and a PNG of the curves."""
-    from trainer.bench import run_nav_bench
+    from huge.bench.nav import run_nav_bench
 
     try:
         seed_list = _parse_seeds(seeds)
@@ -266,7 +266,7 @@ def queries_seed(
     """Render COUNT pairs of real env states and push them through the broker, as the trainer does."""
     import re
 
-    from huge.broker import RedisBroker
+    from contract.broker import RedisBroker
     from trainer.queries import seed_queries
 
     if not re.fullmatch(r"[a-z0-9][a-z0-9_-]{0,63}", experiment):
@@ -403,7 +403,7 @@ def bench_server(
     benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
 ) -> None:
     """Load-test uvicorn + PostgreSQL + Redis on 127.0.0.1 with simulated annotators; record in BENCHMARKS.md."""
-    from huge.loadtest import run_server_bench
+    from huge.bench.server import run_server_bench
 
     try:
         level_list = [int(x) for x in levels.split(",") if x.strip()]
@@ -429,7 +429,7 @@ def bench_robots(
     benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
 ) -> None:
     """HuGE (oracle labels) on the robot tasks within a wall-clock budget, beside the paper's table."""
-    from trainer.robotbench import PAPER_BUDGET, ReusedRunMismatch, run_robot_bench
+    from huge.bench.robots import PAPER_BUDGET, ReusedRunMismatch, run_robot_bench
 
     names = [e.strip() for e in envs.split(",") if e.strip()]
     unknown = [n for n in names if n not in PAPER_BUDGET]
@@ -455,7 +455,7 @@ def bench_rollouts(
     benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
 ) -> None:
     """Exploration and evaluation env steps/s without and with rollout worker processes; record in BENCHMARKS.md."""
-    from trainer.rolloutbench import run_rollout_bench
+    from huge.bench.rollouts import run_rollout_bench
 
     if env == EnvName.nav2d:
         fail("bench rollouts needs an env with its own map; nav2d needs --layout")
@@ -481,7 +481,7 @@ def bench_envs(
 ) -> None:
     """Env steps/s and images/s (render_state) per env; record in BENCHMARKS.md."""
     from envs import ENVS
-    from huge.envbench import run_env_bench
+    from huge.bench.envs import run_env_bench
 
     names = [e.strip() for e in envs.split(",") if e.strip()]
     unknown = [n for n in names if n not in ENVS or n == "nav2d"]
@@ -508,7 +508,7 @@ def bench_crowd(
     benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
 ) -> None:
     """FourRooms end to end with simulated annotators over HTTP (distributed and embedded); record in BENCHMARKS.md."""
-    from huge.crowdbench import run_crowd_bench
+    from huge.bench.crowd import run_crowd_bench
 
     mode_list = [m.strip() for m in modes.split(",") if m.strip()]
     if not mode_list or any(m not in ("distributed", "embedded") for m in mode_list):

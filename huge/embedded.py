@@ -12,7 +12,7 @@ import threading
 import time
 from pathlib import Path
 
-from huge.broker import InProcessBroker
+from contract.broker import InProcessBroker
 
 
 def start_embedded(*, port: int, host: str, out: Path, crowd: int, noise: float, skip_prob: float,

@@ -14,7 +14,7 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from huge.broker import Broker, InProcessBroker, RedisBroker
+from contract.broker import Broker, InProcessBroker, RedisBroker
 from server import db, services
 from server.deps import Db, Server
 from server.hotpath import HotPaths

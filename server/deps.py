@@ -20,7 +20,7 @@ import anyio.to_thread
 from fastapi import Depends, HTTPException, Request
 from sqlalchemy.orm import sessionmaker
 
-from huge.broker import Broker
+from contract.broker import Broker
 from server.db import DirectStatements
 from server.images import ImageCache
 from server.security import ADMIN_COOKIE, ANNOTATOR_COOKIE, token_matches

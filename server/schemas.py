@@ -6,7 +6,7 @@ import datetime as dt
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from huge.wire import Choice
+from contract.wire import Choice
 
 Short = Field(default=None, max_length=64)
 

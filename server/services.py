@@ -15,8 +15,8 @@ from sqlalchemy import JSON, Engine, Table, bindparam, func, insert, select, tex
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from huge.broker import Broker, Delivery, LeasedQuery
-from huge.wire import Choice, LabelPublic
+from contract.broker import Broker, Delivery, LeasedQuery
+from contract.wire import Choice, LabelPublic
 from server.db import DirectStatements, DuplicateRow
 from server.images import ImageCache
 from server.models import Annotator, Experiment, Label, Query, new_id

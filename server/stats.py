@@ -9,7 +9,7 @@ from collections import Counter, defaultdict
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from huge.broker import Broker
+from contract.broker import Broker
 from server.models import Annotator, Experiment, Label, Query
 from server.services import active_experiments, now, utc
 

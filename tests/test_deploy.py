@@ -76,7 +76,7 @@ sys.modules['torch'] = None  # any import of torch now fails
 from server import db
 from server.app import create_app
 from server.settings import Settings
-import huge.crowd, huge.cli, huge.broker
+import huge.crowd, huge.cli, contract.broker
 url = 'sqlite:///{tmp_path / "t.db"}'
 db.upgrade(url)
 app = create_app(Settings(_env_file=None, env='development', database_url=url))

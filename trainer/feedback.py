@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
-from huge.wire import Choice, RecordedLabel
+from contract.wire import Choice, RecordedLabel
 from trainer.types import Label, Query
 
 log = logging.getLogger(__name__)
@@ -327,7 +327,7 @@ def make_crowd_feedback(cfg, env, *, broker=None, server_token: str | None = Non
     backfill when ``cfg.server_url`` is set (token: argument, HUGE_TRAINER_TOKEN or HUGE_ADMIN_TOKEN)."""
     import os
 
-    from huge.broker import RedisBroker
+    from contract.broker import RedisBroker
 
     experiment = cfg.experiment or f"{cfg.env.replace('_', '-')}-s{cfg.seed}"
     backfill = None

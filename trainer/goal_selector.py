@@ -6,7 +6,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from huge.wire import Choice
+from contract.wire import Choice
 from trainer.networks import MLP, adam
 from trainer.types import Label
 

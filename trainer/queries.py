@@ -8,10 +8,10 @@ import uuid
 import numpy as np
 from PIL import Image
 
+from contract.broker import Broker
+from contract.wire import Choice, QueryCreate
 from envs import make_env
 from envs.actions import random_action
-from huge.broker import Broker
-from huge.wire import Choice, QueryCreate
 from trainer.types import Query
 
 

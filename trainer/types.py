@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from huge.wire import Choice
+from contract.wire import Choice
 
 
 @dataclass(frozen=True)

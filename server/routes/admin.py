@@ -11,8 +11,8 @@ from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import Response
 from sqlalchemy.orm import Session
 
-from huge.broker import Broker
-from huge.wire import Choice
+from contract.broker import Broker
+from contract.wire import Choice
 from server import services, stats
 from server.deps import AdminDep, ServerDep
 from server.models import Query

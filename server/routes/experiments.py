@@ -7,8 +7,8 @@ from typing import Annotated
 from fastapi import APIRouter, Query
 from sqlalchemy.orm import Session
 
-from huge.broker import Broker
-from huge.wire import Choice
+from contract.broker import Broker
+from contract.wire import Choice
 from server import services
 from server.deps import ServerDep, TrainerDep
 from server.routes.queries import Slug

@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Response
 
-from huge.keys import ImageKind
+from contract.keys import ImageKind
 from server import services
 from server.deps import AnnotatorDep, Server, ServerDep
 from server.schemas import ErrorPublic, LabelCreate, LabelCreated, Progress, QueryPublic

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from huge.loadtest import _wait_ready
+from huge.bench.common import wait_ready
 from tests.utils.live_server import prepare_service, start_serve
 from tests.utils.services import REDIS_URL, delete_prefix, redis_or_fail
 from trainer.config import TrainConfig
@@ -30,7 +30,7 @@ def test_four_rooms_is_solved_by_a_simulated_crowd_through_the_server(tmp_path):
     server = start_serve(env, port)
     crowd = None
     try:
-        _wait_ready(base)
+        wait_ready(base)
         crowd = subprocess.Popen([sys.executable, "-m", "huge.cli", "crowd", "--url", base, "--experiment", "e2e",
                                   "--annotators", "20", "--noise", "0.3", "--skip-prob", "0.1", "--seconds", "3600",
                                   "--admin-token", TOKEN], env=env, stdout=subprocess.DEVNULL,

@@ -10,8 +10,9 @@ import time
 import httpx
 import pytest
 
-from huge.broker import RedisBroker
-from huge.loadtest import LevelResult, _annotator, _Client, _seed, _wait_ready
+from contract.broker import RedisBroker
+from huge.bench.common import wait_ready
+from huge.bench.server import LevelResult, _annotator, _Client, _seed
 from tests.utils.live_server import prepare_service, start_serve
 from tests.utils.services import redis_or_fail
 
@@ -28,7 +29,7 @@ def test_labels_survive_a_server_restart_and_a_redis_flush():
     broker.redis.flushdb()
     server = start_serve(env, port)
     try:
-        _wait_ready(base)
+        wait_ready(base)
         broker.announce_experiment("faults", "four_rooms")
         _seed(broker, "faults", 3000, b"\x89PNG-fake")
         result = LevelResult(concurrency=20, seconds=12)
@@ -50,7 +51,7 @@ def test_labels_survive_a_server_restart_and_a_redis_flush():
             server.wait()
             time.sleep(1)
             server = start_serve(env, port)  # ... and comes back
-            _wait_ready(base)
+            wait_ready(base)
             time.sleep(2)
             broker.redis.flushdb()  # Redis loses everything: queries, images, label events
             broker._groups.clear()

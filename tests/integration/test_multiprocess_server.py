@@ -7,8 +7,9 @@ import time
 import pytest
 from sqlalchemy import create_engine, text
 
-from huge.broker import RedisBroker
-from huge.loadtest import _seed, _wait_ready, run_level
+from contract.broker import RedisBroker
+from huge.bench.common import wait_ready
+from huge.bench.server import _seed, run_level
 from tests.utils.live_server import prepare_service
 from tests.utils.services import REDIS_URL, delete_prefix, redis_or_fail
 
@@ -25,7 +26,7 @@ def test_two_server_processes_never_lease_a_query_twice_nor_lose_a_label():
                               env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     broker = RedisBroker(REDIS_URL, prefix=prefix)
     try:
-        _wait_ready(base)
+        wait_ready(base)
         broker.announce_experiment("mp", "four_rooms")
         _seed(broker, "mp", 400, b"\x89PNG-fake")  # fewer queries than the annotators can answer: they compete
         result = asyncio.run(run_level(base, "mp", concurrency=40, seconds=8))

@@ -15,8 +15,8 @@ import pytest
 import torch
 from sqlalchemy import create_engine, text
 
-from huge.broker import RedisBroker
-from huge.loadtest import _wait_ready
+from contract.broker import RedisBroker
+from huge.bench.common import wait_ready
 from tests.utils.live_server import prepare_service, start_serve
 from tests.utils.services import redis_or_fail
 
@@ -72,7 +72,7 @@ def test_trainer_uses_every_sql_label_exactly_once_after_a_fault(tmp_path, fault
     server = start_serve(env, port)
     crowd = trainer = None
     try:
-        _wait_ready(base)
+        wait_ready(base)
         crowd = subprocess.Popen(cli + ["crowd", "--url", base, "--experiment", EXPERIMENT, "--annotators", "10",
                                         "--noise", "0.3", "--skip-prob", "0.1", "--seconds", "3600",
                                         "--think-s", "1.5",  # slower than the trainer waits: labels queue up
@@ -87,7 +87,7 @@ def test_trainer_uses_every_sql_label_exactly_once_after_a_fault(tmp_path, fault
             server.wait()
             time.sleep(3)
             server = start_serve(env, port)
-            _wait_ready(base)
+            wait_ready(base)
         elif fault == "redis_flush":  # Redis loses queries, images, label events and consumer groups
             broker.redis.flushdb()
         else:  # the trainer is killed (no clean shutdown) after a checkpoint, with labels acked since

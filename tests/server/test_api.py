@@ -7,7 +7,7 @@ import anyio
 import httpx
 from sqlalchemy import func, select
 
-from huge.wire import Choice
+from contract.wire import Choice
 from server import services
 from server.models import Annotator, Label
 from server.security import ANNOTATOR_COOKIE

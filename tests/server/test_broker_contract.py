@@ -8,8 +8,8 @@ import uuid
 
 import pytest
 
-from huge.broker import Broker, Delivery, InProcessBroker, RedisBroker
-from huge.wire import Choice, LabelPublic, QueryCreate
+from contract.broker import Broker, Delivery, InProcessBroker, RedisBroker
+from contract.wire import Choice, LabelPublic, QueryCreate
 from tests.utils.services import REDIS_URL, delete_prefix, fresh_prefix, redis_or_fail
 
 LEASE = 0.4

@@ -5,7 +5,7 @@ import uuid
 
 from fastapi.testclient import TestClient
 
-from huge.wire import Choice, QueryCreate
+from contract.wire import Choice, QueryCreate
 from server import db, services
 from server.app import create_app
 from server.settings import Settings

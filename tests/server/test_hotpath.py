@@ -4,7 +4,7 @@ Also the images: fetched with the lease and served from the server's memory; mis
 
 import time
 
-from huge import keys
+from contract import keys
 from server.images import ImageCache
 from tests.utils.api import service_context
 

@@ -3,8 +3,8 @@ import pytest
 import torch
 from gymnasium import spaces
 
+from contract.wire import Choice
 from envs import make_env
-from huge.wire import Choice
 from tests.utils.factories import traceable_trajectory
 from trainer.breadcrumbs import BreadcrumbSampler, Mode, softmax_sample
 from trainer.buffer import ReplayBuffer

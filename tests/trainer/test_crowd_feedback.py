@@ -6,9 +6,9 @@ import uuid
 
 import numpy as np
 
+from contract.broker import InProcessBroker
+from contract.wire import Choice, LabelPublic
 from envs import make_env
-from huge.broker import InProcessBroker
-from huge.wire import Choice, LabelPublic
 from trainer.feedback import CrowdFeedback
 from trainer.types import Query
 
@@ -71,7 +71,7 @@ def test_duplicate_label_events_are_dropped():
 
 
 def test_an_unreachable_broker_means_no_labels_not_a_crash(caplog):
-    from huge.broker import RedisBroker
+    from contract.broker import RedisBroker
 
     crowd = CrowdFeedback(RedisBroker("redis://127.0.0.1:1/0"), make_env("four_rooms"), experiment="exp",
                           timeout_s=0.1)

@@ -3,8 +3,8 @@ import json
 import numpy as np
 import pytest
 
+from contract.wire import Choice
 from envs import make_env
-from huge.wire import Choice
 from trainer.feedback import LabelFileError, OracleFeedback, ReplayFeedback
 from trainer.types import Query
 

@@ -5,8 +5,8 @@ from contextlib import contextmanager
 
 from fastapi.testclient import TestClient
 
-from huge.broker import RedisBroker
-from huge.wire import Choice, QueryCreate
+from contract.broker import RedisBroker
+from contract.wire import Choice, QueryCreate
 from server import db, services
 from server.app import create_app
 from server.settings import Settings

@@ -3,7 +3,7 @@
 import pytest
 from rich.console import Console
 
-from huge.loadtest import run_server_bench
+from huge.bench.server import run_server_bench
 from tests.utils.live_server import free_port
 from tests.utils.services import PG_ADMIN_DSN, REDIS_URL, redis_or_fail
 

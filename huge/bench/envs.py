@@ -6,14 +6,14 @@ import statistics
 import time
 from pathlib import Path
 
+import numpy as np
+
+from envs import make_env
 from envs.actions import random_action
+from huge.bench.common import machine_description, update_section
 
 
 def measure(env_name: str, *, steps: int, renders: int, repeats: int) -> dict:
-    import numpy as np
-
-    from envs import make_env
-
     env = make_env(env_name)
     rng = np.random.default_rng(0)
     step_rates, render_rates = [], []
@@ -42,7 +42,6 @@ def measure(env_name: str, *, steps: int, renders: int, repeats: int) -> dict:
 
 
 def run_env_bench(*, envs: list[str], steps: int, renders: int, repeats: int, benchmarks_file: Path, console) -> list:
-    from trainer.bench import machine_description, update_benchmarks
 
     rows = []
     for name in envs:
@@ -64,6 +63,6 @@ def run_env_bench(*, envs: list[str], steps: int, renders: int, repeats: int, be
         *[f"| {r['env']} | {r['steps_per_s']:,.0f} | {r['renders_per_s']:,.0f} | {r['image']} |" for r in rows],
     ]
     section = "\n".join(lines) + "\n"
-    update_benchmarks(benchmarks_file, "envs", section)
+    update_section(benchmarks_file, "envs", section)
     console.print(section)
     return rows

@@ -11,46 +11,34 @@ from __future__ import annotations
 
 import json
 import os
-import statistics
 import subprocess
 import sys
 import time
 import uuid
 from pathlib import Path
 
-from huge.loadtest import _wait_ready, fresh_database
+from huge.bench.common import (
+    free_port,
+    fresh_database,
+    machine_description,
+    median,
+    stop,
+    update_section,
+    wait_ready,
+)
+from server import db
 
 CLI = [sys.executable, "-m", "huge.cli"]
 FIELDS = ("solved", "success_rate", "final_distance", "env_steps_to_success", "env_steps", "labels_used",
           "labels_received", "labels_skipped", "wall_seconds", "label_latency_ms_p50", "label_latency_ms_p99")
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-def _stop(process: subprocess.Popen) -> None:
-    if process.poll() is None:
-        process.terminate()
-        try:
-            process.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-
-
 def run_distributed(*, seed: int, out: Path, annotators: int, noise: float, skip_prob: float, max_env_steps: int,
                     database_admin_url: str, redis_url: str, workers: int) -> dict:
-    from server import db
-
     database_url, drop = fresh_database(database_admin_url)
     db.upgrade(database_url)
     prefix = f"huge-crowdbench-{uuid.uuid4().hex[:8]}"
-    port = _free_port()
+    port = free_port()
     url = f"http://127.0.0.1:{port}"
     token = uuid.uuid4().hex * 2
     env = {**os.environ, "HUGE_ENV": "production", "HUGE_DATABASE_URL": database_url, "HUGE_REDIS_URL": redis_url,
@@ -64,7 +52,7 @@ def run_distributed(*, seed: int, out: Path, annotators: int, noise: float, skip
                                   stdout=log, stderr=subprocess.STDOUT)
         crowd = None
         try:
-            _wait_ready(url)
+            wait_ready(url)
             crowd = subprocess.Popen(CLI + ["crowd", "--url", url, "--experiment", experiment, "--annotators",
                                             str(annotators), "--noise", str(noise), "--skip-prob", str(skip_prob),
                                             "--think-s", "0.5", "--seconds", "3600"], env=env, stdout=log, stderr=subprocess.STDOUT)
@@ -78,8 +66,8 @@ def run_distributed(*, seed: int, out: Path, annotators: int, noise: float, skip
                 raise RuntimeError(f"huge train failed (exit {done.returncode}); see {logs}")
         finally:
             if crowd is not None:
-                _stop(crowd)
-            _stop(server)
+                stop(crowd)
+            stop(server)
             import redis
 
             client = redis.Redis.from_url(redis_url)
@@ -95,7 +83,7 @@ def run_embedded(*, seed: int, out: Path, annotators: int, noise: float, skip_pr
     with open(out / "processes.log", "w") as log:
         done = subprocess.run(CLI + ["up", "--crowd", str(annotators), "--noise", str(noise), "--skip-prob",
                                      str(skip_prob), "--seed", str(seed), "--max-env-steps", str(max_env_steps),
-                                     "--port", str(_free_port()), "--out", str(out), "--exit-when-done"],
+                                     "--port", str(free_port()), "--out", str(out), "--exit-when-done"],
                               env={**os.environ, "OMP_NUM_THREADS": "1"}, stdout=log, stderr=subprocess.STDOUT,
                               timeout=3600)
     if done.returncode != 0:
@@ -106,7 +94,6 @@ def run_embedded(*, seed: int, out: Path, annotators: int, noise: float, skip_pr
 def run_crowd_bench(*, modes: list[str], seeds: list[int], annotators: int, noise: float, skip_prob: float,
                     max_env_steps: int, database_admin_url: str, redis_url: str, workers: int, out: Path,
                     benchmarks_file: Path, console) -> dict[str, list[dict]]:
-    from trainer.bench import machine_description, update_benchmarks
 
     results: dict[str, list[dict]] = {}
     started = time.perf_counter()
@@ -131,7 +118,7 @@ def run_crowd_bench(*, modes: list[str], seeds: list[int], annotators: int, nois
     section = format_section(results, command=command, machine=machine_description(),
                              elapsed=time.perf_counter() - started, annotators=annotators, noise=noise,
                              skip_prob=skip_prob, workers=workers)
-    update_benchmarks(benchmarks_file, "crowd", section)
+    update_section(benchmarks_file, "crowd", section)
     (out / "results.json").write_text(json.dumps(results, indent=2))
     console.print(section)
     return results
@@ -160,17 +147,12 @@ def format_section(results: dict[str, list[dict]], *, command: str, machine: str
                          f"{_n(r['env_steps_to_success'])} | {_n(r['env_steps'])} | {r['labels_used']} "
                          f"({r['labels_received']}, {r['labels_skipped']}) | {r['wall_seconds']:.0f} | "
                          f"{_ms(r['label_latency_ms_p50'])} | {_ms(r['label_latency_ms_p99'])} |")
-        med = lambda k, rows=rows: _median([r[k] for r in rows])  # noqa: E731
+        med = lambda k, rows=rows: median([r[k] for r in rows])  # noqa: E731
         lines.append(f"| **{mode} median** | | {sum(bool(r['solved']) for r in rows)}/{len(rows)} | | "
                      f"{_n(med('env_steps_to_success'))} | {_n(med('env_steps'))} | {_n(med('labels_used'))} | "
                      f"{_n(med('wall_seconds'))} | {_ms(med('label_latency_ms_p50'))} | "
                      f"{_ms(med('label_latency_ms_p99'))} |")
     return "\n".join(lines) + "\n"
-
-
-def _median(values):
-    values = [v for v in values if v is not None]
-    return statistics.median(values) if values else None
 
 
 def _n(value) -> str:

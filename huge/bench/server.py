@@ -12,6 +12,7 @@ import datetime as dt
 import gc
 import json
 import os
+import random
 import subprocess
 import sys
 import tempfile
@@ -21,11 +22,21 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import httpx
+from sqlalchemy import create_engine, text
 
-from huge.broker import RedisBroker
-from huge.keys import label_stream
-from huge.wire import Choice, QueryCreate
+from contract.broker import RedisBroker
+from contract.keys import label_stream
+from contract.wire import Choice, QueryCreate
+from envs import make_env
+from huge.bench.common import (
+    free_port,
+    fresh_database,
+    machine_description,
+    update_section,
+    wait_ready,
+)
+from server import db
+from trainer.queries import png as encode_png
 
 
 @dataclass
@@ -167,8 +178,6 @@ class _Client:
 
 async def _annotator(client: _Client, experiment: str, stop_at: float, result: LevelResult, rng_seed: int,
                      think_seconds: float = 0.0) -> None:
-    import random
-
     rng = random.Random(rng_seed)
     if think_seconds:  # people arrive spread out, not all in the same millisecond
         await asyncio.sleep(rng.uniform(0, think_seconds))
@@ -249,53 +258,16 @@ def _seed(broker: RedisBroker, experiment: str, count: int, png: bytes) -> None:
 
 
 def _example_png() -> bytes:
-    from envs import make_env
-    from trainer.queries import png
-
     env = make_env("four_rooms")
     obs, _ = env.reset(seed=0)
-    return png(env.render_state(obs["observation"], obs["desired_goal"]))
-
-
-def _wait_ready(url: str, timeout: float = 60.0) -> None:
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        try:
-            if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.3)
-    raise RuntimeError(f"the server at {url} did not become ready")
-
-
-def fresh_database(admin_url: str):
-    """A new, empty PostgreSQL database for one benchmark run: (SQLAlchemy URL, drop callback)."""
-    import psycopg
-
-    name = f"huge_bench_{uuid.uuid4().hex[:8]}"
-    with psycopg.connect(admin_url, autocommit=True) as conn:
-        conn.execute(f'CREATE DATABASE "{name}"')
-
-    def drop() -> None:
-        with psycopg.connect(admin_url, autocommit=True) as conn:
-            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-
-    return admin_url.rsplit("/", 1)[0].replace("postgresql://", "postgresql+psycopg://", 1) + "/" + name, drop
+    return encode_png(env.render_state(obs["observation"], obs["desired_goal"]))
 
 
 def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: int, database_admin_url: str,
                      think_seconds: float = 0.0,
                      redis_url: str, benchmarks_file: Path, console) -> list[LevelResult]:
-    from server import db
-    from trainer.bench import machine_description, update_benchmarks
-
     if port == 0:
-        import socket
-
-        with socket.socket() as sock:
-            sock.bind(("127.0.0.1", 0))
-            port = sock.getsockname()[1]
+        port = free_port()
     database_url, drop_database = fresh_database(database_admin_url)
     db.upgrade(database_url)
     prefix = f"huge-bench-{uuid.uuid4().hex[:8]}"
@@ -312,7 +284,7 @@ def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: i
     broker = RedisBroker(redis_url, prefix=prefix)
     results = []
     try:
-        _wait_ready(url)
+        wait_ready(url)
         broker.announce_experiment(experiment, "four_rooms")
         png = _example_png()
         gc.freeze()  # the generator's own full collections would stall its clock (imports, envs: all permanent)
@@ -346,15 +318,13 @@ def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: i
         drop_database()
     section = _format(results, counts, workers=workers, seconds=seconds, levels=levels, think=think_seconds,
                       machine=machine_description())
-    update_benchmarks(benchmarks_file, "server" if not think_seconds else f"server-think{think_seconds:g}", section)
+    update_section(benchmarks_file, "server" if not think_seconds else f"server-think{think_seconds:g}", section)
     console.print(section)
     return results
 
 
 def _count_check(database_url: str, broker: RedisBroker, prefix: str, experiment: str,
                  results: list[LevelResult]) -> dict:
-    from sqlalchemy import create_engine, text
-
     created = [i for r in results for i in r.label_ids]
     engine = create_engine(database_url)
     with engine.connect() as conn:

@@ -4,10 +4,6 @@ from __future__ import annotations
 
 import datetime as dt
 import json
-import os
-import platform
-import re
-import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -15,26 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
+from huge.bench.common import machine_description, median, number, run_one, update_section
 from trainer.metrics import read_metrics
 from trainer.plots import plot_curves
-
-
-def machine_description() -> str:
-    cpu = platform.processor() or "cpu"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{os.cpu_count()} cores ({cpu}), {platform.system()} {platform.release()}, Python {platform.python_version()}"
-
-
-def _run_one(cmd: list[str], log_path: Path) -> int:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    with log_path.open("w") as log:
-        return subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
 
 
 def run_nav_bench(*, env: str, modes: list[str], seeds: list[int], max_env_steps: int, noise: float, jobs: int,
@@ -60,7 +39,7 @@ def run_nav_bench(*, env: str, modes: list[str], seeds: list[int], max_env_steps
         mode, seed, run_dir, cmd = item
         run_dir.mkdir(parents=True, exist_ok=True)
         summary_path = run_dir / "summary.json"
-        code = 0 if reuse and summary_path.exists() else _run_one(cmd, run_dir / "train.log")
+        code = 0 if reuse and summary_path.exists() else run_one(cmd, run_dir / "train.log")
         if code != 0 or not summary_path.exists():
             console.print(f"[red]{mode} seed {seed} failed (exit {code}); see {run_dir / 'train.log'}[/]")
             return None
@@ -93,20 +72,9 @@ def run_nav_bench(*, env: str, modes: list[str], seeds: list[int], max_env_steps
         elapsed = sum(r["wall_seconds"] for rs in results.values() for r in rs) / max(jobs, 1)
     section = format_section(env=env, noise=noise, results=results, command=command, png=png,
                              elapsed=elapsed, jobs=jobs, max_env_steps=max_env_steps)
-    update_benchmarks(benchmarks_file, f"nav:{tag}:{','.join(modes)}", section)
+    update_section(benchmarks_file, f"nav:{tag}:{','.join(modes)}", section)
     console.print(section)
     console.print(f"recorded in {benchmarks_file}; curves: {png}")
-
-
-def _median(values):
-    values = [v for v in values if v is not None]
-    return None if not values else float(np.median(values))
-
-
-def _fmt(v, digits=0):
-    if v is None:
-        return "-"
-    return f"{v:,.{digits}f}"
 
 
 def format_section(*, env, noise, results, command, png, elapsed, jobs, max_env_steps) -> str:
@@ -136,32 +104,23 @@ def format_section(*, env, noise, results, command, png, elapsed, jobs, max_env_
         labels = [r["labels_to_success"] for r in reached]
         secs = [r["seconds_to_success"] for r in reached]
         walls = [r["wall_seconds"] for r in runs]
-        labels_cell = "-" if mode != "huge" else f"{_fmt(_median(labels))}, {_fmt(max(labels) if labels else None)}"
+        labels_cell = "-" if mode != "huge" else f"{number(median(labels))}, {number(max(labels) if labels else None)}"
         lines.append(
             f"| {mode} | {len(reached)}/{len(runs)} | {len(solved)}/{len(runs)} | {dist.mean():.3f} +- {dist.std():.3f} "
-            f"| {_fmt(_median(steps))}, {_fmt(max(steps) if steps else None)} | {labels_cell} "
-            f"| {_fmt(_median(secs), 1)}, {_fmt(max(secs) if secs else None, 1)} | {_fmt(_median(walls), 1)} |"
+            f"| {number(median(steps))}, {number(max(steps) if steps else None)} | {labels_cell} "
+            f"| {number(median(secs), 1)}, {number(max(secs) if secs else None, 1)} | {number(median(walls), 1)} |"
         )
     lines += ["", "Per seed (final success rate / mean final distance / env steps to success / labels / wall s): "
               + "; ".join(f"{m} s{r['seed']}: {r['success_rate']:.2f} / {r['final_distance']:.3f} / "
-                          f"{_fmt(r['env_steps_to_success'])} / {r['labels_used']} / {r['wall_seconds']:.0f}"
+                          f"{number(r['env_steps_to_success'])} / {r['labels_used']} / {r['wall_seconds']:.0f}"
                           for m, rs in results.items() for r in rs)]
     # where the time goes (huge mode, median seconds per part)
     huge_runs = results.get("huge") or next((r for r in results.values() if r), [])
     if huge_runs:
         parts = sorted({k for r in huge_runs for k in r["time_breakdown_seconds"]})
-        med = {p: _median([r["time_breakdown_seconds"].get(p, 0.0) for r in huge_runs]) for p in parts}
+        med = {p: median([r["time_breakdown_seconds"].get(p, 0.0) for r in huge_runs]) for p in parts}
         total = sum(v for v in med.values() if v) or 1.0
         lines += ["", "Where the time goes (" + huge_runs[0]["mode"] + ", median seconds per run): "
                   + ", ".join(f"{p} {med[p]:.1f} ({100 * med[p] / total:.0f}%)" for p in parts)]
     return "\n".join(lines) + "\n"
 
-
-def update_benchmarks(path: Path, key: str, section: str) -> None:
-    """Replace the section tagged ``key`` in the markdown file, or append it."""
-    begin, end = f"<!-- bench:{key} -->", f"<!-- /bench:{key} -->"
-    block = f"{begin}\n{section}{end}\n"
-    text = path.read_text() if path.exists() else "# Benchmarks\n\n"
-    pattern = re.compile(re.escape(begin) + r".*?" + re.escape(end) + r"\n?", re.S)
-    text = pattern.sub(lambda _: block, text) if pattern.search(text) else text.rstrip("\n") + "\n\n" + block
-    path.write_text(text)

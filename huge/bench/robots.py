@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from trainer.bench import _run_one, machine_description, update_benchmarks
+from huge.bench.common import machine_description, run_one, update_section
 from trainer.config import TrainConfig
 from trainer.metrics import read_metrics
 from trainer.plots import plot_curves
@@ -79,7 +79,7 @@ def run_robot_bench(*, envs: list[str], seeds: list[int], max_minutes: float, jo
         env, seed, run_dir, cmd = item
         run_dir.mkdir(parents=True, exist_ok=True)
         summary_path = run_dir / "summary.json"
-        code = 0 if reuse and summary_path.exists() else _run_one(cmd, run_dir / "train.log")
+        code = 0 if reuse and summary_path.exists() else run_one(cmd, run_dir / "train.log")
         if code != 0 or not summary_path.exists():
             console.print(f"[red]{env} seed {seed} failed (exit {code}); see {run_dir / 'train.log'}[/]")
             return None
@@ -109,7 +109,7 @@ def run_robot_bench(*, envs: list[str], seeds: list[int], max_minutes: float, jo
         elapsed = sum(r["wall_seconds"] for rs in results.values() for r in rs) / max(jobs, 1)
     section = format_section(results, command=command, elapsed=elapsed, jobs=jobs, max_minutes=max_minutes, pngs=pngs,
                              workers=workers)
-    update_benchmarks(benchmarks_file, f"robots:{','.join(envs)}", section)
+    update_section(benchmarks_file, f"robots:{','.join(envs)}", section)
     console.print(section)
 
 

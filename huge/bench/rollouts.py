@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from envs import make_env
+from huge.bench.common import machine_description, update_section
 from trainer.config import TrainConfig
 from trainer.rollouts import LocalRollouts, Start, WorkerRollouts, build_explorer, build_policy
 
@@ -53,7 +54,6 @@ def measure(env_name: str, workers: int, *, episodes: int, repeats: int) -> dict
 
 def run_rollout_bench(*, env: str, workers: list[int], episodes: int, repeats: int, benchmarks_file: Path,
                       console) -> list[dict]:
-    from trainer.bench import machine_description, update_benchmarks
 
     rows = []
     for w in workers:
@@ -76,6 +76,6 @@ def run_rollout_bench(*, env: str, workers: list[int], episodes: int, repeats: i
           f"{r['eval'] / base['eval']:.2f} | {r['startup_s']:.1f} |" for r in rows],
     ]
     section = "\n".join(lines) + "\n"
-    update_benchmarks(benchmarks_file, f"rollouts:{env}", section)
+    update_section(benchmarks_file, f"rollouts:{env}", section)
     console.print(section)
     return rows

@@ -6,9 +6,9 @@ from io import StringIO
 import pytest
 from rich.console import Console
 
+from huge.bench.robots import PAPER_BUDGET, ReusedRunMismatch, format_section, run_robot_bench
 from trainer.config import TrainConfig
 from trainer.plots import line_groups
-from trainer.robotbench import PAPER_BUDGET, ReusedRunMismatch, format_section, run_robot_bench
 
 
 def summary(seed, distance, success, steps_to_success):

@@ -16,9 +16,9 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
-from huge import keys
-from huge.keys import ImageKind
-from huge.wire import LabelPublic, QueryCreate
+from contract import keys
+from contract.keys import ImageKind
+from contract.wire import LabelPublic, QueryCreate
 
 
 class LeasedQuery(NamedTuple):
