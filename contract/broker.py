@@ -11,10 +11,17 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
+import weakref
 from abc import ABC, abstractmethod
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeVar
+
+import redis
+import redis.asyncio
+from redis.asyncio.retry import Retry as AsyncRetry
+from redis.backoff import NoBackoff
+from redis.retry import Retry
 
 from contract import keys
 from contract.keys import ImageKind
@@ -40,8 +47,16 @@ class LabelEvent(NamedTuple):
     label: LabelPublic
 
 
+T = TypeVar("T")
+
+
 class Broker(ABC):
-    """Queries flow trainer -> annotators (leased for ``lease_seconds``), labels flow back."""
+    """Queries flow trainer -> annotators (leased for ``lease_seconds``), labels flow back.
+
+    Each operation has one calling style, its callers': the server's (leasing, reading images,
+    connecting at startup) are coroutines for its event loop; the trainer's (publishing queries,
+    reading and acking labels) and the server's outbox thread's (delivering labels) are plain
+    calls."""
 
     def __init__(self, *, lease_seconds: float = 30.0, image_ttl_seconds: float = 24 * 3600):
         self.lease_seconds = lease_seconds
@@ -60,40 +75,31 @@ class Broker(ABC):
         """Store the query's PNGs (keys goal, left, right) and put the query in its experiment's pool."""
 
     @abstractmethod
-    def lease_query(self, experiment: str, consumer: str, *, images: bool = False) -> LeasedQuery | None:
+    async def lease_query(self, experiment: str, consumer: str, *, images: bool = False) -> LeasedQuery | None:
         """The next waiting query (or one whose lease expired), leased to ``consumer``; None if none.
         With ``images`` its PNGs come along (``LeasedQuery.images``), in the same round trip where
         the broker allows: the server serves them from memory."""
-
-    async def lease_query_async(self, experiment: str, consumer: str, *, images: bool = False) -> LeasedQuery | None:
-        """``lease_query`` for an event loop (the server's next-query call on PostgreSQL)."""
-        return await asyncio.to_thread(self.lease_query, experiment, consumer, images=images)
 
     @abstractmethod
     def complete_query(self, experiment: str, entry_id: str) -> None:
         """The leased query was answered: it leaves the pool for good."""
 
     @abstractmethod
-    def image(self, query_id: str, which: ImageKind | str) -> bytes | None:
-        """A query's PNG, or None when unknown or expired."""
+    async def image(self, query_id: str, which: ImageKind | str) -> bytes | None:
+        """A query's PNG, or None when unknown or expired (the server's image route)."""
 
-    def images(self, query_id: str) -> dict[str, bytes]:
+    @abstractmethod
+    async def images(self, query_id: str) -> dict[str, bytes]:
         """All of a query's PNGs that are still stored (goal, left, right), in one round trip where
-        the broker allows: the server fetches them with the lease and serves them from memory."""
-        found = {which.value: self.image(query_id, which) for which in ImageKind}
-        return {which: png for which, png in found.items() if png is not None}
+        the broker allows."""
 
-    async def image_async(self, query_id: str, which: ImageKind | str) -> bytes | None:
-        """``image`` for an event loop (the server's image route: no worker thread per image)."""
-        return await asyncio.to_thread(self.image, query_id, which)
-
-    async def warm_async(self, connections: int) -> None:
+    async def warm(self, connections: int) -> None:
         """Open up to ``connections`` connections for the running event loop now (a server's start),
         not in the first burst of requests."""
         return None  # nothing to open unless an implementation keeps loop-bound clients
 
     async def aclose(self) -> None:
-        """Close what the ``..._async`` calls opened on the running event loop (the server's shutdown)."""
+        """Close what the coroutines opened on the running event loop (the server's shutdown)."""
         return None  # nothing to close unless an implementation keeps loop-bound clients
 
     @abstractmethod
@@ -135,15 +141,23 @@ class Broker(ABC):
 # Leasing in one round trip: a query whose lease ran out (idle in the group's pending list for
 # longer than the lease) is claimed first, else the next one never delivered. Entries deleted
 # meanwhile come back from XAUTOCLAIM as nil (Redis 6.2) or not at all (7+).
-# With ARGV[4] (the head of the image keys) the query's three PNGs come back too, by the query_id
+# With ARGV[4] = '1' the consumer group is created first (with the stream) unless it exists: the
+# first lease of a stream in this process, or again after Redis lost the group (NOGROUP).
+# With ARGV[5] (the head of the image keys) the query's three PNGs come back too, by the query_id
 # in the entry's JSON: {entry id, fields, goal, left, right}, a PNG no longer stored as nil.
 _LEASE_SCRIPT = """
+if ARGV[4] == '1' then
+    local made = redis.pcall('XGROUP', 'CREATE', KEYS[1], ARGV[1], '0', 'MKSTREAM')
+    if type(made) == 'table' and made.err and not string.find(made.err, 'BUSYGROUP', 1, true) then
+        return redis.error_reply(made.err)
+    end
+end
 local function leased(entry)
-    if not ARGV[4] then return entry end
+    if not ARGV[5] then return entry end
     local fields = entry[2]
     for i = 1, #fields, 2 do
         if fields[i] == 'query' then
-            local head = ARGV[4] .. cjson.decode(fields[i + 1])['query_id'] .. ':'
+            local head = ARGV[5] .. cjson.decode(fields[i + 1])['query_id'] .. ':'
             local pngs = redis.call('MGET', head .. 'goal', head .. 'left', head .. 'right')
             return {entry[1], fields, pngs[1], pngs[2], pngs[3]}
         end
@@ -174,13 +188,12 @@ def _leased(reply: Any) -> LeasedQuery | None:
 SOCKET_TIMEOUT = 5.0
 
 class RedisBroker(Broker):
+    """A sync client for the plain calls; for the coroutines, an asyncio client per event loop
+    (a client is bound to the loop it was made in: a server process has one, tests start several)."""
+
     def __init__(self, url: str, *, prefix: str = "huge", socket_timeout: float = SOCKET_TIMEOUT,
                  **kwargs: Any) -> None:
         super().__init__(**kwargs)
-        import redis
-        from redis.backoff import NoBackoff
-        from redis.retry import Retry
-
         # A Redis that hangs fails a call within two socket timeouts (label reads block for at most a
         # second or two) instead of wedging the server's SQL threads and its delivery thread:
         # redis-py's default is 10 retries with backoff, over a minute and a half per call. One
@@ -191,16 +204,14 @@ class RedisBroker(Broker):
                                                retry=Retry(NoBackoff(), 1))  # sync|async unions
         self.prefix = prefix
         self._groups: set[tuple[str, str]] = set()
-        self._lease_script = self.redis.register_script(_LEASE_SCRIPT)
         self.url = url
-        self._aio: tuple[asyncio.AbstractEventLoop, Any] | None = None
-        self._aio_lease_script: Any = None
+        # per event loop: its asyncio client and that client's handle on the lease script (aclose drops them)
+        self._loop_clients: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, tuple[Any, Any]] = (
+            weakref.WeakKeyDictionary())
 
     def _group(self, stream: str, group: str) -> None:
         if (stream, group) in self._groups:
             return
-        import redis
-
         try:
             self.redis.xgroup_create(stream, group, id="0", mkstream=True)
         except redis.ResponseError as exc:
@@ -225,10 +236,8 @@ class RedisBroker(Broker):
         pipe.xadd(stream, {"query": query.model_dump_json()})
         pipe.execute()
 
-    def _grouped(self, stream: str, group: str, action):
+    def _grouped(self, stream: str, group: str, action: Callable[[], T]) -> T:
         """Run a consumer-group command; if Redis lost the group (restart, flush), recreate it once."""
-        import redis
-
         self._group(stream, group)
         try:
             return action()
@@ -239,42 +248,22 @@ class RedisBroker(Broker):
             self._group(stream, group)
             return action()
 
-    def lease_query(self, experiment: str, consumer: str, *, images: bool = False) -> LeasedQuery | None:
+    async def lease_query(self, experiment: str, consumer: str, *, images: bool = False) -> LeasedQuery | None:
         stream = keys.query_stream(self.prefix, experiment)
-        args = self._lease_args(consumer, images)
-        return self._grouped(stream, keys.QUERY_GROUP,
-                             lambda: _leased(self._lease_script(keys=[stream], args=args)))
-
-    async def lease_query_async(self, experiment: str, consumer: str, *, images: bool = False) -> LeasedQuery | None:
-        import redis
-
-        stream = keys.query_stream(self.prefix, experiment)
-        args = self._lease_args(consumer, images)
-        aio, script = self._async_redis(), self._aio_lease_script
-        if (stream, keys.QUERY_GROUP) not in self._groups:
-            await self._group_async(aio, stream, keys.QUERY_GROUP)
+        _, script = self._loop_client()
+        known = (stream, keys.QUERY_GROUP) in self._groups  # else the script creates the group first
         try:
-            return _leased(await script(keys=[stream], args=args))
+            reply = await script(keys=[stream], args=self._lease_args(consumer, images, make_group=not known))
         except redis.ResponseError as exc:  # Redis lost the group (restart, flush): recreate it once
             if "NOGROUP" not in str(exc):
                 raise
-            self._groups.discard((stream, keys.QUERY_GROUP))
-            await self._group_async(aio, stream, keys.QUERY_GROUP)
-            return _leased(await script(keys=[stream], args=args))
+            reply = await script(keys=[stream], args=self._lease_args(consumer, images, make_group=True))
+        self._groups.add((stream, keys.QUERY_GROUP))
+        return _leased(reply)
 
-    def _lease_args(self, consumer: str, images: bool) -> list[str | int]:
-        args: list[str | int] = [keys.QUERY_GROUP, consumer, int(self.lease_seconds * 1000)]
+    def _lease_args(self, consumer: str, images: bool, *, make_group: bool) -> list[str | int]:
+        args: list[str | int] = [keys.QUERY_GROUP, consumer, int(self.lease_seconds * 1000), int(make_group)]
         return [*args, keys.image_key_head(self.prefix)] if images else args
-
-    async def _group_async(self, aio: Any, stream: str, group: str) -> None:
-        import redis
-
-        try:
-            await aio.xgroup_create(stream, group, id="0", mkstream=True)
-        except redis.ResponseError as exc:
-            if "BUSYGROUP" not in str(exc):
-                raise
-        self._groups.add((stream, group))
 
     def complete_query(self, experiment: str, entry_id: str) -> None:
         pipe = self.redis.pipeline(transaction=True)
@@ -288,43 +277,38 @@ class RedisBroker(Broker):
         pipe.xack(stream, keys.QUERY_GROUP, entry_id)
         pipe.xdel(stream, entry_id)
 
-    def image(self, query_id: str, which: ImageKind | str) -> bytes | None:
-        return self.redis.get(keys.image_key(self.prefix, query_id, which))
+    async def image(self, query_id: str, which: ImageKind | str) -> bytes | None:
+        client, _ = self._loop_client()
+        return await client.get(keys.image_key(self.prefix, query_id, which))
 
-    def images(self, query_id: str) -> dict[str, bytes]:
+    async def images(self, query_id: str) -> dict[str, bytes]:
         kinds = [which.value for which in ImageKind]
-        found = self.redis.mget([keys.image_key(self.prefix, query_id, which) for which in kinds])
+        client, _ = self._loop_client()
+        found = await client.mget([keys.image_key(self.prefix, query_id, which) for which in kinds])
         return {which: png for which, png in zip(kinds, found, strict=True) if png is not None}
 
-    async def image_async(self, query_id: str, which: ImageKind | str) -> bytes | None:
-        return await self._async_redis().get(keys.image_key(self.prefix, query_id, which))
-
-    async def warm_async(self, connections: int) -> None:
-        aio = self._async_redis()
-        await asyncio.gather(*(aio.ping() for _ in range(connections)))  # each takes a connection of its own
-        await aio.script_load(_LEASE_SCRIPT)
+    async def warm(self, connections: int) -> None:
+        client, _ = self._loop_client()
+        await asyncio.gather(*(client.ping() for _ in range(connections)))  # each takes a connection of its own
+        await client.script_load(_LEASE_SCRIPT)
 
     async def aclose(self) -> None:
-        if self._aio is not None and self._aio[0] is asyncio.get_running_loop():
-            await self._aio[1].aclose(close_connection_pool=True)  # a pool passed in is not closed by default
-        self._aio = None
+        found = self._loop_clients.pop(asyncio.get_running_loop(), None)
+        if found is not None:
+            await found[0].aclose(close_connection_pool=True)  # a pool passed in is not closed by default
 
-    def _async_redis(self) -> Any:
-        """An asyncio client for the running event loop (a client is bound to the loop it was made in),
-        and its handle on the lease script (``_aio_lease_script``)."""
-        import redis.asyncio
-        from redis.asyncio.retry import Retry
-        from redis.backoff import NoBackoff
-
+    def _loop_client(self) -> tuple[Any, Any]:
+        """The running event loop's asyncio client and its handle on the lease script."""
         loop = asyncio.get_running_loop()
-        if self._aio is None or self._aio[0] is not loop:
+        found = self._loop_clients.get(loop)
+        if found is None:
             # a bounded pool that makes a request wait for a free connection instead of failing
             pool = redis.asyncio.BlockingConnectionPool.from_url(
                 self.url, max_connections=64, timeout=20, socket_timeout=self.socket_timeout,
-                socket_connect_timeout=self.socket_timeout, retry=Retry(NoBackoff(), 1))
+                socket_connect_timeout=self.socket_timeout, retry=AsyncRetry(NoBackoff(), 1))
             client = redis.asyncio.Redis(connection_pool=pool)
-            self._aio, self._aio_lease_script = (loop, client), client.register_script(_LEASE_SCRIPT)
-        return self._aio[1]
+            found = self._loop_clients[loop] = (client, client.register_script(_LEASE_SCRIPT))
+        return found
 
     def publish_label(self, experiment: str, label: LabelPublic) -> str:
         stream = keys.label_stream(self.prefix, experiment)
@@ -419,7 +403,8 @@ class InProcessBroker(Broker):
                 self._images[keys.image_key("mem", query.query_id, which)] = (png, expires)
             self._pools.setdefault(query.experiment, _Pool()).entries[self._next_id()] = query
 
-    def lease_query(self, experiment: str, consumer: str, *, images: bool = False) -> LeasedQuery | None:
+    async def lease_query(self, experiment: str, consumer: str, *, images: bool = False) -> LeasedQuery | None:
+        # in memory, under a lock held for microseconds: no need to leave the event loop
         now = time.monotonic()
         with self._lock:
             pool = self._pools.get(experiment)
@@ -429,11 +414,8 @@ class InProcessBroker(Broker):
                 lease = pool.leases.get(entry_id)
                 if lease is None or lease[1] <= now:
                     pool.leases[entry_id] = (consumer, now + self.lease_seconds)
-                    return LeasedQuery(entry_id, query, self.images(query.query_id) if images else {})
+                    return LeasedQuery(entry_id, query, self._stored_images(query.query_id) if images else {})
         return None
-
-    async def lease_query_async(self, experiment: str, consumer: str, *, images: bool = False) -> LeasedQuery | None:
-        return self.lease_query(experiment, consumer, images=images)  # in memory, under a lock held for microseconds
 
     def complete_query(self, experiment: str, entry_id: str) -> None:
         with self._lock:
@@ -442,15 +424,22 @@ class InProcessBroker(Broker):
                 pool.entries.pop(entry_id, None)
                 pool.leases.pop(entry_id, None)
 
-    def image(self, query_id: str, which: ImageKind | str) -> bytes | None:
+    async def image(self, query_id: str, which: ImageKind | str) -> bytes | None:
+        return self._stored(query_id, which)  # a dict lookup under a lock held for microseconds
+
+    async def images(self, query_id: str) -> dict[str, bytes]:
+        return self._stored_images(query_id)
+
+    def _stored(self, query_id: str, which: ImageKind | str) -> bytes | None:
         with self._lock:
             item = self._images.get(keys.image_key("mem", query_id, which))
         if item is None or item[1] <= time.monotonic():
             return None
         return item[0]
 
-    async def image_async(self, query_id: str, which: ImageKind | str) -> bytes | None:
-        return self.image(query_id, which)  # a dict lookup under a lock held for microseconds
+    def _stored_images(self, query_id: str) -> dict[str, bytes]:
+        found = {which.value: self._stored(query_id, which) for which in ImageKind}
+        return {which: png for which, png in found.items() if png is not None}
 
     def publish_label(self, experiment: str, label: LabelPublic) -> str:
         with self._lock:

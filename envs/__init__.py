@@ -6,9 +6,10 @@ import os
 # (MUJOCO_GL=osmesa works too, with Debian's libosmesa6)
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from envs.base import HuGEEnv, HuGEEnvLike
 from envs.layout import LayoutError
 from envs.registry import ENVS, make_env, register_all
 
 register_all()
 
-__all__ = ["ENVS", "LayoutError", "make_env"]
+__all__ = ["ENVS", "HuGEEnv", "HuGEEnvLike", "LayoutError", "make_env"]

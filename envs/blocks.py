@@ -37,9 +37,11 @@ import site
 from dataclasses import dataclass
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
+import pybullet as pb
 from gymnasium import spaces
+
+from envs.base import HuGEEnv
 
 WORKSPACE = 0.2  # actions map [-1, 1]^2 to [-WORKSPACE, WORKSPACE]^2
 BOUND = 0.6  # observation bounds for x and y (objects knocked off the stack stay on the table)
@@ -105,7 +107,7 @@ def _star_mesh(half, points: int = 5, inner: float = 0.45) -> tuple[list, list]:
     return vertices, indices
 
 
-class PickPlaceEnv(gym.Env):
+class PickPlaceEnv(HuGEEnv):
     """The shared pick-and-place world; subclasses give the objects and their build order."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
@@ -114,9 +116,6 @@ class PickPlaceEnv(gym.Env):
 
     def __init__(self, *, max_episode_steps: int = 10, image_size: int = 192, start_noise: float = 0.01,
                  pick_radius: float = 0.04, render_mode: str | None = None):
-        import pybullet
-
-        self._pb = pybullet
         self.max_episode_steps = int(max_episode_steps)
         self.image_size = int(image_size)
         self.render_mode = render_mode
@@ -129,7 +128,7 @@ class PickPlaceEnv(gym.Env):
         self.inert_state_dims = (0, 1)
         self.n = len(self.SHAPES)
         self.targets = np.array([s.target for s in self.SHAPES], np.float64)
-        self._client = pybullet.connect(pybullet.DIRECT)
+        self._client = pb.connect(pb.DIRECT)
         self._build_world()
 
         state_low = np.concatenate([[-BOUND, -BOUND, 0.0], np.tile([-BOUND, -BOUND, Z_LOW, -1, -1, -1, -1], self.n)])
@@ -152,7 +151,6 @@ class PickPlaceEnv(gym.Env):
         return fn(*args, **kwargs, physicsClientId=self._client)
 
     def _build_world(self) -> None:
-        pb = self._pb
         share, urdf = ur5_urdf()
         self._call(pb.setAdditionalSearchPath, share)
         self._call(pb.setGravity, 0, 0, -9.81)
@@ -182,7 +180,6 @@ class PickPlaceEnv(gym.Env):
         self._proj = self._call(pb.computeProjectionMatrixFOV, 46, 1.0, 0.05, 3.0)
 
     def _make_body(self, shape: Shape) -> int:
-        pb = self._pb
         if shape.kind == "box":
             col = self._call(pb.createCollisionShape, pb.GEOM_BOX, halfExtents=shape.half)
             vis = self._call(pb.createVisualShape, pb.GEOM_BOX, halfExtents=shape.half, rgbaColor=shape.rgba)
@@ -225,8 +222,8 @@ class PickPlaceEnv(gym.Env):
         return self.render_state(self._state)
 
     def close(self):
-        if self._client is not None and self._pb.isConnected(self._client):
-            self._pb.disconnect(self._client)
+        if self._client is not None and pb.isConnected(self._client):
+            pb.disconnect(self._client)
         self._client = None
 
     # ---- the HuGE extras ----------------------------------------------------------------------------
@@ -302,7 +299,6 @@ class PickPlaceEnv(gym.Env):
 
     def render_state(self, state: np.ndarray, goal: np.ndarray | None = None) -> np.ndarray:
         """RGB image (image_size square) of any stored state; the live env is not disturbed."""
-        pb = self._pb
         try:
             self._write(np.asarray(state, np.float32))
             self._pose_arm(np.asarray(state, np.float64)[0:2])
@@ -321,7 +317,6 @@ class PickPlaceEnv(gym.Env):
 
     def _write(self, state: np.ndarray) -> None:
         """Set every object's pose from a state (and zero its velocity)."""
-        pb = self._pb
         objects = np.asarray(state, np.float64)[3:].reshape(self.n, 7)
         for body, o in zip(self.bodies, objects, strict=True):
             self._call(pb.resetBasePositionAndOrientation, body, o[:3].tolist(), o[3:].tolist())
@@ -331,7 +326,6 @@ class PickPlaceEnv(gym.Env):
 
     def _pose_arm(self, cup_xy: np.ndarray) -> None:
         """The arm's joints by inverse kinematics from the home posture, flange above the cup."""
-        pb = self._pb
         for j, q in zip(self._arm_joints, self._home, strict=True):
             self._call(pb.resetJointState, self.robot, j, q)
         target = [float(cup_xy[0]), float(cup_xy[1]), HOVER_Z + CUP_LENGTH]
@@ -354,7 +348,6 @@ class PickPlaceEnv(gym.Env):
 
     def _place(self, state: np.ndarray, held: int, point: np.ndarray) -> np.ndarray:
         """Lower the held object onto whatever is under ``point``, let go, and let it settle."""
-        pb = self._pb
         state[0:2] = point
         state[2] = 0.0
         shape = self.SHAPES[held]

@@ -25,16 +25,14 @@ its joint lookups.
 
 from __future__ import annotations
 
-import os
 from typing import Any
 
-import gymnasium as gym
+import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from envs.base import HuGEEnv
 from envs.offscreen import OffscreenRenderer
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 TASKS = ("slide cabinet", "microwave", "hinge cabinet")
 JOINTS = {"slide cabinet": "slide_cabinet", "microwave": "microwave", "hinge cabinet": "right_hinge_cabinet"}
@@ -69,17 +67,16 @@ def check_mujoco_version(version: str) -> None:
                            "Run: pip install mujoco==3.11.0")
 
 
-class KitchenEnv(gym.Env):
+class KitchenEnv(HuGEEnv):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 12}
 
     def __init__(self, *, max_episode_steps: int = 280, image_size: int = 192, start_noise: float = 0.02,
                  render_mode: str | None = None):
-        import mujoco
-
         check_mujoco_version(mujoco.__version__)
+        # imported here, after the version check, so that a wrong mujoco gets its clear message first;
+        # only this env needs gymnasium-robotics, which is slow to import
         from gymnasium_robotics.envs.franka_kitchen.kitchen_env import KitchenEnv as FrankaKitchen
 
-        self._mj = mujoco
         kitchen = FrankaKitchen(tasks_to_complete=list(TASKS), object_noise_ratio=0.0, robot_noise_ratio=0.0)
         robot = kitchen.robot_env
         self._position_bounds = robot.robot_pos_bound[:9].copy()
@@ -139,7 +136,7 @@ class KitchenEnv(gym.Env):
         qpos = self._init_qpos.copy()
         qpos[:7] += self.np_random.uniform(-self.start_noise, self.start_noise, 7)  # the arm's joints
         qpos[:7] = np.clip(qpos[:7], *self._arm_limits)
-        self._mj.mj_resetData(self.model, self.data)  # also clears the solver's warm start: same seed, same run
+        mujoco.mj_resetData(self.model, self.data)  # also clears the solver's warm start: same seed, same run
         self._set_qpos(qpos)
         self._t = 0
         return self._obs(), self._info()
@@ -156,7 +153,7 @@ class KitchenEnv(gym.Env):
             target[7:] = 0.0 if action == GRIP_CLOSE else FINGER_OPEN
         self.data.ctrl[:9] = np.clip(target, self._position_bounds[:, 0], self._position_bounds[:, 1])
         # one robot step (0.08 s), then as long again for the servo to arrive
-        self._mj.mj_step(self.model, self.data, nstep=self._frame_skip + SETTLE_SUBSTEPS)
+        mujoco.mj_step(self.model, self.data, nstep=self._frame_skip + SETTLE_SUBSTEPS)
         self.data.qvel[:] = 0.0  # quasi-static: the joint positions are the state
         self._set_qpos(self.data.qpos.copy())
         self._t += 1
@@ -214,7 +211,7 @@ class KitchenEnv(gym.Env):
         qpos = self._init_qpos.copy()
         qpos[self._joint_adr] = np.asarray(goal, np.float64)[3:6]
         self._scratch.qpos[:] = qpos
-        self._mj.mj_kinematics(self.model, self._scratch)
+        mujoco.mj_kinematics(self.model, self._scratch)
         joints = qpos[self._joint_adr]
         flags = (np.abs(joints - TARGETS) < DONE).astype(np.float64)
         return np.concatenate([self._scratch.site_xpos[self._ee_site], joints, flags, qpos]).astype(np.float32)
@@ -253,7 +250,7 @@ class KitchenEnv(gym.Env):
         low, high = np.full(m.nq, -2.0), np.full(m.nq, 2.0)
         for j in range(m.njnt):
             adr = m.jnt_qposadr[j]
-            if m.jnt_type[j] == self._mj.mjtJoint.mjJNT_FREE:
+            if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
                 low[adr + 3:adr + 7], high[adr + 3:adr + 7] = -1.0, 1.0
             elif m.jnt_limited[j]:
                 low[adr], high[adr] = m.jnt_range[j] + [-0.01, 0.01]
@@ -269,7 +266,7 @@ class KitchenEnv(gym.Env):
             for v in values:
                 self._scratch.qpos[:] = self.model.qpos0
                 self._scratch.qpos[adr] = v
-                self._mj.mj_kinematics(self.model, self._scratch)
+                mujoco.mj_kinematics(self.model, self._scratch)
                 xyz.append(self._scratch.site_xpos[self.model.site(HANDLES[task]).id].copy())
             tables.append((values, np.asarray(xyz)))
         return tables
@@ -281,15 +278,15 @@ class KitchenEnv(gym.Env):
         Joints at a limit that a step would push further are locked (their Jacobian column
         removed) and the step is solved again, so the other joints make the move; in the arm's
         null space the joints drift back toward the home posture."""
-        mj, m, d, s = self._mj, self.model, self.data, self._scratch
+        m, d, s = self.model, self.data, self._scratch
         goal = d.site_xpos[self._ee_site] + dx
         s.qpos[:] = d.qpos
         (low, high) = self._arm_limits
         jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
         for _ in range(IK_ITERATIONS):
-            mj.mj_kinematics(m, s)
-            mj.mj_comPos(m, s)
-            mj.mj_jacSite(m, s, jacp, jacr, self._ee_site)
+            mujoco.mj_kinematics(m, s)
+            mujoco.mj_comPos(m, s)
+            mujoco.mj_jacSite(m, s, jacp, jacr, self._ee_site)
             jac = np.vstack([jacp[:, :7], jacr[:, :7]])
             current = s.site_xmat[self._ee_site].reshape(3, 3)
             rot_error = 0.5 * sum(np.cross(current[:, i], self._hand_rotation[:, i]) for i in range(3))
@@ -315,7 +312,7 @@ class KitchenEnv(gym.Env):
         (closed or open, read from the finger positions, so that a closed hand keeps squeezing)."""
         self.data.qpos[:] = qpos
         self.data.qvel[:] = 0.0
-        self._mj.mj_forward(self.model, self.data)
+        mujoco.mj_forward(self.model, self.data)
         self.data.ctrl[:9] = self.data.qpos[:9]
         self.data.ctrl[7:9] = gripper_command(self.data.qpos[7:9])
 

@@ -12,10 +12,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
+
+if TYPE_CHECKING:
+    from scipy.sparse import csr_matrix
 
 LAYOUT_DIR = Path(__file__).parent / "layouts"
 _ALLOWED = set("#.SG")
@@ -229,6 +231,10 @@ class World:
     @cached_property
     def _graph(self) -> tuple[np.ndarray, np.ndarray, csr_matrix]:
         """Nodes at sub-cell centres of free cells, 16-connected by wall-free straight edges."""
+        # scipy here, not at the top: it is 0.8 s of import, and everything that lists or checks
+        # the envs (the CLI's choices, `import envs`) needs no distance field
+        from scipy.sparse import csr_matrix
+
         k = self.geodesic_subdivision
         free = np.repeat(np.repeat(~self.walls, k, axis=0), k, axis=1)
         sub = self.cell_size / k
@@ -273,6 +279,8 @@ class World:
         if node not in self._fields:
             if len(self._fields) > 256:
                 self._fields.pop(next(iter(self._fields)))
+            from scipy.sparse.csgraph import dijkstra  # see _graph: imported when first needed
+
             self._fields[node] = dijkstra(self._graph[2], directed=False, indices=node)
         return self._fields[node]
 

@@ -12,18 +12,18 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from envs.base import HuGEEnv
 from envs.layout import World
 from envs.render import draw_disc, draw_ring, grid_image
 
 ACTIONS = np.array([(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], dtype=np.float64)
 
 
-class Nav2DEnv(gym.Env):
-    """Point navigation on an ASCII map. Extras for HuGE: render_state, goal_distance, is_success."""
+class Nav2DEnv(HuGEEnv):
+    """Point navigation on an ASCII map (the HuGE members: ``envs.base.HuGEEnv``)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
@@ -104,10 +104,6 @@ class Nav2DEnv(gym.Env):
     def goal_distance(self, state: np.ndarray, goal: np.ndarray) -> float:
         """Geodesic (wall-avoiding shortest path) distance in world units."""
         return float(self.goal_distances(np.asarray(state)[None], goal)[0])
-
-    def goal_state(self, goal: np.ndarray) -> np.ndarray:
-        """A state that achieves ``goal`` (for the goal picture of a query)."""
-        return np.asarray(goal, np.float32)
 
     def achieved_distance(self, achieved: np.ndarray, goal: np.ndarray) -> float:
         """Distance between two points of the goal space (here the goal space is the state space)."""

@@ -6,6 +6,8 @@ from __future__ import annotations
 import atexit
 import weakref
 
+import mujoco
+
 
 class OffscreenRenderer:
     def __init__(self, model, size: int):
@@ -14,8 +16,6 @@ class OffscreenRenderer:
 
     def get(self):
         if self._renderer is None:
-            import mujoco
-
             self._renderer = mujoco.Renderer(self.model, self.size, self.size)
             atexit.register(_close, weakref.ref(self))
         return self._renderer

@@ -22,16 +22,14 @@ max(|puck - finger|, 0.05) - 0.05 + the puck-to-goal length along the waypoints 
 
 from __future__ import annotations
 
-import os
 from typing import Any
 
-import gymnasium as gym
+import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from envs.base import HuGEEnv
 from envs.offscreen import OffscreenRenderer
-
-os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen on CPU; osmesa also works (libosmesa6)
 
 HALF_X, HALF_Y = 0.4, 0.2  # the table is [-HALF_X, HALF_X] x [-HALF_Y, HALF_Y]
 HALF = np.array([HALF_X, HALF_Y])
@@ -171,14 +169,11 @@ def scripted_action(state: np.ndarray, goal: np.ndarray) -> int:
     return _direction_action(spot - finger)
 
 
-class PusherWallsEnv(gym.Env):
+class PusherWallsEnv(HuGEEnv):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, *, max_episode_steps: int = 150, step_size: float = 0.02, image_size: int = 192,
                  start_noise: float = 0.01, goal_noise: float = 0.01, render_mode: str | None = None):
-        import mujoco
-
-        self._mj = mujoco
         self.model = mujoco.MjModel.from_xml_string(_mjcf(image_size))
         self.data = mujoco.MjData(self.model)
         self.step_size = float(step_size)
@@ -216,9 +211,9 @@ class PusherWallsEnv(gym.Env):
             raise ValueError(f"action must be an int in [0, {self.action_space.n}), got {action!r}")
         finger = self.data.qpos[2:4]
         self.data.ctrl[:] = np.clip(finger + ACTIONS[int(action)] * self.step_size, -HALF, HALF)
-        self._mj.mj_step(self.model, self.data, nstep=self.substeps)
+        mujoco.mj_step(self.model, self.data, nstep=self.substeps)
         self.data.qvel[:] = 0.0  # quasi-static: the positions are the state
-        self._mj.mj_forward(self.model, self.data)
+        mujoco.mj_forward(self.model, self.data)
         self._t += 1
         state = self.state
         terminated = False
@@ -270,12 +265,12 @@ class PusherWallsEnv(gym.Env):
         """Distance between the pucks of two goal-space points, along the gaps."""
         return float(route_length(puck_target(achieved), puck_target(goal))[0])
 
-    def reached(self, achieved: np.ndarray, target: np.ndarray) -> bool:
-        """The trainer's stop rule toward a goal or breadcrumb: the puck at the target's puck.
-        (Goals carry a finger position too, but only the puck is the task; a policy that had to
-        place the finger as well would spend its phase there and rarely hand over to exploration.)"""
+    def reached(self, achieved: np.ndarray, target: np.ndarray, threshold: float) -> bool:
+        """The puck within ``threshold`` of the target's puck. (Goals carry a finger position too, but
+        only the puck is the task; a policy that had to place the finger as well would spend its
+        phase there and rarely hand over to exploration.)"""
         puck = np.asarray(achieved, np.float64)[2:4]
-        return bool(np.linalg.norm(puck - puck_target(target)) < self.success_threshold)
+        return bool(np.linalg.norm(puck - puck_target(target)) < threshold)
 
     def is_success(self, state: np.ndarray, goal: np.ndarray) -> bool:
         return bool(np.linalg.norm(np.asarray(state, np.float64)[2:4] - puck_target(goal)) < self.success_threshold)
@@ -288,7 +283,7 @@ class PusherWallsEnv(gym.Env):
             self._write_positions(np.asarray(state, dtype=np.float64))
             goal = self._goal if goal is None else np.asarray(goal, dtype=np.float64)
             self.model.site_pos[self._goal_site][:2] = puck_target(goal)
-            self._mj.mj_forward(self.model, self.data)
+            mujoco.mj_forward(self.model, self.data)
             renderer = self._renderer.get()
             renderer.update_scene(self.data, camera="top")
             return renderer.render().copy()
@@ -296,7 +291,7 @@ class PusherWallsEnv(gym.Env):
             self.data.qpos[:] = saved_qpos
             self.data.ctrl[:] = saved_ctrl
             self.model.site_pos[self._goal_site] = saved_site
-            self._mj.mj_forward(self.model, self.data)
+            mujoco.mj_forward(self.model, self.data)
 
     # ---- internals ----------------------------------------------------------------------------------
     def _write_positions(self, state: np.ndarray) -> None:
@@ -307,7 +302,7 @@ class PusherWallsEnv(gym.Env):
         self._write_positions(state)
         self.data.ctrl[:] = state[0:2]
         self.model.site_pos[self._goal_site][:2] = puck_target(self._goal)
-        self._mj.mj_forward(self.model, self.data)
+        mujoco.mj_forward(self.model, self.data)
 
     def _obs(self) -> dict[str, np.ndarray]:
         state = self.state

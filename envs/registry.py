@@ -1,7 +1,8 @@
 """The environments this project ships: Gymnasium ids, named layouts, and per-env HuGE defaults.
 
 The HuGE hyper-parameters that depend on the task (horizon, exploration length, label schedule)
-live here, next to the env, so the trainer's config has one place to take them from.
+live here, next to the env, so the trainer's config has one place to take them from. An entry
+holds only what differs from ``trainer.config.TrainConfig``'s own defaults.
 """
 
 from __future__ import annotations
@@ -11,7 +12,9 @@ from typing import Any
 
 import gymnasium as gym
 
+from envs.base import HuGEEnvLike, unwrap_huge_env
 from envs.layout import LayoutError, load_named_layout
+from envs.nav2d import Nav2DEnv
 
 
 @dataclass(frozen=True)
@@ -31,21 +34,18 @@ FOUR_ROOMS_KWARGS = {"cell_size": 0.05, "step_size": 0.05, "success_threshold": 
 MAZE_KWARGS = {"cell_size": 1.0, "step_size": 0.25, "success_threshold": 0.5, "max_episode_steps": 250}
 
 # The reference settings of the block tasks: 2 random steps, a frontier from 4 (+2 every 200
-# episodes), a goal-selector update every episode, the true goal 10% of the time.
+# episodes), a goal-selector update every episode (the true goal 10% of the time, as by default).
 PICK_PLACE_DEFAULTS: dict[str, Any] = {
     "explore_steps": 2,
     "frontier_start": 4,
     "frontier_rate": 2,
     "frontier_every": 200,
     "label_every": 1,
-    "labels_per_batch": 5,
     "label_last_steps": 5,
     "label_last_trajectories": 50,
     "policy_updates_per_episode": 20,
     "stuck_window": 2,
-    "true_goal_prob": 0.1,
     "eval_every": 50,
-    "eval_episodes": 10,
     "checkpoint_every": 200,
 }
 
@@ -55,10 +55,6 @@ ENVS: dict[str, EnvSpec] = {
         gym_id="huge/FourRooms-v0",
         description="2-D point, four rooms; start bottom-right, goal top-right, the long way round",
         train_defaults={
-            "explore_steps": 15,
-            "label_every": 5,
-            "labels_per_batch": 5,
-            "label_last_steps": 10,
             # half the generic rate: at 5e-4 the greedy policy of a noisy-label run (sigma 0.5) could
             # learn the route and then lose it again (seed 3 flipped between success 0 and 1 for 60k
             # steps); at 2.5e-4 all 5 seeds are solved (BENCHMARKS.md, noise table)
@@ -74,8 +70,6 @@ ENVS: dict[str, EnvSpec] = {
             # the frontier has ~130 steps of winding corridor to cover
             "explore_steps": 40,
             "policy_updates_per_episode": 100,
-            "label_every": 5,
-            "labels_per_batch": 5,
             "label_last_steps": 50,
             # pairs among the newest trajectories keep the selector sharp at the frontier
             "label_last_trajectories": 20,
@@ -91,13 +85,11 @@ ENVS: dict[str, EnvSpec] = {
             # episode, pairs from the last steps of recent trajectories
             "explore_steps": 20,
             "label_every": 1,
-            "labels_per_batch": 5,
             "label_last_steps": 20,
             "label_last_trajectories": 50,
             "policy_updates_per_episode": 100,
             "eval_every": 20,
             "eval_episodes": 5,
-            "true_goal_prob": 0.1,
             # the policy's rate: constant for 400k env steps (where three of four seeds learn the task),
             # then down to 1e-4 over 500k more, which keeps the greedy policy from flipping in and out
             # of solving it; a decay from the first step slowed seed 0 down (BENCHMARKS.md)
@@ -112,13 +104,11 @@ ENVS: dict[str, EnvSpec] = {
         description="MuJoCo (FrankaKitchen-v1): a Franka opens the slide cabinet, the microwave, the hinge cabinet",
         train_defaults={
             # the reference settings for the kitchen: 20 random steps, a frontier from 40 (+5 every
-            # 10 episodes), a goal-selector update every 5 episodes
+            # 10 episodes), a goal-selector update every 5 episodes (as by default)
             "explore_steps": 20,
             "frontier_start": 40,
             "frontier_rate": 5,
             "frontier_every": 10,
-            "label_every": 5,
-            "labels_per_batch": 5,
             "label_last_steps": 20,
             "label_last_trajectories": 50,
             "policy_updates_per_episode": 100,
@@ -152,15 +142,12 @@ ENVS: dict[str, EnvSpec] = {
         name="nav2d",
         gym_id="huge/Nav2D-v0",
         description="2-D point on any ASCII map given with --layout FILE",
-        train_defaults={"explore_steps": 15, "label_every": 5, "labels_per_batch": 5, "label_last_steps": 10},
     ),
 }
 
 
 def _make_named(layout_name: str, defaults: dict[str, Any]):
     def factory(**kwargs):
-        from envs.nav2d import Nav2DEnv
-
         return Nav2DEnv(load_named_layout(layout_name), **{**defaults, **kwargs})
 
     return factory
@@ -178,8 +165,9 @@ def register_all() -> None:
     gym.register(id="huge/Bandu-v0", entry_point="envs.blocks:BanduEnv", kwargs={"max_episode_steps": 12})
 
 
-def make_env(name: str, *, layout: str | None = None, **kwargs) -> gym.Env:
-    """Make an env by its CLI name (``four_rooms``, ``maze``, ``nav2d``) and return the raw env."""
+def make_env(name: str, *, layout: str | None = None, **kwargs) -> HuGEEnvLike:
+    """Make an env by its CLI name (``four_rooms``, ``maze``, ``nav2d``, ...): the raw env, without
+    Gymnasium's wrappers, checked against the HuGE env contract (``envs.base``)."""
     if name not in ENVS:
         raise KeyError(f"unknown env {name!r}; expected one of: {', '.join(ENVS)}")
     if name == "nav2d":
@@ -188,4 +176,4 @@ def make_env(name: str, *, layout: str | None = None, **kwargs) -> gym.Env:
         kwargs["layout"] = layout
     elif layout is not None:
         raise LayoutError(f"--layout is only for env 'nav2d'; {name!r} has its own map")
-    return gym.make(ENVS[name].gym_id, disable_env_checker=True, **kwargs).unwrapped
+    return unwrap_huge_env(gym.make(ENVS[name].gym_id, disable_env_checker=True, **kwargs))

@@ -4,13 +4,27 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import time
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, NoReturn
+from urllib.parse import urlparse
 
 import typer
+import yaml
 from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
+
+from envs import ENVS, LayoutError
+from trainer.breadcrumbs import Mode
+from trainer.config import TrainConfig
+
+# Commands import the rest of the project inside their bodies: trainer.loop needs torch, which the
+# server's Docker image does not have, and the trainer's feedback and queries, the broker, the
+# server, the simulated crowd (httpx) and the benches are slow to load for the commands that do not
+# use them. (What the options need at import, envs and trainer.config, needs no torch.)
 
 app = typer.Typer(help="HuGE Crowd: teach robots from crowdsourced human comparisons.",
                   no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False)
@@ -22,24 +36,13 @@ console = Console()
 err_console = Console(stderr=True)
 
 
-class EnvName(StrEnum):
-    four_rooms = "four_rooms"
-    maze = "maze"
-    pusher = "pusher"
-    kitchen = "kitchen"
-    block_stacking = "block_stacking"
-    bandu = "bandu"
-    nav2d = "nav2d"
+# The choices of --env and --mode, from their one source; each member is named by its value
+# (EnvName.four_rooms == "four_rooms", ModeName.huge == "huge").
+EnvName = StrEnum("EnvName", [(name, name) for name in ENVS])  # type: ignore[misc]
+ModeName = StrEnum("ModeName", [(mode.value, mode.value) for mode in Mode])  # type: ignore[misc]
 
 
-class ModeName(StrEnum):
-    huge = "huge"
-    oracle = "oracle"
-    uniform = "uniform"
-    gcsl = "gcsl"
-
-
-def fail(message: str, code: int = 2) -> None:
+def fail(message: str, code: int = 2) -> NoReturn:
     """A user error: one clear line on stderr, a non-zero exit, no traceback."""
     err_console.print(f"[bold red]error:[/] {message}", highlight=False)
     raise typer.Exit(code)
@@ -60,32 +63,34 @@ def _parse_overrides(pairs: list[str]) -> dict[str, object]:
 
 @app.command()
 def train(
-    env: Annotated[EnvName, typer.Option("--env", "-e", help="Environment.")] = EnvName.four_rooms,
-    mode: Annotated[ModeName, typer.Option("--mode", "-m", help="Breadcrumb selection.")] = ModeName.huge,
-    feedback: Annotated[str, typer.Option(help="oracle, replay:FILE (labels JSONL) or crowd.")] = "oracle",
-    seed: Annotated[int, typer.Option("--seed", "-s")] = 0,
+    env: Annotated[EnvName, typer.Option("--env", "-e", help="Environment.")] = EnvName(TrainConfig.env),
+    mode: Annotated[ModeName, typer.Option("--mode", "-m", help="Breadcrumb selection.")] = ModeName(TrainConfig.mode),
+    feedback: Annotated[str, typer.Option(help="oracle, replay:FILE (labels JSONL) or crowd.")] = TrainConfig.feedback,
+    seed: Annotated[int, typer.Option("--seed", "-s")] = TrainConfig.seed,
     max_env_steps: Annotated[int, typer.Option("--max-env-steps", "--steps", "-n", min=1,
-                                               help="Budget of real env steps.")] = 40_000,
+                                               help="Budget of real env steps.")] = TrainConfig.max_env_steps,
     max_minutes: Annotated[float | None, typer.Option("--max-minutes", min=0.0,
                                                       help="Wall-clock budget (minutes of training).")] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Run folder (default runs/ENV-MODE-sSEED).")] = None,
-    stop_on_success: Annotated[bool, typer.Option("--stop-on-success/--no-stop-on-success",
-                                                  help="Stop once eval success stays >= 0.9.")] = False,
+    stop_on_success: Annotated[bool, typer.Option(
+        "--stop-on-success/--no-stop-on-success",
+        help=f"Stop once eval success stays >= {TrainConfig.success_rate_target}.")] = TrainConfig.stop_on_success,
     layout: Annotated[Path | None, typer.Option(help="ASCII map file for --env nav2d.")] = None,
     noise: Annotated[float, typer.Option("--noise", "--noise-std", min=0.0,
-                                         help="Oracle label noise sigma (world units).")] = 0.0,
-    mistake_prob: Annotated[float, typer.Option(min=0.0, max=1.0)] = 0.0,
-    skip_prob: Annotated[float, typer.Option(min=0.0, max=1.0, help="'I don't know' rate.")] = 0.0,
+                                         help="Oracle label noise sigma (world units).")] = TrainConfig.noise_std,
+    mistake_prob: Annotated[float, typer.Option(min=0.0, max=1.0)] = TrainConfig.mistake_prob,
+    skip_prob: Annotated[float, typer.Option(min=0.0, max=1.0, help="'I don't know' rate.")] = TrainConfig.skip_prob,
     config: Annotated[Path | None, typer.Option(help="YAML file of TrainConfig fields.")] = None,
     set_: Annotated[list[str] | None, typer.Option("--set", help="Override a TrainConfig field: KEY=VALUE.")] = None,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from its checkpoint.")] = False,
     experiment: Annotated[str | None, typer.Option(help="crowd: experiment name (URL-safe slug).")] = None,
     redis_url: Annotated[str, typer.Option(envvar="HUGE_REDIS_URL", help="crowd: the broker.")] =
-        "redis://127.0.0.1:6379/0",
+        TrainConfig.redis_url,
     server_url: Annotated[str | None, typer.Option(help="crowd: the server, for the label backfill.")] = None,
     server_token: Annotated[str | None, typer.Option(envvar="HUGE_TRAINER_TOKEN", show_default=False,
                                                      help="crowd: the server's trainer (or admin) token.")] = None,
-    label_timeout: Annotated[float, typer.Option(min=0.0, help="crowd: max wait per label batch (s).")] = 30.0,
+    label_timeout: Annotated[float, typer.Option(min=0.0, help="crowd: max wait per label batch (s).")] =
+        TrainConfig.label_timeout_s,
     workers: Annotated[int | None, typer.Option("--workers", min=0, show_default=False,
                                                 help="Rollout worker processes, each with its own env "
                                                      "(default 0: episodes run in this process).")] = None,
@@ -97,16 +102,12 @@ def train(
     except ImportError:
         fail("huge train needs the trainer's packages (torch, matplotlib, tensorboard), which this install "
              "lacks: pip install 'torch==2.13.0' and then pip install -e '.[trainer]' (see the README)")
-    from envs import LayoutError
-    from trainer.config import TrainConfig
     from trainer.feedback import LabelFileError
     from trainer.loop import ConfigError, HuGE, checkpoint_config
 
     out_dir = out or Path("runs") / f"{env}-{mode}-s{seed}"
     overrides: dict[str, object] = {}
     if config is not None:
-        import yaml
-
         if not config.exists():
             fail(f"config file {config} does not exist")
         loaded = yaml.safe_load(config.read_text()) or {}
@@ -138,7 +139,6 @@ def train(
             run.load_checkpoint()
     except (LayoutError, LabelFileError, ConfigError, KeyError, TypeError, ValueError) as exc:
         fail(str(exc.args[0]) if exc.args else str(exc))
-        return
 
     console.print(f"[bold]HuGE[/] {cfg.env} / mode [cyan]{cfg.mode}[/] / feedback {cfg.feedback if cfg.mode == 'huge' else '-'}"
                   f" / seed {cfg.seed} -> {out_dir}")
@@ -147,8 +147,6 @@ def train(
 
 
 def _train_with_progress(run, quiet: bool) -> dict:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
     if quiet:
         return run.train()
     columns = [TextColumn("env steps"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
@@ -188,8 +186,6 @@ def _print_summary(s: dict, out_dir: Path) -> None:
 @app.command("envs")
 def list_envs() -> None:
     """List the environments, their Gymnasium ids and horizons."""
-    from envs import ENVS
-
     table = Table("name", "gymnasium id", "task")
     for spec in ENVS.values():
         table.add_row(spec.name, spec.gym_id, spec.description)
@@ -207,6 +203,7 @@ def bench_nav(
     stop_on_success: Annotated[bool, typer.Option("--stop-on-success/--no-stop-on-success")] = True,
     out: Annotated[Path, typer.Option("--out", "-o")] = Path("runs/bench"),
     benchmarks_file: Annotated[Path, typer.Option(help="Markdown file to record the table in.")] = Path("BENCHMARKS.md"),
+    kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept (summary.json, metrics.csv).")] = Path("docs/benchmarks/runs"),
     set_: Annotated[list[str] | None, typer.Option("--set", help="TrainConfig override KEY=VALUE for every run.")] = None,
     reuse: Annotated[bool, typer.Option(help="Rebuild the table from runs already in --out (no training).")] = False,
 ) -> None:
@@ -218,9 +215,8 @@ def bench_nav(
         mode_list = [ModeName(m.strip()).value for m in modes.split(",") if m.strip()]
     except ValueError as exc:
         fail(f"{exc}; modes are {', '.join(m.value for m in ModeName)}, seeds like '0-4' or '0,2'")
-        return
     run_nav_bench(env=str(env), modes=mode_list, seeds=seed_list, max_env_steps=max_env_steps, noise=noise,
-                  jobs=jobs, stop_on_success=stop_on_success, out=out, benchmarks_file=benchmarks_file,
+                  jobs=jobs, stop_on_success=stop_on_success, out=out, kept=kept, benchmarks_file=benchmarks_file,
                   overrides=_parse_overrides(set_ or []), console=console, reuse=reuse)
 
 
@@ -264,8 +260,6 @@ def queries_seed(
     seed: Annotated[int, typer.Option()] = 0,
 ) -> None:
     """Render COUNT pairs of real env states and push them through the broker, as the trainer does."""
-    import re
-
     from contract.broker import RedisBroker
     from trainer.queries import seed_queries
 
@@ -294,8 +288,6 @@ def up(
     exit_when_done: Annotated[bool, typer.Option(help="Stop the server when training ends.")] = False,
 ) -> None:
     """The embedded demo in one process: server + trainer on FourRooms (SQLite, in-process broker)."""
-    import time
-
     from huge.embedded import start_embedded
 
     try:
@@ -303,7 +295,6 @@ def up(
                              max_env_steps=max_env_steps, seed=seed, label_timeout_s=label_timeout, console=console)
     except OSError as exc:
         fail(f"cannot start the server on {host}:{port} ({exc.strerror or exc}); pick another --port")
-        return
     summary = _train_with_progress(run, quiet=False)
     _print_summary(summary, out / "run")
     if not exit_when_done:
@@ -330,15 +321,13 @@ def crowd(
     max_labels: Annotated[int, typer.Option(min=1)] = 100_000,
 ) -> None:
     """Simulated annotators answering through the public HTTP API (stop after --seconds or --max-labels)."""
-    from urllib.parse import urlparse
-
-    from huge.crowd import run_crowd
-
     if urlparse(url).hostname not in ("127.0.0.1", "localhost", "::1"):
         fail(f"huge crowd only targets this machine (127.0.0.1 / localhost), got {url}")
     if not admin_token:
         fail("pass --admin-token (or set HUGE_ADMIN_TOKEN): the simulated annotators read query states through "
              "the admin query endpoint")
+    from huge.crowd import run_crowd
+
     stats = run_crowd(url=url, experiment=experiment, env_name=str(env), annotators=annotators, admin_token=admin_token,
                       noise=noise, skip_prob=skip_prob, think_s=think_s, seconds=seconds, max_labels=max_labels)
     console.print(f"{stats.labels} labels ({stats.skipped} 'I don't know'), {stats.empty_polls} empty polls, "
@@ -401,6 +390,7 @@ def bench_server(
         "postgresql://postgres@127.0.0.1:5432/postgres",
     redis_url: Annotated[str, typer.Option()] = "redis://127.0.0.1:6379/0",
     benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
+    kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept (summary.json, metrics.csv).")] = Path("docs/benchmarks/runs"),
 ) -> None:
     """Load-test uvicorn + PostgreSQL + Redis on 127.0.0.1 with simulated annotators; record in BENCHMARKS.md."""
     from huge.bench.server import run_server_bench
@@ -409,11 +399,10 @@ def bench_server(
         level_list = [int(x) for x in levels.split(",") if x.strip()]
     except ValueError:
         fail(f"--levels expects numbers like 50,200,500, got {levels!r}")
-        return
     if any(n < 1 or n > 2000 for n in level_list):
         fail("each level must be between 1 and 2000 concurrent annotators")
     run_server_bench(levels=level_list, seconds=seconds, workers=workers, port=port, think_seconds=think,
-                     database_admin_url=database_admin_url, redis_url=redis_url, benchmarks_file=benchmarks_file,
+                     database_admin_url=database_admin_url, redis_url=redis_url, kept=kept, benchmarks_file=benchmarks_file,
                      console=console)
 
 
@@ -427,9 +416,11 @@ def bench_robots(
     reuse: Annotated[bool, typer.Option(help="Rebuild the table from finished runs in --out.")] = False,
     workers: Annotated[int, typer.Option(min=0, max=64, help="Rollout worker processes per run.")] = 0,
     benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
+    kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept (summary.json, metrics.csv).")] = Path("docs/benchmarks/runs"),
 ) -> None:
     """HuGE (oracle labels) on the robot tasks within a wall-clock budget, beside the paper's table."""
-    from huge.bench.robots import PAPER_BUDGET, ReusedRunMismatch, run_robot_bench
+    from huge.bench.common import KeptRunMismatch
+    from huge.bench.robots import PAPER_BUDGET, run_robot_bench
 
     names = [e.strip() for e in envs.split(",") if e.strip()]
     unknown = [n for n in names if n not in PAPER_BUDGET]
@@ -440,9 +431,9 @@ def bench_robots(
     except ValueError as exc:
         fail(str(exc))
     try:
-        run_robot_bench(envs=names, seeds=seed_list, max_minutes=max_minutes, jobs=jobs, out=out,
+        run_robot_bench(envs=names, seeds=seed_list, max_minutes=max_minutes, jobs=jobs, out=out, kept=kept,
                         benchmarks_file=benchmarks_file, console=console, reuse=reuse, workers=workers)
-    except ReusedRunMismatch as exc:
+    except KeptRunMismatch as exc:
         fail(str(exc))
 
 
@@ -452,7 +443,8 @@ def bench_rollouts(
     workers: Annotated[str, typer.Option(help="Worker counts to compare, comma-separated (0: no workers).")] = "0,2",
     episodes: Annotated[int, typer.Option(min=1, max=10_000, help="Episodes per repeat (each kind).")] = 8,
     repeats: Annotated[int, typer.Option(min=1, max=20)] = 3,
-    benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
+    benchmarks_file: Annotated[Path, typer.Option(help="A diagnostic, not a headline: recorded in the journal.")] = (
+        Path("docs/benchmarks/journal.md")),
 ) -> None:
     """Exploration and evaluation env steps/s without and with rollout worker processes; record in BENCHMARKS.md."""
     from huge.bench.rollouts import run_rollout_bench
@@ -463,7 +455,6 @@ def bench_rollouts(
         counts = [int(x) for x in workers.split(",") if x.strip()]
     except ValueError:
         fail(f"--workers expects counts like 0,2,4, got {workers!r}")
-        return
     if not counts or any(n < 0 or n > 64 for n in counts):
         fail("each --workers count must be between 0 and 64")
     run_rollout_bench(env=str(env), workers=counts, episodes=episodes, repeats=repeats,
@@ -478,9 +469,9 @@ def bench_envs(
     renders: Annotated[int, typer.Option(min=10)] = 300,
     repeats: Annotated[int, typer.Option(min=1, max=20)] = 5,
     benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
+    kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept (summary.json, metrics.csv).")] = Path("docs/benchmarks/runs"),
 ) -> None:
     """Env steps/s and images/s (render_state) per env; record in BENCHMARKS.md."""
-    from envs import ENVS
     from huge.bench.envs import run_env_bench
 
     names = [e.strip() for e in envs.split(",") if e.strip()]
@@ -488,7 +479,7 @@ def bench_envs(
     if unknown:
         fail(f"unknown env(s) {', '.join(unknown)}; expected some of: "
              f"{', '.join(n for n in ENVS if n != 'nav2d')}")
-    run_env_bench(envs=names, steps=steps, renders=renders, repeats=repeats, benchmarks_file=benchmarks_file,
+    run_env_bench(envs=names, steps=steps, renders=renders, repeats=repeats, kept=kept, benchmarks_file=benchmarks_file,
                   console=console)
 
 
@@ -506,6 +497,7 @@ def bench_crowd(
     redis_url: Annotated[str, typer.Option()] = "redis://127.0.0.1:6379/0",
     out: Annotated[Path, typer.Option("--out", "-o")] = Path("runs/bench-crowd"),
     benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
+    kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept (summary.json, metrics.csv).")] = Path("docs/benchmarks/runs"),
 ) -> None:
     """FourRooms end to end with simulated annotators over HTTP (distributed and embedded); record in BENCHMARKS.md."""
     from huge.bench.crowd import run_crowd_bench
@@ -517,10 +509,36 @@ def bench_crowd(
         seed_list = _parse_seeds(seeds)
     except ValueError:
         fail(f"--seeds expects 0-2 or 0,3, got {seeds!r}")
-        return
     run_crowd_bench(modes=mode_list, seeds=seed_list, annotators=annotators, noise=noise, skip_prob=skip_prob,
                     max_env_steps=max_env_steps, database_admin_url=database_admin_url, redis_url=redis_url,
-                    workers=workers, out=out, benchmarks_file=benchmarks_file, console=console)
+                    workers=workers, out=out, kept=kept, benchmarks_file=benchmarks_file, console=console)
+
+
+@bench_app.command("report")
+def bench_report(
+    benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
+    kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept (summary.json, metrics.csv).")] = Path("docs/benchmarks/runs"),
+    check: Annotated[bool, typer.Option(help="Change nothing; exit 1 if a table differs from its kept runs.")] = False,
+    plots: Annotated[bool, typer.Option(help="Also redraw the curves of the nav and robot tables.")] = False,
+) -> None:
+    """Rebuild every table of BENCHMARKS.md from the runs kept under --keep."""
+    from huge.bench.common import KeptRunMismatch
+    from huge.bench.report import UnknownSection, draw_pictures, rebuild
+
+    if not benchmarks_file.exists():
+        fail(f"{benchmarks_file} does not exist; run from the repository's root or pass --benchmarks-file")
+    try:
+        text = rebuild(benchmarks_file, kept)
+    except (KeptRunMismatch, UnknownSection) as exc:
+        fail(str(exc))
+    if check:
+        if text != benchmarks_file.read_text():
+            fail(f"{benchmarks_file} differs from what its kept runs give; run huge bench report to rebuild it", code=1)
+        console.print(f"{benchmarks_file}: every table matches its kept runs")
+        return
+    benchmarks_file.write_text(text)
+    drawn = draw_pictures(benchmarks_file, kept) if plots else []
+    console.print(f"rebuilt {benchmarks_file} from {kept}" + (f"; drew {len(drawn)} pictures" if drawn else ""))
 
 
 def _parse_seeds(text: str) -> list[int]:

@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 import httpx
 import numpy as np
 
+from envs import make_env
+
 
 @dataclass
 class CrowdStats:
@@ -67,8 +69,6 @@ async def _person(index: int, *, url: str, experiment: str, env, admin_token: st
 
 def run_crowd(*, url: str, experiment: str, env_name: str, annotators: int, admin_token: str, noise: float,
               skip_prob: float, think_s: float, seconds: float, max_labels: int) -> CrowdStats:
-    from envs import make_env
-
     env = make_env(env_name)
     stats = CrowdStats()
     budget = [max_labels]

@@ -12,20 +12,20 @@ import threading
 import time
 from pathlib import Path
 
+import uvicorn
+
 from contract.broker import InProcessBroker
+from huge.crowd import run_crowd
+from server import db
+from server.app import create_app
+from server.settings import Settings
+from trainer.config import TrainConfig
+from trainer.loop import HuGE
 
 
 def start_embedded(*, port: int, host: str, out: Path, crowd: int, noise: float, skip_prob: float,
                    max_env_steps: int, seed: int, label_timeout_s: float, console):
     """Start the server (and the crowd); return the trainer, ready to ``train()``."""
-    import uvicorn
-
-    from server import db
-    from server.app import create_app
-    from server.settings import Settings
-    from trainer.config import TrainConfig
-    from trainer.loop import HuGE
-
     out.mkdir(parents=True, exist_ok=True)
     database_url = f"sqlite:///{(out / 'huge.db').resolve()}"
     db.upgrade(database_url)
@@ -49,8 +49,6 @@ def start_embedded(*, port: int, host: str, out: Path, crowd: int, noise: float,
     console.print(f"[bold]admin dashboard:[/] {base}/admin   (admin token: {admin_token})")
 
     if crowd:
-        from huge.crowd import run_crowd
-
         threading.Thread(target=run_crowd, name="crowd", daemon=True, kwargs=dict(
             url=base, experiment=experiment, env_name="four_rooms", annotators=crowd, admin_token=admin_token,
             noise=noise, skip_prob=skip_prob, think_s=0.5, seconds=24 * 3600, max_labels=10**9)).start()

@@ -9,4 +9,6 @@ if command -v redis-server >/dev/null 2>&1 && ! (command -v redis-cli >/dev/null
     redis-server --daemonize yes --bind 127.0.0.1 --port 6379 --save "" --appendonly no || true
 fi
 export OMP_NUM_THREADS=1 MPLBACKEND=Agg
+# the layers (docs/architecture.md): each package imports only those below it, and no module cycles
+.venv/bin/lint-imports --no-cache
 exec .venv/bin/python -m pytest "$@"

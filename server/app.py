@@ -5,8 +5,6 @@ from __future__ import annotations
 import asyncio
 import gc
 import logging
-import threading
-import time
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, HTTPException, Request
@@ -16,9 +14,11 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from contract.broker import Broker, InProcessBroker, RedisBroker
 from server import db, services
-from server.deps import Db, Server
+from server.deps import Server
+from server.dialect import Dialect, dialect_for
 from server.hotpath import HotPaths
 from server.images import ImageCache
+from server.outbox import Outbox
 from server.routes import admin, annotators, dashboard, experiments, health, pages, queries
 from server.security import CookieSigner, RateLimiter
 from server.settings import Settings, get_settings
@@ -100,14 +100,11 @@ async def _reject(send: Send, status: int, detail: str) -> None:
     await send({"type": "http.response.body", "body": body})
 
 
-async def _warm(direct: db.DirectStatements | None, broker: Broker, *, connections: int,
-                timeout: float = 5.0) -> None:
+async def _warm(dialect: Dialect, broker: Broker, *, connections: int, timeout: float = 5.0) -> None:
     """Connect to PostgreSQL and Redis before the first request, both at once and for at most
     ``timeout`` seconds; if either is down or slow the server still starts (``/readyz`` says what
     is missing) and connects on demand."""
-    warming = {"Redis": broker.warm_async(connections)}
-    if direct is not None:
-        warming["PostgreSQL"] = direct.warm_async()
+    warming = {"Redis": broker.warm(connections), dialect.name: dialect.warm()}
     tasks = {what: asyncio.ensure_future(warm) for what, warm in warming.items()}
     await asyncio.wait(tasks.values(), timeout=timeout)
     for what, task in tasks.items():
@@ -129,43 +126,12 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
     settings = settings or get_settings()
     engine = db.make_engine(settings.database_url, pool_size=settings.db_threads + 1)  # + the outbox thread
     sessions = db.session_factory(engine)
-    direct = db.DirectStatements(settings.database_url, max_async=settings.db_threads) if engine.dialect.name == "postgresql" else None
+    database = db.Db(sessions, threads=settings.db_threads)
+    dialect = dialect_for(database, connections=settings.db_threads)
     broker = broker or make_broker(settings)
-    marks = services.PublishedMarks()
+    outbox = Outbox(sessions, broker, dialect, interval_seconds=settings.outbox_interval_seconds)
     # an image is asked for right after its query is leased; keep it for two leases' time
     images = ImageCache(max_bytes=int(settings.image_cache_mb * 2**20), keep_seconds=2 * settings.lease_seconds)
-
-    def mark_published() -> None:
-        try:
-            with sessions() as session:
-                services.flush_marks(session, marks)
-        except Exception:  # noqa: BLE001 - SQL down: the marks wait for the next round
-            log.debug("marking published labels failed", exc_info=True)
-
-    delivery = services.LabelDelivery(broker, marks)
-
-    def outbox(stop: threading.Event) -> None:
-        """Deliver committed labels as they come; every couple of seconds write the published_at
-        marks and publish the labels whose delivery failed (not while deliveries are queued here:
-        a backlog older than the outbox's grace would be published twice)."""
-        next_flush = time.monotonic() + settings.outbox_interval_seconds
-        while not stop.is_set():
-            try:
-                delivery.run(timeout=0.2)
-                if time.monotonic() >= next_flush:
-                    next_flush = time.monotonic() + settings.outbox_interval_seconds
-                    mark_published()
-                    if not delivery.pending():
-                        with sessions() as session:
-                            sent = services.publish_pending(session, broker)
-                        if sent:
-                            log.info("published %d labels from the outbox", sent)
-            except Exception:  # noqa: BLE001 - broker or SQL down, or a bug: log it, keep the thread alive
-                log.warning("the outbox round failed; trying again", exc_info=True)
-                stop.wait(1.0)
-        while delivery.run(timeout=0) or delivery.pending():  # what was queued at shutdown
-            pass
-        mark_published()
 
     @asynccontextmanager
     async def lifespan(_: FastAPI):
@@ -173,26 +139,19 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
         # full passes, which otherwise walk every module, model and route on each run
         gc.collect()
         gc.freeze()
-        await _warm(direct, broker, connections=settings.db_threads)
-        stop = threading.Event()  # per lifespan: an app may be started more than once (tests)
-        worker = threading.Thread(target=outbox, args=(stop,), name="outbox", daemon=True)
-        worker.start()
+        await _warm(dialect, broker, connections=settings.db_threads)
+        outbox.start()
         yield
-        stop.set()
-        worker.join(timeout=30)
-        if worker.is_alive():
-            log.warning("the outbox thread is still delivering %d labels at shutdown; the next start's outbox "
-                        "publishes what it leaves", delivery.pending())
+        outbox.stop()
         await broker.aclose()
-        if direct is not None:
-            await direct.aclose()
+        await dialect.aclose()
         engine.dispose()
 
     app = App(title="HuGE Crowd", version="0.1.0", lifespan=lifespan,
               description="Crowdsourced state comparisons for HuGE (annotator, trainer and admin APIs).")
     app.state.sessions = sessions
-    app.state.server = Server(settings=settings, db=Db(sessions, threads=settings.db_threads, direct=direct),
-                              broker=broker, marks=marks, delivery=delivery, images=images)
+    app.state.server = Server(settings=settings, db=database, dialect=dialect, broker=broker, outbox=outbox,
+                              images=images)
     app.state.broker = broker
     app.state.signer = CookieSigner(settings.secret_key)
     app.state.annotator_limiter = RateLimiter(settings.rate_limit_per_annotator)

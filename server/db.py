@@ -1,17 +1,23 @@
-"""Engine and sessions, and running the Alembic migrations programmatically (``huge db upgrade``)."""
+"""The database: engine and sessions, ``Db`` (a unit of work in a worker thread),
+``DirectStatements`` (single statements on psycopg's asyncio connections), and running the
+Alembic migrations programmatically (``huge db upgrade``)."""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
+import anyio
+import anyio.to_thread
 import psycopg
 from sqlalchemy import Engine, create_engine, event, make_url
 from sqlalchemy.orm import sessionmaker
 
 ROOT = Path(__file__).resolve().parent.parent
+T = TypeVar("T")
 
 
 def make_engine(url: str, *, pool_size: int = 40) -> Engine:
@@ -19,7 +25,7 @@ def make_engine(url: str, *, pool_size: int = 40) -> Engine:
         engine = create_engine(url, connect_args={"check_same_thread": False}, pool_size=pool_size)
 
         @event.listens_for(engine, "connect")
-        def _sqlite_pragmas(dbapi_connection, _record):  # foreign keys and concurrent readers
+        def _pragmas(dbapi_connection, _record):  # foreign keys and concurrent readers
             cursor = dbapi_connection.cursor()
             cursor.execute("PRAGMA foreign_keys=ON")
             cursor.execute("PRAGMA journal_mode=WAL")
@@ -33,6 +39,48 @@ def make_engine(url: str, *, pool_size: int = 40) -> Engine:
     return create_engine(url, pool_size=pool_size, max_overflow=0, pool_recycle=3600)
 
 
+def session_factory(engine: Engine) -> sessionmaker:
+    return sessionmaker(engine, expire_on_commit=False)
+
+
+def database_key(engine: Engine) -> str:
+    """What the per-process caches (``server.services``) know a database by: tests run several."""
+    return str(engine.url)
+
+
+class Db:
+    """Runs one unit of database work in a worker thread, in a session of its own; at most
+    ``threads`` at once (the engine's pool has as many connections, + 1 for the outbox thread).
+
+    One threadpool call per request opens the session, does the work and closes it, so a request
+    never holds a pooled connection while it waits for a thread (with a generator dependency the
+    session was closed in a later threadpool call, and under load every thread could wait for a
+    connection that only a queued close would return: a deadlock until the pool's 30 s timeout).
+    On PostgreSQL the lease and the answer do not come here: ``server.dialect.PostgreSQL`` runs
+    them on the event loop."""
+
+    def __init__(self, sessions: sessionmaker, *, threads: int):
+        self.sessions, self.threads = sessions, threads
+        self.engine: Engine = sessions.kw["bind"]
+        self.key = database_key(self.engine)
+        self._limiter: tuple[asyncio.AbstractEventLoop, anyio.CapacityLimiter] | None = None
+
+    async def run(self, work: Callable[..., T], /, **kwargs: Any) -> T:
+        """``work(session, **kwargs)`` in a worker thread; the session is closed before it returns."""
+        def unit() -> T:
+            with self.sessions() as session:
+                return work(session, **kwargs)
+
+        return await anyio.to_thread.run_sync(unit, limiter=self._limiter_for_this_loop())
+
+    def _limiter_for_this_loop(self) -> anyio.CapacityLimiter:
+        """A limiter belongs to one event loop (a server process has one; tests start several)."""
+        loop = asyncio.get_running_loop()
+        if self._limiter is None or self._limiter[0] is not loop:
+            self._limiter = (loop, anyio.CapacityLimiter(self.threads))
+        return self._limiter[1]
+
+
 class DuplicateRow(Exception):
     """A unique constraint refused a row written through ``DirectStatements``."""
 
@@ -43,7 +91,7 @@ class DirectStatements:
     same statement cost about 490 us of CPU on this machine, here about 130 (BENCHMARKS.md).
 
     They run on the event loop (psycopg's asyncio connections): a worker-thread hop per request
-    cost more CPU than the statement. Connections are opened at startup (``warm_async``) or on
+    cost more CPU than the statement. Connections are opened at startup (``warm``) or on
     demand, at most ``max_async`` per loop, and reused; psycopg prepares a statement after a few
     executions. A connection that broke (PostgreSQL restarted) is dropped together with every idle
     one, so only the statements in flight at that moment fail; a connection whose statement was
@@ -54,7 +102,7 @@ class DirectStatements:
         self.max_async = max_async
         self._aio: _AsyncConnections | None = None
 
-    async def one_async(self, sql: str, params: dict[str, Any]) -> tuple | None:
+    async def one(self, sql: str, params: dict[str, Any]) -> tuple | None:
         """Execute ``sql`` (psycopg's %(name)s placeholders) and return its first row, or None (no
         row, or a statement that returns none)."""
         aio = self._connections_for_this_loop()
@@ -75,7 +123,7 @@ class DirectStatements:
             aio.idle.append(connection)
             return row
 
-    async def warm_async(self) -> None:
+    async def warm(self) -> None:
         """Open every connection now (a server's start) rather than in the first burst of
         requests, where connecting made the first second's answers wait several times longer."""
         aio = self._connections_for_this_loop()
@@ -115,12 +163,10 @@ async def _close_quietly(connection: Any) -> None:
         await connection.close()
 
 
-def session_factory(engine: Engine) -> sessionmaker:
-    return sessionmaker(engine, expire_on_commit=False)
-
-
+# Alembic is imported where the migrations run, not with this module: the running server (each of
+# its worker processes) never migrates, and alembic with its dependencies takes about 0.3 s to import.
 def _alembic_config(url: str):
-    from alembic.config import Config
+    from alembic.config import Config  # only for migrations (see above)
 
     cfg = Config(str(ROOT / "alembic.ini"))
     cfg.set_main_option("script_location", str(ROOT / "migrations"))
@@ -129,19 +175,19 @@ def _alembic_config(url: str):
 
 
 def upgrade(url: str, revision: str = "head") -> None:
-    from alembic import command
+    from alembic import command  # only for migrations (see above)
 
     command.upgrade(_alembic_config(url), revision)
 
 
 def downgrade(url: str, revision: str = "base") -> None:
-    from alembic import command
+    from alembic import command  # only for migrations (see above)
 
     command.downgrade(_alembic_config(url), revision)
 
 
 def current_revision(url: str) -> str | None:
-    from alembic.runtime.migration import MigrationContext
+    from alembic.runtime.migration import MigrationContext  # only for migrations (see above)
 
     engine = make_engine(url)
     try:

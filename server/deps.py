@@ -1,60 +1,24 @@
 """FastAPI dependencies; the ``Annotated`` aliases say what a route needs.
 
 The cheap ones (settings, broker, cookie checks) are ``async def`` so FastAPI calls them on the event
-loop instead of sending each to the threadpool. On PostgreSQL the lease and the answer run on the
-event loop too (``Db.direct``); other database work goes through ``Db.run``: one threadpool
-call per request that opens a session, does the work and closes it, so a request never holds a
-pooled connection while it waits for a thread (with a generator dependency the session is closed in
-a later threadpool call, and under load every thread could wait for a connection that only a queued
-close would return: a deadlock until the pool's 30 s timeout)."""
+loop instead of sending each to the threadpool. Database work goes through ``Server.db``
+(``server.db.Db.run``: one worker-thread call per request) and, for the lease and the answer,
+``Server.dialect`` (``server.dialect``: on PostgreSQL on the event loop)."""
 
 from __future__ import annotations
 
-import asyncio
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Annotated, TypeVar
+from typing import Annotated
 
-import anyio
-import anyio.to_thread
 from fastapi import Depends, HTTPException, Request
-from sqlalchemy.orm import sessionmaker
 
 from contract.broker import Broker
-from server.db import DirectStatements
+from server.db import Db
+from server.dialect import Dialect
 from server.images import ImageCache
+from server.outbox import Outbox
 from server.security import ADMIN_COOKIE, ANNOTATOR_COOKIE, token_matches
-from server.services import LabelDelivery, PublishedMarks, database_key
 from server.settings import Settings
-
-T = TypeVar("T")
-
-
-class Db:
-    """Runs one unit of database work in a worker thread, in a session of its own; at most
-    ``threads`` at once (the engine's pool has as many connections). On PostgreSQL ``direct``
-    runs the lease and answer statements on the event loop, without a session or a worker thread
-    (``server.db.DirectStatements``)."""
-
-    def __init__(self, sessions: sessionmaker, *, threads: int, direct: DirectStatements | None = None):
-        self.sessions, self.threads, self.direct = sessions, threads, direct
-        self.key = database_key(sessions.kw["bind"])  # what the services' caches know this database by
-        self._limiter: tuple[asyncio.AbstractEventLoop, anyio.CapacityLimiter] | None = None
-
-    async def run(self, work: Callable[..., T], /, **kwargs) -> T:
-        """``work(session, **kwargs)`` in a worker thread; the session is closed before it returns."""
-        def unit() -> T:
-            with self.sessions() as session:
-                return work(session, **kwargs)
-
-        return await anyio.to_thread.run_sync(unit, limiter=self._limiter_for_this_loop())
-
-    def _limiter_for_this_loop(self) -> anyio.CapacityLimiter:
-        """A limiter belongs to one event loop (a server process has one; tests start several)."""
-        loop = asyncio.get_running_loop()
-        if self._limiter is None or self._limiter[0] is not loop:
-            self._limiter = (loop, anyio.CapacityLimiter(self.threads))
-        return self._limiter[1]
 
 
 @dataclass(frozen=True)
@@ -63,9 +27,9 @@ class Server:
 
     settings: Settings
     db: Db
+    dialect: Dialect
     broker: Broker
-    marks: PublishedMarks
-    delivery: LabelDelivery
+    outbox: Outbox
     images: ImageCache
 
 

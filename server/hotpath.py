@@ -5,11 +5,11 @@ Under load FastAPI's per-request machinery (middleware stack, router, dependency
 parameter parsing) took more of the server's CPU than the work itself, so this plain ASGI layer,
 inside the body-limit, rate-limit and CSRF layers, answers those calls directly:
 
-- ``GET  /api/v1/experiments/{experiment}/queries/next``: ``routes.queries.serve_query``;
+- ``GET  /api/v1/experiments/{experiment}/queries/next``: ``routes.queries.lease_query``;
 - ``GET  /api/v1/queries/{id}/images/{which}.png``: from the ``ImageCache`` the lease filled;
-- ``POST /api/v1/queries/{id}/label``: ``routes.queries.record_answer``.
+- ``POST /api/v1/queries/{id}/label``: ``routes.queries.answer_query``.
 
-They run the same functions as the FastAPI routes, with the same cookie check, rate limit, body
+They call the FastAPI routes' own functions, with the same cookie check, rate limit, body
 model and error bodies (``{"detail": ...}``). Anything unusual goes on to FastAPI unchanged: an
 image not in memory, a body that is not valid JSON for ``LabelCreate`` (FastAPI writes the 422),
 an experiment name that is not a slug, other methods or paths. The OpenAPI schema and every
@@ -24,11 +24,12 @@ import re
 from fastapi import HTTPException
 from pydantic import ValidationError
 from starlette.requests import cookie_parser
+from starlette.responses import Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.deps import Server, annotator_of
 from server.images import ImageCache
-from server.routes.queries import record_answer, serve_query
+from server.routes.queries import answer_query, lease_query
 from server.schemas import LabelCreate
 from server.security import ANNOTATOR_COOKIE
 from server.services import ServiceError
@@ -70,11 +71,11 @@ class HotPaths:
             return await self.app(scope, receive, send)
         try:
             annotator_id = annotator_of(self.state, cookie)
-            leased = await serve_query(self.server, experiment=experiment, annotator_id=annotator_id)
+            leased = await lease_query(experiment, annotator_id, self.server)
         except (HTTPException, ServiceError) as exc:
             return await _error(send, exc)
-        if leased is None:
-            return await _respond(send, 204, b"", [])
+        if isinstance(leased, Response):  # the route's 204: no query waiting
+            return await _respond(send, leased.status_code, b"", [])
         await _respond(send, 200, leased.model_dump_json().encode(), [(b"content-type", JSON)])
 
     async def _answer(self, scope: Scope, receive: Receive, send: Send, query_id: str) -> None:
@@ -92,7 +93,7 @@ class HotPaths:
             return await self.app(scope, _replay(body, receive), send)
         try:
             annotator_id = annotator_of(self.state, cookie)
-            created = await record_answer(self.server, query_id=query_id, annotator_id=annotator_id, body=answer)
+            created = await answer_query(query_id, answer, annotator_id, self.server)
         except (HTTPException, ServiceError) as exc:
             return await _error(send, exc)
         await _respond(send, 201, created.model_dump_json().encode(), [(b"content-type", JSON)])

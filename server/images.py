@@ -17,7 +17,7 @@ from collections.abc import Mapping
 
 class ImageCache:
     """PNGs by (query id, which), each kept ``keep_seconds`` after it is put; at most ``max_bytes``
-    in all (the oldest go first). Thread-safe: the lease puts from the event loop, or from a SQL worker thread (SQLite)."""
+    in all (the oldest go first). Thread-safe (a lock), though the lease puts and the hot path gets on the event loop."""
 
     def __init__(self, *, max_bytes: int, keep_seconds: float):
         self.max_bytes, self.keep_seconds = max_bytes, keep_seconds

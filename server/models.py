@@ -22,6 +22,15 @@ def new_id() -> str:
     return str(uuid.uuid4())
 
 
+def now() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+
+def utc(value: dt.datetime) -> dt.datetime:
+    """SQLite hands back naive datetimes; they are UTC."""
+    return value.replace(tzinfo=dt.UTC) if value.tzinfo is None else value
+
+
 class Base(DeclarativeBase):
     pass
 

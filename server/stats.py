@@ -10,8 +10,8 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from contract.broker import Broker
-from server.models import Annotator, Experiment, Label, Query
-from server.services import active_experiments, now, utc
+from server.models import Annotator, Experiment, Label, Query, now, utc
+from server.services import active_experiments
 
 DEMOGRAPHICS = ("country", "nationality", "gender", "age_group", "education", "ethnicity")
 ACTIVE_MINUTES = 5

@@ -31,7 +31,7 @@ class TrainConfig:
     label_timeout_s: float = 30.0
     """crowd: the longest wait for a batch's answers before training goes on without them."""
     seed: int = 0
-    max_env_steps: int = 50_000
+    max_env_steps: int = 40_000
     """Budget of real environment steps for exploration (evaluation steps are not counted)."""
     max_minutes: float | None = None
     """Optional wall-clock budget: stop (and finish normally) once training has run this long."""

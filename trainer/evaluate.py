@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from trainer.explorer import at_target
+from envs.base import HuGEEnvLike
 from trainer.policy import GoalConditionedPolicy
 
 
@@ -27,18 +27,18 @@ class EvalEpisode:
     env_steps: int
 
 
-def evaluate_episode(env, policy: GoalConditionedPolicy, *, seed: int, horizon: int,
+def evaluate_episode(env: HuGEEnvLike, policy: GoalConditionedPolicy, *, seed: int, horizon: int,
                      reach_threshold: float) -> EvalEpisode:
-    """One greedy episode toward the true goal; it ends when the agent is within ``reach_threshold``
-    (the agent's own stop rule, as in exploration: ``at_target``) or at the horizon. Success and
-    distance are then judged by the env's shaped distance."""
+    """One greedy episode toward the true goal; it ends when the agent is there (the env's stop rule
+    ``reached`` with ``reach_threshold``, as in exploration) or at the horizon. Success and distance
+    are then judged by the env's shaped distance."""
     obs, _ = env.reset(seed=seed)
     goal = obs["desired_goal"]
     steps = 0
     for _ in range(horizon):
         obs, *_ = env.step(policy.act(obs["observation"], goal, None))
         steps += 1
-        if at_target(env, obs["achieved_goal"], goal, reach_threshold):
+        if env.reached(obs["achieved_goal"], goal, reach_threshold):
             break
     state = obs["observation"]
     return EvalEpisode(state, float(env.goal_distance(state, goal)), bool(env.is_success(state, goal)), steps)
@@ -55,7 +55,7 @@ def summarize(episodes: list[EvalEpisode]) -> EvalResult:
     )
 
 
-def evaluate(env, policy: GoalConditionedPolicy, *, episodes: int, horizon: int, seed: int,
+def evaluate(env: HuGEEnvLike, policy: GoalConditionedPolicy, *, episodes: int, horizon: int, seed: int,
              reach_threshold: float) -> EvalResult:
     """``episodes`` greedy episodes, seeded ``seed``, ``seed + 1``, ..."""
     return summarize([evaluate_episode(env, policy, seed=seed + i, horizon=horizon, reach_threshold=reach_threshold)

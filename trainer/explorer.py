@@ -6,6 +6,7 @@ import numpy as np
 from gymnasium import spaces
 
 from envs.actions import random_action
+from envs.base import HuGEEnvLike
 from trainer.policy import GoalConditionedPolicy
 from trainer.types import Trajectory
 
@@ -22,19 +23,10 @@ def is_stuck(states: list[np.ndarray], window: int, threshold: float) -> bool:
     return all(np.linalg.norm(newest - states[-1 - j]) < threshold for j in range(1, window + 1))
 
 
-def at_target(env, achieved: np.ndarray, target: np.ndarray, threshold: float) -> bool:
-    """The agent's stop rule: within ``threshold`` of ``target`` in goal space (Euclidean), or the
-    env's own ``reached(achieved, target)`` where it has one (the pusher looks at the puck only)."""
-    reached = getattr(env, "reached", None)
-    if reached is not None:
-        return bool(reached(achieved, target))
-    return bool(np.linalg.norm(achieved - target) < threshold)
-
-
 class Explorer:
     """Runs the policy toward a breadcrumb until reached / stuck / budget, then random actions."""
 
-    def __init__(self, env, *, explore_steps: int, sticky_prob: float, stuck_window: int,
+    def __init__(self, env: HuGEEnvLike, *, explore_steps: int, sticky_prob: float, stuck_window: int,
                  stuck_threshold: float, reach_threshold: float):
         self.env = env
         self.explore_steps = explore_steps
@@ -57,7 +49,7 @@ class Explorer:
                 actions.append(policy.act(states[-1], breadcrumb, rng))
                 obs, *_ = env.step(actions[-1])
                 states.append(obs["observation"])
-                if at_target(env, obs["achieved_goal"], breadcrumb, self.reach_threshold):
+                if env.reached(obs["achieved_goal"], breadcrumb, self.reach_threshold):
                     reached = True
                     break
                 if is_stuck(states, self.stuck_window, self.stuck_threshold):

@@ -6,15 +6,23 @@ Every source answers ``request(queries)`` with the labels that have arrived sinc
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import logging
+import os
+import time
 from abc import ABC, abstractmethod
 from pathlib import Path
 
+import httpx
 import numpy as np
 from pydantic import ValidationError
 
+from contract.broker import RedisBroker
 from contract.wire import Choice, RecordedLabel
+from envs.base import HuGEEnvLike
+from trainer.config import TrainConfig
+from trainer.queries import publish
 from trainer.types import Label, Query
 
 log = logging.getLogger(__name__)
@@ -50,7 +58,7 @@ class OracleFeedback(FeedbackSource):
     With ``mistake_prob`` the answer is flipped; with ``skip_prob`` it is "I don't know".
     """
 
-    def __init__(self, env, *, noise_std: float = 0.0, mistake_prob: float = 0.0, skip_prob: float = 0.0,
+    def __init__(self, env: HuGEEnvLike, *, noise_std: float = 0.0, mistake_prob: float = 0.0, skip_prob: float = 0.0,
                  seed: int = 0):
         self.env = env
         self.noise_std = noise_std
@@ -148,8 +156,6 @@ class LabelBackfill:
 
     def __init__(self, server_url: str, token: str, experiment: str, *, timeout_s: float = 5.0,
                  overlap_s: float = 10.0):
-        import httpx
-
         self.url = f"/api/v1/experiments/{experiment}/labels"
         self.client = httpx.Client(base_url=server_url.rstrip("/"), timeout=timeout_s,
                                    headers={"Authorization": f"Bearer {token}"})
@@ -168,8 +174,6 @@ class LabelBackfill:
 
     def fetch(self) -> list[dict]:
         """Labels after the cursor (some re-read; callers dedupe by ``label_id``)."""
-        import datetime as dt
-
         if self.after is None:
             self.after = int(self._page(0, 1)["latest_seq"])
             return []
@@ -202,7 +206,7 @@ class CrowdFeedback(FeedbackSource):
     SQL since the last one, so each label is used exactly once even when Redis lost its event or the
     trainer restarted from a checkpoint (``catch_up``)."""
 
-    def __init__(self, broker, env, *, experiment: str, env_name: str | None = None, timeout_s: float = 30.0,
+    def __init__(self, broker, env: HuGEEnvLike, *, experiment: str, env_name: str | None = None, timeout_s: float = 30.0,
                  consumer: str = "trainer", backfill: LabelBackfill | None = None):
         self.broker = broker
         self.env = env
@@ -223,10 +227,6 @@ class CrowdFeedback(FeedbackSource):
         return labels + self.catch_up()
 
     def _exchange(self, queries: list[Query]) -> list[Label]:
-        import time
-
-        from trainer.queries import publish
-
         labels: list[Label] = []  # kept if the broker fails half-way: these are already marked seen
         try:
             self.broker.announce_experiment(self.experiment, self.env_name)
@@ -289,8 +289,6 @@ class CrowdFeedback(FeedbackSource):
             self.broker.ack_labels(self.experiment, [e.entry_id for e in events])
 
     def _latency(self, created_at) -> None:
-        import datetime as dt
-
         if isinstance(created_at, str):
             created_at = dt.datetime.fromisoformat(created_at)
         if created_at is not None:
@@ -322,13 +320,9 @@ class CrowdFeedback(FeedbackSource):
         self.pending = {k: Query(k, *v) for k, v in state["pending"].items()}
 
 
-def make_crowd_feedback(cfg, env, *, broker=None, server_token: str | None = None) -> CrowdFeedback:
+def make_crowd_feedback(cfg: TrainConfig, env: HuGEEnvLike, *, broker=None, server_token: str | None = None) -> CrowdFeedback:
     """The crowd source of a TrainConfig: its broker (Redis unless one is given), and the label
     backfill when ``cfg.server_url`` is set (token: argument, HUGE_TRAINER_TOKEN or HUGE_ADMIN_TOKEN)."""
-    import os
-
-    from contract.broker import RedisBroker
-
     experiment = cfg.experiment or f"{cfg.env.replace('_', '-')}-s{cfg.seed}"
     backfill = None
     if cfg.server_url:

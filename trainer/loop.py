@@ -21,13 +21,15 @@ import numpy as np
 import torch
 
 from envs import make_env
+from envs.nav2d import Nav2DEnv
 from trainer.breadcrumbs import BreadcrumbSampler, Mode
 from trainer.buffer import ReplayBuffer
 from trainer.config import TrainConfig
 from trainer.evaluate import EvalResult
-from trainer.feedback import FeedbackSource, OracleFeedback, ReplayFeedback
+from trainer.feedback import FeedbackSource, OracleFeedback, ReplayFeedback, make_crowd_feedback
 from trainer.goal_selector import GoalSelector
 from trainer.metrics import MetricsLogger
+from trainer.plots import MapPlot, RunPlots, write_run_plots
 from trainer.rollouts import Start, build_explorer, build_policy, make_rollouts, stuck_threshold
 from trainer.types import Label, Query
 
@@ -94,7 +96,7 @@ class HuGE:
         self.buffer = ReplayBuffer(cfg.buffer_trajectories, self.horizon, len(s_low), len(g_low),
                                    env.achieved_goal, visit_bin=2 * stuck_threshold(env, cfg),
                                    action_shape=env.action_space.shape, action_dtype=np.int64 if discrete else np.float32,
-                                   inert_dims=tuple(getattr(env, "inert_state_dims", ())))
+                                   inert_dims=tuple(env.inert_state_dims))
         self.policy = build_policy(env, cfg, self.device)
         self.goal_selector = GoalSelector(
             s_low, s_high, g_low, g_high, hidden=cfg.selector_hidden, fourier=cfg.selector_fourier,
@@ -111,6 +113,7 @@ class HuGE:
         self.counters = Counters()
         self.history: list[dict[str, Any]] = []
         self.breadcrumbs: list[np.ndarray] = []
+        self.goal: np.ndarray | None = None  # the task's goal of the newest episode (queries, heat map)
         self.last_eval: EvalResult | None = None
         self._recent: dict[str, list[float]] = {"policy_loss": [], "reached": [], "stuck": [], "crumb_dist": []}
         self._selector_metrics: dict[str, float] = {}
@@ -126,8 +129,6 @@ class HuGE:
             return ReplayFeedback(cfg.feedback.removeprefix("replay:"), state_dim=space["observation"].shape[0],
                                   goal_dim=space["desired_goal"].shape[0])
         if cfg.feedback == "crowd":
-            from trainer.feedback import make_crowd_feedback
-
             try:
                 return make_crowd_feedback(cfg, env, broker=self._broker, server_token=self._server_token)
             except ValueError as exc:
@@ -298,9 +299,7 @@ class HuGE:
         self.history.append(row)
         self.metrics.eval_row(row)
         if cfg.plot_every and len(self.history) % cfg.plot_every == 0:
-            from trainer import plots
-
-            plots.write_run_plots(self)
+            write_run_plots(self.plot_record())
         for values in self._recent.values():
             values.clear()
 
@@ -337,6 +336,7 @@ class HuGE:
     class _Timer:
         def __init__(self, timings: dict[str, float], key: str):
             self.timings, self.key = timings, key
+            self.t0 = 0.0
 
         def __enter__(self):
             self.t0 = time.perf_counter()
@@ -375,10 +375,25 @@ class HuGE:
         }
         (self.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         self.metrics.close()
-        from trainer import plots
-
-        plots.write_run_plots(self)
+        write_run_plots(self.plot_record())
         return summary
+
+    def plot_record(self) -> RunPlots:
+        """What the run's plots draw, as of now (trainer/plots.py)."""
+        cfg, env = self.cfg, self.env
+        heat_map = None
+        if isinstance(env, Nav2DEnv):  # the heat map is drawn over a 2-D map
+            huge = cfg.mode == Mode.HUGE
+            heat_map = MapPlot(
+                world=env.world, goal=env.world.goal_position if self.goal is None else self.goal,
+                distance=self.goal_selector.distances if huge else env.goal_distances,
+                distance_label=("goal selector f(s, g) (lower = closer)" if huge
+                                else "true shaped distance (this mode learns no selector)"),
+                visited=self.buffer.recent_states(self.buffer.size),
+                breadcrumbs=self.breadcrumbs[cfg.random_episodes:])
+        return RunPlots(out_dir=self.out_dir, env=cfg.env, mode=str(cfg.mode), seed=cfg.seed, history=list(self.history),
+                        success_threshold=env.success_threshold, env_steps=self.counters.env_steps,
+                        labels_used=self.counters.labels_used, map=heat_map)
 
     # ---- checkpoints ----------------------------------------------------------------------------
     def save_checkpoint(self) -> None:

@@ -28,7 +28,8 @@ class MetricsLogger:
 
     def _tb(self):
         if self._writer is None and self._use_tb:
-            from torch.utils.tensorboard import SummaryWriter  # imported late: slow to import
+            # imported on first use: slow to import, and readers of metrics.csv (the benches) need no torch
+            from torch.utils.tensorboard import SummaryWriter
 
             self._writer = SummaryWriter(str(self._tb_dir))
         return self._writer

@@ -1,9 +1,14 @@
-"""PNG plots of a run: learning curves, and for 2-D maps the goal-selector heat map."""
+"""PNG plots of a run: learning curves, and for 2-D maps the goal-selector heat map.
+
+The plots draw plain records (``RunPlots``, ``MapPlot``) that the training loop builds; they know
+nothing of the loop itself.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -11,17 +16,42 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from trainer.breadcrumbs import Mode  # noqa: E402
-
-if TYPE_CHECKING:
-    from trainer.loop import HuGE
+from envs.layout import World  # noqa: E402
 
 
-def write_run_plots(run: HuGE) -> None:
-    plot_curves({f"{run.cfg.mode} seed {run.cfg.seed}": run.history}, run.out_dir / "curves.png",
-                title=f"{run.cfg.env}: {run.cfg.mode}", threshold=run.env.success_threshold)
-    if hasattr(run.env, "world"):
-        plot_heatmap(run, run.out_dir / "heatmap.png")
+@dataclass(frozen=True)
+class MapPlot:
+    """What the heat map of a run on a 2-D map draws."""
+
+    world: World
+    goal: np.ndarray  # (2,) the task's goal of the newest episode (the map's G before any episode)
+    distance: Callable[[np.ndarray, np.ndarray], np.ndarray]  # f(states (N, 2), goal) -> (N,), lower = closer
+    distance_label: str  # what ``distance`` is, for the colour bar
+    visited: np.ndarray  # (N, 2) the states in the replay buffer
+    breadcrumbs: list[np.ndarray]  # (2,) each: the breadcrumbs after the random episodes, oldest first
+
+
+@dataclass(frozen=True)
+class RunPlots:
+    """What the plots of one run draw, as of now (built by ``HuGE.plot_record``)."""
+
+    out_dir: Path  # curves.png and heatmap.png go here
+    env: str
+    mode: str
+    seed: int
+    history: list[dict]  # the evaluation rows, as in metrics.csv
+    success_threshold: float
+    env_steps: int
+    labels_used: int
+    map: MapPlot | None  # None: the env is not a 2-D map (no heat map)
+
+
+def write_run_plots(run: RunPlots) -> None:
+    plot_curves({f"{run.mode} seed {run.seed}": run.history}, run.out_dir / "curves.png",
+                title=f"{run.env}: {run.mode}", threshold=run.success_threshold)
+    if run.map is not None:
+        plot_heatmap(run.map, run.out_dir / "heatmap.png",
+                     title=f"{run.env} / {run.mode}: {run.env_steps} env steps, {run.labels_used} labels")
 
 
 def plot_curves(runs: dict[str, list[dict]], path: Path, *, title: str, threshold: float | None = None) -> None:
@@ -64,18 +94,15 @@ def line_groups(names: list[str]) -> dict[str, tuple[str, str]]:
     return {name: (group, colours[group]) for name, group in groups.items()}
 
 
-def plot_heatmap(run: HuGE, path: Path, resolution: int = 120) -> None:
+def plot_heatmap(drawn: MapPlot, path: Path, *, title: str, resolution: int = 120) -> None:
     """f(s, g) over the map (goal selector; true distance for oracle), visited states, breadcrumbs."""
-    env, world = run.env, run.env.world
+    world = drawn.world
     x_max, y_max = world.extent
     xs = np.linspace(0, x_max, resolution)
     ys = np.linspace(0, y_max, int(resolution * y_max / x_max))
     grid = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2).astype(np.float32)
-    goal = np.asarray(getattr(run, "goal", world.goal_position), np.float32)
-    if run.cfg.mode == Mode.HUGE:
-        values, label = run.goal_selector.distances(grid, goal), "goal selector f(s, g) (lower = closer)"
-    else:
-        values, label = env.goal_distances(grid, goal), "true shaped distance (this mode learns no selector)"
+    goal = np.asarray(drawn.goal, np.float32)
+    values, label = drawn.distance(grid, goal), drawn.distance_label
     values = np.where(world.is_free(grid), values, np.nan).reshape(len(ys), len(xs))
 
     fig, ax = plt.subplots(figsize=(6.2, 5.4))
@@ -84,20 +111,19 @@ def plot_heatmap(run: HuGE, path: Path, resolution: int = 120) -> None:
     walls = np.where(world.walls[::-1], 1.0, np.nan)
     ax.imshow(walls, extent=(0, x_max, 0, y_max), origin="lower", cmap="Greys", vmin=0, vmax=1.2,
               interpolation="nearest", zorder=2)
-    visited = run.buffer.recent_states(run.buffer.size)
+    visited = drawn.visited
     if len(visited):
         pick = np.random.default_rng(0).choice(len(visited), size=min(4000, len(visited)), replace=False)
         ax.scatter(visited[pick, 0], visited[pick, 1], s=1.5, c="white", alpha=0.35, lw=0, zorder=3,
                    label="visited states")
-    crumbs = np.asarray(run.breadcrumbs[run.cfg.random_episodes:][-150:])
+    crumbs = np.asarray(drawn.breadcrumbs[-150:])
     if len(crumbs):
         ax.scatter(crumbs[:, 0], crumbs[:, 1], s=14, marker="x", c="orange", lw=1, zorder=4,
                    label="breadcrumbs (last 150)")
     start = world.start_position
     ax.scatter([start[0]], [start[1]], s=90, c="royalblue", edgecolors="white", zorder=5, label="start")
     ax.scatter([goal[0]], [goal[1]], s=140, marker="*", c="limegreen", edgecolors="black", zorder=5, label="goal")
-    ax.set(xlim=(0, x_max), ylim=(0, y_max), aspect="equal", xlabel="x", ylabel="y",
-           title=f"{run.cfg.env} / {run.cfg.mode}: {run.counters.env_steps} env steps, {run.counters.labels_used} labels")
+    ax.set(xlim=(0, x_max), ylim=(0, y_max), aspect="equal", xlabel="x", ylabel="y", title=title)
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=4, fontsize=7, frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

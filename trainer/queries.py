@@ -12,6 +12,7 @@ from contract.broker import Broker
 from contract.wire import Choice, QueryCreate
 from envs import make_env
 from envs.actions import random_action
+from envs.base import HuGEEnvLike
 from trainer.types import Query
 
 
@@ -21,15 +22,13 @@ def png(image: np.ndarray) -> bytes:
     return out.getvalue()
 
 
-def oracle_choice(env, query: Query) -> Choice | None:
+def oracle_choice(env: HuGEEnvLike, query: Query) -> Choice:
     """The shaped distance's answer, sent along for agreement statistics only."""
-    if not hasattr(env, "goal_distances"):
-        return None
     d_left, d_right = env.goal_distances(np.stack([query.left_state, query.right_state]), query.goal)
     return Choice.RIGHT if d_right < d_left else Choice.LEFT
 
 
-def publish(broker: Broker, env, query: Query, *, experiment: str) -> None:
+def publish(broker: Broker, env: HuGEEnvLike, query: Query, *, experiment: str) -> None:
     """Render goal, left and right with the env's own renderer and push the query."""
     images = {
         "goal": png(env.render_state(env.goal_state(query.goal), query.goal)),  # the task done
@@ -54,9 +53,9 @@ def seed_queries(broker: Broker, *, experiment: str, env_name: str, count: int, 
     goal = obs["desired_goal"]
     while len(states) < max(2 * count, 200):
         obs, _ = env.reset(seed=int(rng.integers(2**31)))
-        expert = getattr(env, "expert_action", None)  # robot envs: a noisy expert moves the objects
         for _ in range(int(env.max_episode_steps)):
-            act = expert(obs) if expert is not None and rng.random() < 0.6 else random_action(env.action_space, rng)
+            expert = env.expert_action(obs)  # robot envs: a noisy expert moves the objects; None elsewhere
+            act = expert if expert is not None and rng.random() < 0.6 else random_action(env.action_space, rng)
             obs, *_ = env.step(act)
             states.append(obs["observation"].copy())
     pool = np.asarray(states)

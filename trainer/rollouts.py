@@ -21,11 +21,11 @@ import signal
 import traceback
 from dataclasses import dataclass
 
-import gymnasium as gym
 import numpy as np
 import torch
 
 from envs import make_env
+from envs.base import HuGEEnvLike
 from trainer.config import TrainConfig
 from trainer.evaluate import EvalEpisode, EvalResult, evaluate, evaluate_episode, summarize
 from trainer.explorer import Explorer
@@ -33,17 +33,17 @@ from trainer.policy import make_policy
 from trainer.types import Trajectory
 
 
-def build_explorer(env, cfg: TrainConfig) -> Explorer:
+def build_explorer(env: HuGEEnvLike, cfg: TrainConfig) -> Explorer:
     return Explorer(env, explore_steps=cfg.explore_steps, sticky_prob=cfg.sticky_prob,
                     stuck_window=cfg.stuck_window, stuck_threshold=stuck_threshold(env, cfg),
                     reach_threshold=env.success_threshold)
 
 
-def stuck_threshold(env, cfg: TrainConfig) -> float:
+def stuck_threshold(env: HuGEEnvLike, cfg: TrainConfig) -> float:
     return cfg.stuck_threshold if cfg.stuck_threshold is not None else env.stuck_threshold
 
 
-def build_policy(env, cfg: TrainConfig, device: torch.device, *, average_decay: float | None = None):
+def build_policy(env: HuGEEnvLike, cfg: TrainConfig, device: torch.device, *, average_decay: float | None = None):
     space = env.observation_space
     return make_policy(
         env.action_space, space["observation"].low, space["observation"].high,
@@ -66,7 +66,7 @@ class LocalRollouts:
 
     size = 1
 
-    def __init__(self, env, explorer: Explorer):
+    def __init__(self, env: HuGEEnvLike, explorer: Explorer):
         self.env, self.explorer = env, explorer
 
     def explore(self, starts: list[Start], policy, breadcrumbs: list[np.ndarray], *, policy_budget: int,
@@ -175,7 +175,7 @@ class WorkerRollouts:
         self._conns, self._procs = [], []
 
 
-def make_rollouts(cfg: TrainConfig, env, explorer: Explorer) -> LocalRollouts | WorkerRollouts:
+def make_rollouts(cfg: TrainConfig, env: HuGEEnvLike, explorer: Explorer) -> LocalRollouts | WorkerRollouts:
     if cfg.rollout_workers < 0:
         raise ValueError(f"rollout_workers must be 0 (episodes in this process) or a number of worker "
                          f"processes, got {cfg.rollout_workers}")
@@ -211,7 +211,7 @@ def _worker_main(conn, cfg: TrainConfig) -> None:
             conn.send(("error", traceback.format_exc()))
 
 
-def _serve(job: tuple, env: gym.Env, explorer: Explorer, policy):
+def _serve(job: tuple, env: HuGEEnvLike, explorer: Explorer, policy):
     if job[0] == "explore":
         _, seed, use_policy, breadcrumb, policy_budget, rng_seed = job
         obs, _ = env.reset(seed=seed)

@@ -9,6 +9,7 @@ Each run stops on success; its summary.json gives the figures, written to BENCHM
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import os
 import subprocess
@@ -17,11 +18,16 @@ import time
 import uuid
 from pathlib import Path
 
+import redis
+
 from huge.bench.common import (
     free_port,
     fresh_database,
+    keep_runs,
     machine_description,
     median,
+    read_kept_runs,
+    read_record,
     stop,
     update_section,
     wait_ready,
@@ -68,8 +74,6 @@ def run_distributed(*, seed: int, out: Path, annotators: int, noise: float, skip
             if crowd is not None:
                 stop(crowd)
             stop(server)
-            import redis
-
             client = redis.Redis.from_url(redis_url)
             for key in client.scan_iter(match=f"{prefix}:*", count=1000):
                 client.delete(key)
@@ -92,10 +96,10 @@ def run_embedded(*, seed: int, out: Path, annotators: int, noise: float, skip_pr
 
 
 def run_crowd_bench(*, modes: list[str], seeds: list[int], annotators: int, noise: float, skip_prob: float,
-                    max_env_steps: int, database_admin_url: str, redis_url: str, workers: int, out: Path,
+                    max_env_steps: int, database_admin_url: str, redis_url: str, workers: int, out: Path, kept: Path,
                     benchmarks_file: Path, console) -> dict[str, list[dict]]:
-
     results: dict[str, list[dict]] = {}
+    done: dict[str, Path] = {}
     started = time.perf_counter()
     for mode in modes:
         for seed in seeds:
@@ -110,32 +114,43 @@ def run_crowd_bench(*, modes: list[str], seeds: list[int], annotators: int, nois
                                        skip_prob=skip_prob, max_env_steps=max_env_steps)
             row = {k: summary.get(k) for k in FIELDS}
             results.setdefault(mode, []).append({"seed": seed, **row})
+            done[f"{mode}-s{seed}"] = run_out / "run"
             console.print(f"    solved {row['solved']}, {row['env_steps']} env steps, {row['labels_used']} labels, "
                           f"{row['wall_seconds']} s, latency p50 {row['label_latency_ms_p50']} ms "
                           f"p99 {row['label_latency_ms_p99']} ms")
     command = (f"huge bench crowd --modes {','.join(modes)} --seeds {','.join(map(str, seeds))} "
-               f"--annotators {annotators} --noise {noise} --skip-prob {skip_prob} --max-env-steps {max_env_steps}")
-    section = format_section(results, command=command, machine=machine_description(),
-                             elapsed=time.perf_counter() - started, annotators=annotators, noise=noise,
-                             skip_prob=skip_prob, workers=workers)
+               f"--annotators {annotators} --noise {noise} --skip-prob {skip_prob} --max-env-steps {max_env_steps}"
+               + (f" --workers {workers}" if workers != 1 else ""))
+    keep_runs(kept / "crowd", done, {"bench": "crowd", "command": command, "modes": modes, "seeds": seeds,
+                                     "annotators": annotators, "noise": noise, "skip_prob": skip_prob,
+                                     "workers": workers, "max_env_steps": max_env_steps,
+                                     "date": dt.date.today().isoformat(), "machine": machine_description(),
+                                     "elapsed_s": round(time.perf_counter() - started)})
+    section = crowd_table(kept / "crowd")
     update_section(benchmarks_file, "crowd", section)
-    (out / "results.json").write_text(json.dumps(results, indent=2))
     console.print(section)
     return results
 
 
-def format_section(results: dict[str, list[dict]], *, command: str, machine: str, elapsed: float, annotators: int,
-                   noise: float, skip_prob: float, workers: int) -> str:
+def crowd_table(folder: Path) -> str:
+    """The page's crowd section, from the runs kept in ``folder`` alone."""
+    record = read_record(folder)
+    if record is None:
+        return f"### crowd: FourRooms learned from simulated annotators over HTTP\n\nNo kept runs in `{folder}`.\n"
+    results: dict[str, list[dict]] = {m: [] for m in record["modes"]}
+    for name, summary in read_kept_runs(folder).items():
+        mode = name.rsplit("-s", 1)[0]
+        results[mode].append({"seed": summary["seed"], **{k: summary.get(k) for k in FIELDS}})
     lines = [
         "### crowd: FourRooms learned from simulated annotators over HTTP",
         "",
-        f"`{command}` ({time.strftime('%Y-%m-%d')}, {machine}; {elapsed / 60:.0f} min for the whole bench).",
-        f"{annotators} simulated annotators answer through the public HTTP API from the shaped distance with noise "
-        f"sigma {noise} and {skip_prob:.0%} \"I don't know\", taking 0.25-0.75 s per answer; every run stops on success (eval success >= 0.9 "
-        "confirmed on 40 fresh episodes). distributed = `huge serve` "
-        f"(--workers {workers}) + `huge crowd` + `huge train --feedback crowd` as separate processes on PostgreSQL "
-        "and Redis; embedded = `huge up --crowd N` (one process, SQLite, in-process broker). Label latency: "
-        "label committed to SQL (the moment before the 201) -> ingested by the trainer.",
+        f"`{record['command']}` ({record['date']}; {record['machine']}; {record['elapsed_s'] / 60:.0f} min for the "
+        f"whole bench). {record['annotators']} simulated annotators answer through the public HTTP API from the "
+        f"shaped distance with noise sigma {record['noise']} and {record['skip_prob']:.0%} \"I don't know\", taking "
+        "0.25-0.75 s per answer; every run stops on success. distributed = `huge serve` "
+        f"(--workers {record['workers']}) + `huge crowd` + `huge train --feedback crowd` as separate processes on "
+        "PostgreSQL and Redis; embedded = `huge up --crowd N` (one process, SQLite, in-process broker). Label "
+        "latency: label committed to SQL (the moment before the 201) -> ingested by the trainer.",
         "",
         "| mode | seed | solved | final success | env steps to success | env steps | labels used (left/right, "
         "don't know) | wall-clock (s) | latency p50 (ms) | latency p99 (ms) |",
@@ -147,11 +162,12 @@ def format_section(results: dict[str, list[dict]], *, command: str, machine: str
                          f"{_n(r['env_steps_to_success'])} | {_n(r['env_steps'])} | {r['labels_used']} "
                          f"({r['labels_received']}, {r['labels_skipped']}) | {r['wall_seconds']:.0f} | "
                          f"{_ms(r['label_latency_ms_p50'])} | {_ms(r['label_latency_ms_p99'])} |")
-        med = lambda k, rows=rows: median([r[k] for r in rows])  # noqa: E731
-        lines.append(f"| **{mode} median** | | {sum(bool(r['solved']) for r in rows)}/{len(rows)} | | "
-                     f"{_n(med('env_steps_to_success'))} | {_n(med('env_steps'))} | {_n(med('labels_used'))} | "
-                     f"{_n(med('wall_seconds'))} | {_ms(med('label_latency_ms_p50'))} | "
-                     f"{_ms(med('label_latency_ms_p99'))} |")
+        if len(rows) > 1:
+            med = lambda k, rows=rows: median([r[k] for r in rows])  # noqa: E731
+            lines.append(f"| **{mode} median** | | {sum(bool(r['solved']) for r in rows)}/{len(rows)} | | "
+                         f"{_n(med('env_steps_to_success'))} | {_n(med('env_steps'))} | {_n(med('labels_used'))} | "
+                         f"{_n(med('wall_seconds'))} | {_ms(med('label_latency_ms_p50'))} | "
+                         f"{_ms(med('label_latency_ms_p99'))} |")
     return "\n".join(lines) + "\n"
 
 

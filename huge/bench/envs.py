@@ -10,7 +10,7 @@ import numpy as np
 
 from envs import make_env
 from envs.actions import random_action
-from huge.bench.common import machine_description, update_section
+from huge.bench.common import machine_description, read_record, update_section, write_record
 
 
 def measure(env_name: str, *, steps: int, renders: int, repeats: int) -> dict:
@@ -41,28 +41,39 @@ def measure(env_name: str, *, steps: int, renders: int, repeats: int) -> dict:
             "renders_per_s": statistics.median(render_rates), "image": f"{size[1]}x{size[0]}"}
 
 
-def run_env_bench(*, envs: list[str], steps: int, renders: int, repeats: int, benchmarks_file: Path, console) -> list:
-
+def run_env_bench(*, envs: list[str], steps: int, renders: int, repeats: int, kept: Path, benchmarks_file: Path,
+                  console) -> list:
     rows = []
     for name in envs:
         rows.append(measure(name, steps=steps, renders=renders, repeats=repeats))
         r = rows[-1]
         console.print(f"  {name}: {r['steps_per_s']:,.0f} steps/s, {r['renders_per_s']:,.0f} images/s ({r['image']})")
-    lines = [
-        "### envs: step and render speed",
-        "",
-        f"`huge bench envs --envs {','.join(envs)} --steps {steps} --renders {renders} --repeats {repeats}` "
-        f"({time.strftime('%Y-%m-%d')}, {machine_description()}; one process, medians over {repeats} repeats). "
-        "Steps take random actions (no rendering); images are `render_state` of stored states "
-        "(MuJoCo: offscreen EGL, shadows and multisampling off; PyBullet: ER_TINY_RENDERER on the CPU). "
-        "A block-task step is a whole pick or place (a place runs 0.25 s of physics); a kitchen step "
-        "is one IK solve and 0.48 s of physics (a 0.08 s robot step and the servo settling).",
-        "",
-        "| env | env steps/s | images/s | image size |",
-        "|---|---|---|---|",
-        *[f"| {r['env']} | {r['steps_per_s']:,.0f} | {r['renders_per_s']:,.0f} | {r['image']} |" for r in rows],
-    ]
-    section = "\n".join(lines) + "\n"
+    command = f"huge bench envs --envs {','.join(envs)} --steps {steps} --renders {renders} --repeats {repeats}"
+    write_record(kept / "envs", {"bench": "envs", "command": command, "repeats": repeats,
+                                 "date": time.strftime("%Y-%m-%d"), "machine": machine_description(), "rows": rows})
+    section = envs_table(kept / "envs")
     update_section(benchmarks_file, "envs", section)
     console.print(section)
     return rows
+
+
+def envs_table(folder: Path) -> str:
+    """The page's env-speed section, from the kept record alone."""
+    record = read_record(folder)
+    if record is None:
+        return f"### envs: step and render speed\n\nNo kept record in `{folder}`.\n"
+    lines = [
+        "### envs: step and render speed",
+        "",
+        f"`{record['command']}` ({record['date']}; {record['machine']}; one process, medians over "
+        f"{record['repeats']} repeats). Steps take random actions (no rendering); images are `render_state` of "
+        "stored states (MuJoCo: offscreen EGL, shadows and multisampling off; PyBullet: ER_TINY_RENDERER on the "
+        "CPU). A block-task step is a whole pick or place (a place runs 0.25 s of physics); a kitchen step is one "
+        "IK solve and 0.48 s of physics (a 0.08 s robot step and the servo settling).",
+        "",
+        "| env | env steps/s | images/s | image size |",
+        "|---|---|---|---|",
+        *[f"| {r['env']} | {r['steps_per_s']:,.0f} | {r['renders_per_s']:,.0f} | {r['image']} |"
+          for r in record["rows"]],
+    ]
+    return "\n".join(lines) + "\n"

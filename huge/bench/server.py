@@ -13,6 +13,7 @@ import gc
 import json
 import os
 import random
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -265,7 +266,7 @@ def _example_png() -> bytes:
 
 def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: int, database_admin_url: str,
                      think_seconds: float = 0.0,
-                     redis_url: str, benchmarks_file: Path, console) -> list[LevelResult]:
+                     redis_url: str, kept: Path, benchmarks_file: Path, console) -> list[LevelResult]:
     if port == 0:
         port = free_port()
     database_url, drop_database = fresh_database(database_admin_url)
@@ -316,9 +317,11 @@ def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: i
         for key in broker.redis.scan_iter(match=f"{prefix}:*", count=1000):
             broker.redis.delete(key)
         drop_database()
-    section = _format(results, counts, workers=workers, seconds=seconds, levels=levels, think=think_seconds,
-                      machine=machine_description())
-    update_section(benchmarks_file, "server" if not think_seconds else f"server-think{think_seconds:g}", section)
+    key = "server" if not think_seconds else f"server-think{think_seconds:g}"
+    record = bench_record(results, counts, workers=workers, seconds=seconds, levels=levels, think=think_seconds)
+    keep_repeat(kept / key, record)
+    section = server_table(kept / key)
+    update_section(benchmarks_file, key, section)
     console.print(section)
     return results
 
@@ -348,41 +351,91 @@ def _cpu_per_label(result: LevelResult) -> str:
     return ", ".join(f"{k} {1000 * v / result.labels:.1f}" for k, v in result.cpu_seconds.items())
 
 
-def _format(results, counts, *, workers, seconds, levels, think, machine) -> str:
+def bench_record(results: list[LevelResult], counts: dict, *, workers: int, seconds: float, levels: list[int],
+                 think: float) -> dict:
+    """What one run of the bench measured, as plain data: the page's table is built from these."""
     cmd = f"huge bench server --levels {','.join(map(str, levels))} --seconds {seconds:g} --workers {workers}"
     if think:
         cmd += f" --think {think:g}"
+    rows = []
+    for r in results:
+        rows.append({
+            "concurrency": r.concurrency, "seconds": r.seconds, "labels": r.labels,
+            "requests": sum(len(v) for v in r.latency_ms.values()),
+            "latency_ms": {k: [_pct(v, .5), _pct(v, .99)] for k, v in r.latency_ms.items()},
+            "errors": dict(sorted(r.errors.items())), "no_query": r.no_query,
+            "cpu_ms_per_label": {k: 1000 * v / r.labels for k, v in r.cpu_seconds.items()} if r.labels else {},
+        })
+    return {"bench": "server", "command": cmd, "workers": workers, "think": think,
+            "date": dt.date.today().isoformat(), "machine": machine_description(), "levels": rows, "counts": counts}
+
+
+def keep_repeat(folder: Path, record: dict) -> None:
+    """Add one run to the kept repeats of its command; a run of another command starts the folder afresh."""
+    kept = [json.loads(p.read_text()) for p in sorted(folder.glob("run-*.json"))]
+    if kept and kept[-1]["command"] != record["command"]:
+        for path in folder.glob("run-*.json"):
+            path.unlink()
+        kept = []
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / f"run-{len(kept) + 1:02d}.json").write_text(json.dumps(record, indent=2) + "\n")
+
+
+def _count_ok(c: dict) -> bool:
+    return (c["sql_rows_matching"] == c["unique_201"] == c["responses_201"] == c["stream_matching"]
+            and c["sql_duplicates"] == 0 and c["stream_duplicates"] == 0 and c["sql_rows"] == c["responses_201"])
+
+
+def _median_of(levels: list[dict], get) -> float | None:
+    values = [v for v in (get(level) for level in levels) if v is not None]
+    return statistics.median(values) if values else None
+
+
+def _percentiles(levels: list[dict], key: str) -> str:
+    p50 = _median_of(levels, lambda level: level["latency_ms"][key][0])
+    p99 = _median_of(levels, lambda level: level["latency_ms"][key][1])
+    return "-" if p50 is None or p99 is None else f"{p50:.0f} / {p99:.0f}"
+
+
+def server_table(folder: Path) -> str:
+    """The page's server section: per level, the median over the kept repeats of one command."""
+    runs = [json.loads(p.read_text()) for p in sorted(folder.glob("run-*.json"))]
+    if not runs:
+        return f"### server load\n\nNo kept runs in `{folder}`.\n"
+    last = runs[-1]
+    think = last["think"]
+    dates = sorted({r["date"] for r in runs})
     lines = [
         "### server load: simulated annotators over HTTP" + (f", {think:g} s to answer" if think else ""),
         "",
-        f"- command: `{cmd}`",
-        f"- date: {dt.date.today().isoformat()}; machine: {machine}; uvicorn with {workers} worker process(es) + "
-        "PostgreSQL + Redis + the load generator (one asyncio process), all on this machine",
-        "- one label = lease next query + 3 image GETs + the label POST (5 requests); "
-        + (f"each annotator looks at a pair for {think:g} s on average (0.5x-1.5x) before answering"
-           if think else "annotators answer at once (a closed loop: latency = annotators / throughput)"),
+        f"`{last['command']}`, {len(runs)} run(s) in one sitting ({', '.join(dates)}; {last['machine']}): uvicorn "
+        f"with {last['workers']} worker process(es) + PostgreSQL + Redis + the load generator (one asyncio "
+        "process), all on this machine. One label = lease next query + 3 image GETs + the label POST "
+        "(5 requests); " + (f"each annotator looks at a pair for {think:g} s on average (0.5x-1.5x) before answering"
+                            if think else "annotators answer at once (a closed loop: latency = annotators / "
+                            "throughput)") + ". Each cell is the median over the runs; labels/s per run in brackets.",
         "",
-        "| concurrent annotators | labels/s | requests/s | next p50 / p99 ms | image p50 / p99 ms | label p50 / p99 ms | errors "
-        "| CPU ms per label |",
+        "| concurrent annotators | labels/s | requests/s | next p50 / p99 ms | image p50 / p99 ms | label p50 / p99 ms "
+        "| errors | CPU ms per label |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for r in results:
-        lat = r.latency_ms
-        reqs = sum(len(v) for v in lat.values()) / r.seconds
-
-        def pp(key, lat=lat):
-            return f"{_pct(lat[key], .5):.0f} / {_pct(lat[key], .99):.0f}" if lat[key] else "-"
-
-        errors = ", ".join(f"{k}: {v}" for k, v in sorted(r.errors.items())) or "0"
-        if r.no_query:
-            errors += f" (and {r.no_query} x 204: the seeded queries ran out)"
-        lines.append(f"| {r.concurrency} | {r.labels / r.seconds:.0f} | {reqs:.0f} | {pp('next')} | {pp('image')} "
-                     f"| {pp('label')} | {errors} | {_cpu_per_label(r)} |")
-    c = counts
-    ok = (c["sql_rows_matching"] == c["unique_201"] == c["responses_201"] == c["stream_matching"]
-          and c["sql_duplicates"] == 0 and c["stream_duplicates"] == 0 and c["sql_rows"] == c["responses_201"])
+    for i, level in enumerate(last["levels"]):
+        same = [r["levels"][i] for r in runs]
+        errors = sum(sum(x["errors"].values()) for x in same)
+        no_query = sum(x["no_query"] for x in same)
+        cpu = ", ".join(f"{k} {_median_of(same, lambda x, k=k: x['cpu_ms_per_label'].get(k)):.1f}"
+                        for k in level["cpu_ms_per_label"]) or "-"
+        per_run = ", ".join(f"{x['labels'] / x['seconds']:.0f}" for x in same)
+        lines.append(f"| {level['concurrency']} | {_median_of(same, lambda x: x['labels'] / x['seconds']):.0f} "
+                     f"({per_run}) | {_median_of(same, lambda x: x['requests'] / x['seconds']):.0f} "
+                     f"| {_percentiles(same, 'next')} | {_percentiles(same, 'image')} | {_percentiles(same, 'label')} "
+                     f"| {errors}{f' (and {no_query} x 204: the seeded queries ran out)' if no_query else ''} "
+                     f"| {cpu} |")
+    c = {k: sum(r["counts"][k] for r in runs) for k in last["counts"]}
+    ok = all(_count_ok(r["counts"]) for r in runs)
     lines += ["", f"Count check ({'passed' if ok else 'FAILED'}): {c['responses_201']} responses 201, "
               f"{c['sql_rows']} rows in SQL ({c['sql_rows_matching']} matching, {c['sql_duplicates']} duplicated), "
               f"{c['stream_events']} events on the label stream ({c['stream_matching']} matching, "
-              f"{c['stream_duplicates']} duplicated)."]
+              f"{c['stream_duplicates']} duplicated), summed over the runs"
+              + ("; each run passed on its own." if ok else ".")]
     return "\n".join(lines) + "\n"

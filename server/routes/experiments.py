@@ -11,6 +11,7 @@ from contract.broker import Broker
 from contract.wire import Choice
 from server import services
 from server.deps import ServerDep, TrainerDep
+from server.models import utc
 from server.routes.queries import Slug
 from server.schemas import (
     ErrorPublic,
@@ -50,7 +51,7 @@ def _backfill(session: Session, broker: Broker, *, experiment: str, after: int, 
     rows = services.labels_after(session, experiment=exp, after=after, limit=limit)
     data = [LabelRecord(seq=label.seq, label_id=label.id, query_id=label.query_id, annotator_id=label.annotator_id,
                         choice=Choice(label.choice), response_ms=label.response_ms,
-                        created_at=services.utc(label.created_at), left_state=query.left_state,
+                        created_at=utc(label.created_at), left_state=query.left_state,
                         right_state=query.right_state, goal=query.goal) for label, query in rows]
     return LabelsPublic(data=data, count=len(data), next_after=data[-1].seq if data else after,
                         latest_seq=services.latest_label_seq(session, experiment=exp))

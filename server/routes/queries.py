@@ -8,7 +8,7 @@ from fastapi import APIRouter, HTTPException, Path, Response
 
 from contract.keys import ImageKind
 from server import services
-from server.deps import AnnotatorDep, Server, ServerDep
+from server.deps import AnnotatorDep, ServerDep
 from server.schemas import ErrorPublic, LabelCreate, LabelCreated, Progress, QueryPublic
 
 router = APIRouter(prefix="/api/v1", tags=["queries"])
@@ -18,19 +18,14 @@ Slug = Annotated[str, Path(pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$")]
 @router.get("/experiments/{experiment}/queries/next", response_model=QueryPublic,
             responses={204: {"description": "no query is waiting"}, 401: {"model": ErrorPublic},
                        404: {"model": ErrorPublic}, 429: {"model": ErrorPublic}})
-async def next_query(experiment: Slug, annotator_id: AnnotatorDep, server: ServerDep) -> QueryPublic | Response:
+async def lease_query(experiment: Slug, annotator_id: AnnotatorDep, server: ServerDep) -> QueryPublic | Response:
     """Lease the next query for 30 s (HUGE_LEASE_SECONDS); 204 when none is waiting."""
-    leased = await serve_query(server, experiment=experiment, annotator_id=annotator_id)
-    return Response(status_code=204) if leased is None else leased
-
-
-async def serve_query(server: Server, *, experiment: str, annotator_id: str) -> QueryPublic | None:
-    """The next-query call's work (this route and server.hotpath share it); None: nothing waiting."""
-    served = await services.serve_next(server.db, server.broker, experiment=experiment, annotator_id=annotator_id,
-                                       images=server.images)
-    if served is None:
-        return None
-    query, done = served
+    # server.hotpath calls this function too (the same answers without FastAPI's routing)
+    leased = await services.lease_query(server.db, server.dialect, server.broker, experiment=experiment,
+                                        annotator_id=annotator_id, images=server.images)
+    if leased is None:
+        return Response(status_code=204)
+    query, done = leased
     base = f"/api/v1/queries/{query.id}/images"
     return QueryPublic(query_id=query.id, goal_image_url=f"{base}/goal.png", left_image_url=f"{base}/left.png",
                        right_image_url=f"{base}/right.png", lease_expires_at=query.lease_expires_at,
@@ -42,7 +37,7 @@ async def serve_query(server: Server, *, experiment: str, annotator_id: str) -> 
 async def query_image(query_id: str, which: ImageKind, server: ServerDep) -> Response:
     """A query's goal, left or right image. (Images of recently leased queries are answered from
     memory before this route: server.images.ImageCache, server.hotpath.)"""
-    png = await server.broker.image_async(query_id, which)
+    png = await server.broker.image(query_id, which)
     if png is None:
         raise HTTPException(404, f"no {which} image for query {query_id!r} (unknown or expired)")
     return Response(png, media_type="image/png", headers={"Cache-Control": "private, max-age=3600"})
@@ -52,13 +47,10 @@ async def query_image(query_id: str, which: ImageKind, server: ServerDep) -> Res
              responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 404: {"model": ErrorPublic},
                         409: {"model": ErrorPublic}, 410: {"model": ErrorPublic}, 413: {"model": ErrorPublic},
                         422: {"model": ErrorPublic}, 429: {"model": ErrorPublic}})
-async def answer(query_id: str, body: LabelCreate, annotator_id: AnnotatorDep, server: ServerDep) -> LabelCreated:
+async def answer_query(query_id: str, body: LabelCreate, annotator_id: AnnotatorDep,
+                       server: ServerDep) -> LabelCreated:
     """Answer left / right / unknown. Stored in SQL before the 201, published to the trainer after."""
-    return await record_answer(server, query_id=query_id, annotator_id=annotator_id, body=body)
-
-
-async def record_answer(server: Server, *, query_id: str, annotator_id: str, body: LabelCreate) -> LabelCreated:
-    """The answer call's work (this route and server.hotpath share it)."""
-    label = await services.answer(server.db, server.delivery, query_id=query_id, annotator_id=annotator_id,
-                                  choice=body.choice, response_ms=body.response_ms)
+    # server.hotpath calls this function too (the same answers without FastAPI's routing)
+    label = await services.answer_query(server.db, server.dialect, server.outbox.delivery, query_id=query_id,
+                                        annotator_id=annotator_id, choice=body.choice, response_ms=body.response_ms)
     return LabelCreated(label_id=label.id)

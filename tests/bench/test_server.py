@@ -13,7 +13,8 @@ def test_bench_server_counts_every_label_once(tmp_path):
     redis_or_fail()
     bench_file = tmp_path / "BENCH.md"
     results = run_server_bench(levels=[5], seconds=3, workers=1, port=free_port(), database_admin_url=PG_ADMIN_DSN,
-                               redis_url=REDIS_URL, benchmarks_file=bench_file, console=Console(quiet=True))
+                               redis_url=REDIS_URL, kept=tmp_path / "kept", benchmarks_file=bench_file,
+                               console=Console(quiet=True))
     assert results[0].labels > 0 and not results[0].errors
     text = bench_file.read_text()
     assert "Count check (passed)" in text and "| 5 |" in text

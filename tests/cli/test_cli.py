@@ -103,15 +103,18 @@ def test_replay_feedback_trains(tmp_path):
 def test_bench_nav_writes_a_table(tmp_path):
     bench_file = tmp_path / "BENCH.md"
     result = run("bench", "nav", "--modes", "gcsl,huge", "--seeds", "0", "--max-env-steps", "200", "--jobs", "2",
-                 "--out", tmp_path / "bench", "--benchmarks-file", bench_file, *TINY)
+                 "--out", tmp_path / "bench", "--benchmarks-file", bench_file, "--keep", tmp_path / "kept", *TINY)
     assert result.exit_code == 0, result.output
     text = bench_file.read_text()
     assert "| gcsl | " in text and "| huge | " in text and "final distance (mean +- std)" in text
     assert "huge bench nav --env four_rooms" in text
-    assert list((tmp_path / "bench").glob("*-curves.png"))
+    assert (tmp_path / "four_rooms-noise0-curves.png").exists()  # drawn beside the kept runs
+    kept = tmp_path / "kept" / "four_rooms-noise0"
+    assert sorted(p.name for p in kept.iterdir()) == ["bench.json", "gcsl-s0", "huge-s0"]
+    assert sorted(p.name for p in (kept / "huge-s0").iterdir()) == ["metrics.csv", "summary.json"]
     # a second run replaces its section instead of appending a copy
     run("bench", "nav", "--modes", "gcsl,huge", "--seeds", "0", "--max-env-steps", "200", "--jobs", "2",
-        "--out", tmp_path / "bench", "--benchmarks-file", bench_file, *TINY)
+        "--out", tmp_path / "bench", "--benchmarks-file", bench_file, "--keep", tmp_path / "kept", *TINY)
     assert bench_file.read_text().count("### nav: four_rooms") == 1
 
 

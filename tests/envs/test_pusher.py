@@ -7,7 +7,6 @@ from gymnasium.utils.env_checker import check_env
 
 from envs import make_env, pusher
 from envs.pusher import GAPS, GOAL, START_PUCK, PusherWallsEnv, route_length, scripted_action
-from trainer.explorer import at_target
 
 
 @pytest.fixture
@@ -62,9 +61,9 @@ def test_the_stop_rule_looks_at_the_puck_only(env):
     target = env.goal_state(GOAL)
     state = target.copy()
     state[0:2] = [-0.3, -0.15]  # the finger far from the target's finger, the puck on the target's puck
-    assert at_target(env, state, target, 0.03)
+    assert env.reached(state, target, 0.03)
     state[2] += 0.05
-    assert not at_target(env, state, target, 0.03)
+    assert not env.reached(state, target, 0.03)
 
 
 def test_shaped_distance_is_zero_at_the_goal_and_follows_the_gaps(env):

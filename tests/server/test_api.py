@@ -8,8 +8,8 @@ import httpx
 from sqlalchemy import func, select
 
 from contract.wire import Choice
-from server import services
 from server.models import Annotator, Label
+from server.outbox import Outbox
 from server.security import ANNOTATOR_COOKIE
 from tests.utils.api import BASE, service_context
 
@@ -41,7 +41,7 @@ def test_the_server_connects_at_startup_and_starts_without_redis(caplog):
     from server.app import create_app
 
     with service_context(lease_seconds=1.0, db_threads=3) as service:
-        idle = service.app.state.server.db.direct._aio.idle
+        idle = service.app.state.server.dialect.direct._aio.idle
         assert len(idle) == 3 and all(connection.autocommit for connection in idle)
         no_redis = service.settings.model_copy(update={"redis_url": "redis://127.0.0.1:1/0"})
         with TestClient(create_app(no_redis), base_url=BASE) as client:
@@ -84,7 +84,7 @@ def test_a_full_labelling_round_trip(service):
     events = wait_for(lambda: service.broker.read_labels("exp-a", "trainer"))
     assert [(e.label.label_id, e.label.choice) for e in events] == [(label_id, Choice.RIGHT)]
     with service.app.state.sessions() as session:
-        services.flush_marks(session, service.app.state.server.marks)
+        service.app.state.server.outbox.flush_marks(session)
         assert session.scalar(select(Label.published_at).where(Label.id == label_id)) is not None
     assert annotator.get("/api/v1/experiments/exp-a/queries/next").status_code == 204
     assert service.broker.queue_depth("exp-a") == 0
@@ -208,7 +208,7 @@ def test_a_label_survives_a_broker_failure_and_is_published_later(service, monke
     monkeypatch.setattr(service.broker, "deliver", down)
     monkeypatch.setattr(service.broker, "publish_label", down)
     assert annotator.post(f"/api/v1/queries/{q.query_id}/label", json={"choice": "left"}).status_code == 201
-    delivery = service.app.state.server.delivery
+    delivery = service.app.state.server.outbox.delivery
     assert wait_for(lambda: delivery.pending() == 0)  # the delivery thread tried, and failed
     time.sleep(0.1)
     with service.app.state.sessions() as session:
@@ -356,17 +356,18 @@ def test_published_marks_flush_in_chunks_under_the_parameter_limit(service):
     annotator = service.new_annotator()
     annotator.get("/api/v1/experiments/exp-a/queries/next")
     assert annotator.post(f"/api/v1/queries/{q.query_id}/label", json={"choice": "left"}).status_code == 201
-    backlog = services.PublishedMarks()  # not the app's: its outbox thread flushes that one meanwhile
+    server = service.app.state.server  # not the app's outbox: its thread flushes its own marks meanwhile
+    backlog = Outbox(service.app.state.sessions, server.broker, server.dialect)
     with service.app.state.sessions() as session:
         label = session.scalar(select(Label))
         label.published_at = None
         session.commit()
         for seq in [*range(10_000, 80_000), label.seq]:  # rows that mostly do not exist: matched by none
-            backlog.add(seq)
-        assert services.flush_marks(session, backlog) == 70_001
+            backlog.marks.add(seq)
+        assert backlog.flush_marks(session) == 70_001
         session.refresh(label)
         assert label.published_at is not None
-    assert backlog.take() == []
+    assert backlog.marks.take() == []
 
 
 def test_leasing_and_answering_are_one_self_committing_statement_each(service, monkeypatch):
@@ -379,17 +380,17 @@ def test_leasing_and_answering_are_one_self_committing_statement_each(service, m
     annotator = service.new_annotator()
     annotator.get("/api/v1/experiments/exp-a/queries/next")  # the first looks up the experiment (then cached)
     engine = service.app.state.sessions.kw["bind"]
-    direct = service.app.state.server.db.direct
+    direct = service.app.state.server.dialect.direct
     through_session, direct_calls = [], []
 
     def record(conn, _cursor, statement, *_):
         through_session.append(statement.split()[0])
 
-    async def spy(sql, params, one=direct.one_async):
+    async def spy(sql, params, one=direct.one):
         direct_calls.append(sql.split()[0])
         return await one(sql, params)
 
-    monkeypatch.setattr(direct, "one_async", spy)
+    monkeypatch.setattr(direct, "one", spy)
     event.listen(engine, "before_cursor_execute", record)
     try:
         body = annotator.get("/api/v1/experiments/exp-a/queries/next").json()

@@ -49,26 +49,42 @@ def label(q: QueryCreate, choice=Choice.RIGHT) -> LabelPublic:
     return LabelPublic(label_id=str(uuid.uuid4()), query_id=q.query_id, choice=choice, response_ms=800)
 
 
+def run(broker: Broker, call):
+    """A coroutine call of the broker (the server's style: leasing, images) on an event loop of its
+    own, as each server process has one; what it opened on that loop is closed after it."""
+    async def once():
+        try:
+            return await call
+        finally:
+            await broker.aclose()
+
+    return asyncio.run(once())
+
+
+def lease(broker: Broker, experiment: str, consumer: str, **kwargs):
+    return run(broker, broker.lease_query(experiment, consumer, **kwargs))
+
+
 def test_queries_are_leased_in_order_and_completed(make_broker):
     broker = make_broker()
     qs = [query(n=i) for i in range(3)]
     for q in qs:
         broker.publish_query(q, {"goal": b"G", "left": b"L", "right": b"R"})
     assert broker.queue_depth("exp-a") == 3
-    leased = [broker.lease_query("exp-a", f"annotator-{i}") for i in range(3)]
+    leased = [lease(broker, "exp-a", f"annotator-{i}") for i in range(3)]
     assert [lq.query.query_id for lq in leased] == [q.query_id for q in qs]
     assert leased[0].query == qs[0]
-    assert broker.lease_query("exp-a", "annotator-9") is None, "every query is leased"
+    assert lease(broker, "exp-a", "annotator-9") is None, "every query is leased"
     for lq in leased:
         broker.complete_query("exp-a", lq.entry_id)
     assert broker.queue_depth("exp-a") == 0
-    assert broker.lease_query("exp-a", "annotator-0") is None
+    assert lease(broker, "exp-a", "annotator-0") is None
 
 
 def test_experiments_are_separate(make_broker):
     broker = make_broker()
     broker.publish_query(query("exp-a"), {})
-    assert broker.lease_query("exp-b", "x") is None
+    assert lease(broker, "exp-b", "x") is None
     assert broker.queue_depth("exp-b") == 0 and broker.queue_depth("exp-a") == 1
 
 
@@ -76,14 +92,14 @@ def test_an_expired_lease_returns_the_query_to_the_pool(make_broker):
     broker = make_broker()
     q = query()
     broker.publish_query(q, {})
-    first = broker.lease_query("exp-a", "slow-annotator")
-    assert first is not None and broker.lease_query("exp-a", "other") is None
+    first = lease(broker, "exp-a", "slow-annotator")
+    assert first is not None and lease(broker, "exp-a", "other") is None
     time.sleep(LEASE + 0.2)
-    again = broker.lease_query("exp-a", "other")
+    again = lease(broker, "exp-a", "other")
     assert again is not None and again.query.query_id == q.query_id
     broker.complete_query("exp-a", again.entry_id)
     time.sleep(LEASE + 0.2)
-    assert broker.lease_query("exp-a", "third") is None, "a completed query never comes back"
+    assert lease(broker, "exp-a", "third") is None, "a completed query never comes back"
 
 
 def test_concurrent_consumers_never_share_a_lease(make_broker):
@@ -93,7 +109,7 @@ def test_concurrent_consumers_never_share_a_lease(make_broker):
     got, lock = [], threading.Lock()
 
     def worker(name):
-        while (lq := broker.lease_query("exp-a", name)) is not None:
+        while (lq := lease(broker, "exp-a", name)) is not None:
             with lock:
                 got.append(lq.query.query_id)
 
@@ -109,27 +125,29 @@ def test_images_by_query_and_kind_with_a_ttl(make_broker):
     broker = make_broker(image_ttl_seconds=1)
     q = query()
     broker.publish_query(q, {"goal": b"\x89PNG goal", "left": b"\x89PNG left", "right": b"\x89PNG right"})
-    assert broker.image(q.query_id, "left") == b"\x89PNG left"
-    assert broker.image(q.query_id, "goal") == b"\x89PNG goal"
-    assert broker.image(str(uuid.uuid4()), "left") is None
+    assert run(broker, broker.image(q.query_id, "left")) == b"\x89PNG left"
+    assert run(broker, broker.image(q.query_id, "goal")) == b"\x89PNG goal"
+    assert run(broker, broker.image(str(uuid.uuid4()), "left")) is None
     with pytest.raises(ValueError):
-        broker.image(q.query_id, "middle")
-    # the event-loop variant the server's image route uses, from two loops in turn
+        run(broker, broker.image(q.query_id, "middle"))
+    # from two loops in turn, the first one's client left open (as the server's image route has it)
     for _ in range(2):
-        assert asyncio.run(broker.image_async(q.query_id, "right")) == b"\x89PNG right"
-    assert asyncio.run(broker.image_async(str(uuid.uuid4()), "left")) is None
+        assert asyncio.run(broker.image(q.query_id, "right")) == b"\x89PNG right"
+    assert asyncio.run(broker.image(str(uuid.uuid4()), "left")) is None
     # all three at once (what the server fetches with a lease)
-    assert broker.images(q.query_id) == {"goal": b"\x89PNG goal", "left": b"\x89PNG left", "right": b"\x89PNG right"}
-    assert broker.images(str(uuid.uuid4())) == {}
+    assert run(broker, broker.images(q.query_id)) == {
+        "goal": b"\x89PNG goal", "left": b"\x89PNG left", "right": b"\x89PNG right"}
+    assert run(broker, broker.images(str(uuid.uuid4()))) == {}
     time.sleep(2.1)
-    assert broker.image(q.query_id, "left") is None
-    assert broker.images(q.query_id) == {}
-    assert asyncio.run(broker.image_async(q.query_id, "left")) is None
+    assert run(broker, broker.image(q.query_id, "left")) is None
+    assert run(broker, broker.images(q.query_id)) == {}
+    assert asyncio.run(broker.image(q.query_id, "left")) is None
 
 
 def test_a_lease_brings_the_query_images_when_asked(make_broker):
-    """What the server does: lease with the PNGs in one round trip, on an event loop or not;
-    a lease whose time ran out is claimed again with its images too."""
+    """What the server does: lease with the PNGs in one round trip, on one event loop after another
+    (a client left open on each) or closing each loop's client after the call; a lease whose time
+    ran out is claimed again with its images too."""
     broker = make_broker()
     pngs = {"goal": b"\x89PNG goal", "left": b"\x89PNG left", "right": b"\x89PNG right"}
     qs = [query(n=i) for i in range(4)]
@@ -137,30 +155,30 @@ def test_a_lease_brings_the_query_images_when_asked(make_broker):
     broker.publish_query(qs[1], {"goal": pngs["goal"]})  # the others expired or were never stored
     broker.publish_query(qs[2], pngs)
     broker.publish_query(qs[3], pngs)
-    first = broker.lease_query("exp-a", "a", images=True)
+    first = lease(broker, "exp-a", "a", images=True)
     assert first is not None and first.query == qs[0] and dict(first.images) == pngs
-    second = asyncio.run(broker.lease_query_async("exp-a", "b", images=True))
+    second = asyncio.run(broker.lease_query("exp-a", "b", images=True))
     assert second is not None and second.query == qs[1] and dict(second.images) == {"goal": pngs["goal"]}
-    third = asyncio.run(broker.lease_query_async("exp-a", "c"))
+    third = asyncio.run(broker.lease_query("exp-a", "c"))
     assert third is not None and third.query == qs[2] and dict(third.images) == {}
-    slow = broker.lease_query("exp-a", "slow")
+    slow = lease(broker, "exp-a", "slow")
     assert slow is not None and slow.query == qs[3] and dict(slow.images) == {}
-    assert asyncio.run(broker.lease_query_async("exp-a", "d", images=True)) is None
+    assert asyncio.run(broker.lease_query("exp-a", "d", images=True)) is None
     time.sleep(LEASE + 0.2)
     for leased in (first, second, third):
         broker.complete_query("exp-a", leased.entry_id)
-    again = asyncio.run(broker.lease_query_async("exp-a", "e", images=True))
+    again = asyncio.run(broker.lease_query("exp-a", "e", images=True))
     assert again is not None and again.query == qs[3] and dict(again.images) == pngs
 
 
-def test_an_asyncio_lease_recreates_a_lost_consumer_group():
+def test_a_lease_recreates_a_lost_consumer_group():
     """After a Redis flush or restart the stream and its group are gone; the next lease makes them again."""
     client = redis_or_fail()
     prefix = fresh_prefix()
     broker = RedisBroker(REDIS_URL, prefix=prefix, lease_seconds=LEASE)
     try:
         async def lease():
-            return await broker.lease_query_async("exp-a", "a", images=True)
+            return await broker.lease_query("exp-a", "a", images=True)
 
         broker.publish_query(query(), {})
         assert asyncio.run(lease()) is not None
@@ -231,7 +249,7 @@ def test_a_hung_redis_fails_calls_within_two_socket_timeouts():
 
         async def call_async():
             try:
-                await broker.image_async("q", "goal")
+                await broker.image("q", "goal")
             finally:
                 await broker.aclose()
 
@@ -253,13 +271,13 @@ def test_deliver_completes_the_queries_and_publishes_their_labels_in_one_go(make
     qs = [query(n=i) for i in range(3)] + [query("exp-b")]
     for q in qs:
         broker.publish_query(q, {"goal": b"G", "left": b"L", "right": b"R"})
-    leased = [broker.lease_query(q.experiment, f"annotator-{i}") for i, q in enumerate(qs)]
+    leased = [lease(broker, q.experiment, f"annotator-{i}") for i, q in enumerate(qs)]
     labels = [label(q) for q in qs]
     deliveries = [Delivery(q.experiment, lq.entry_id, lab) for q, lq, lab in zip(qs, leased, labels, strict=True)]
     deliveries.append(Delivery("exp-a", None, label(query())))  # nothing to complete (e.g. a replayed label)
     assert broker.deliver(deliveries) == [True] * 5
     assert broker.queue_depth("exp-a") == 0 and broker.queue_depth("exp-b") == 0
-    assert broker.lease_query("exp-a", "annotator-9") is None
+    assert lease(broker, "exp-a", "annotator-9") is None
     got_a = [e.label for e in broker.read_labels("exp-a", "trainer")]
     assert got_a == labels[:3] + [deliveries[-1].label]
     assert [e.label for e in broker.read_labels("exp-b", "trainer")] == [labels[3]]

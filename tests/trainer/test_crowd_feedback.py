@@ -1,5 +1,6 @@
 """CrowdFeedback through a broker (in-process here; the Redis broker passes the same contract)."""
 
+import asyncio
 import threading
 import time
 import uuid
@@ -31,7 +32,7 @@ def test_with_no_annotators_a_request_waits_at_most_the_timeout_and_late_labels_
     started = time.monotonic()
     assert crowd.request(first) == []
     assert 0.45 <= time.monotonic() - started < 2.0
-    assert broker.queue_depth("exp") == 3 and broker.image(first[0].query_id, "left").startswith(b"\x89PNG")
+    assert broker.queue_depth("exp") == 3 and asyncio.run(broker.image(first[0].query_id, "left")).startswith(b"\x89PNG")
     # the answers come in after the trainer moved on ...
     for q in first:
         answer(broker, "exp", q.query_id, Choice.RIGHT)

@@ -1,0 +1,79 @@
+"""The benchmark page is rebuilt from its kept runs alone, byte for byte, and refuses a run that its
+table's command would not have trained."""
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from huge.bench.common import KeptRunMismatch, write_record
+from huge.bench.nav import expected_config
+from huge.bench.report import UnknownSection, rebuild
+from huge.cli import app
+
+ROOT = Path(__file__).resolve().parents[2]
+PAGE = ROOT / "BENCHMARKS.md"
+KEPT = ROOT / "docs" / "benchmarks" / "runs"
+
+
+def test_the_page_is_what_its_kept_runs_give_byte_for_byte():
+    assert rebuild(PAGE, KEPT) == PAGE.read_text(), "run `huge bench report` and commit BENCHMARKS.md"
+
+
+def test_the_page_is_short_and_every_table_it_shows_has_kept_runs():
+    text = PAGE.read_text()
+    assert len(text.splitlines()) <= 250
+    assert "No kept runs in" not in text and "No kept record in" not in text
+
+
+def test_report_check_exits_nonzero_when_a_table_differs(tmp_path):
+    page = tmp_path / "BENCHMARKS.md"
+    shutil.copyfile(PAGE, page)
+    runner = CliRunner()
+    ok = runner.invoke(app, ["bench", "report", "--check", "--benchmarks-file", str(page), "--keep", str(KEPT)])
+    assert ok.exit_code == 0, ok.output
+    page.write_text(page.read_text().replace("| huge |", "| huge (edited) |", 1))
+    changed = runner.invoke(app, ["bench", "report", "--check", "--benchmarks-file", str(page), "--keep", str(KEPT)])
+    assert changed.exit_code == 1
+    rebuilt = runner.invoke(app, ["bench", "report", "--benchmarks-file", str(page), "--keep", str(KEPT)])
+    assert rebuilt.exit_code == 0 and page.read_text() == PAGE.read_text()
+
+
+def nav_record(**changes):
+    return {"bench": "nav", "command": "huge bench nav --env four_rooms --modes huge --seeds 0", "env": "four_rooms",
+            "modes": ["huge"], "seeds": [0], "max_env_steps": 40_000, "noise": 0.0, "stop_on_success": True,
+            "overrides": {}, "jobs": 1, "date": "2026-12-17", "machine": "test", "elapsed_s": 60, **changes}
+
+
+def nav_summary(config):
+    return {"mode": "huge", "seed": 0, "final_distance": 0.03, "success_rate": 1.0, "solved": True,
+            "env_steps_to_success": 12_000, "labels_to_success": 250, "seconds_to_success": 50.0,
+            "wall_seconds": 60.0, "labels_used": 260, "success_threshold": 0.05,
+            "config": json.loads(json.dumps(config.to_dict()))}
+
+
+def test_a_kept_run_under_another_configuration_is_refused(tmp_path):
+    kept = tmp_path / "runs"
+    page = tmp_path / "BENCHMARKS.md"
+    page.write_text("# Benchmarks\n\n<!-- bench:nav:four_rooms-noise0 -->\n<!-- /bench:nav:four_rooms-noise0 -->\n")
+    record = nav_record()
+    write_record(kept / "four_rooms-noise0", record)
+    (kept / "four_rooms-noise0" / "huge-s0").mkdir()
+    summary = kept / "four_rooms-noise0" / "huge-s0" / "summary.json"
+    summary.write_text(json.dumps(nav_summary(expected_config(record, "huge", 0))))
+    text = rebuild(page, kept)
+    assert "| huge | 1/1 | 1/1 | 0.030 +- 0.000 | 12,000, 12,000 | 250, 250 |" in text
+    assert "huge bench nav --env four_rooms --modes huge --seeds 0" in text
+    summary.write_text(json.dumps(nav_summary(expected_config(nav_record(noise=0.5), "huge", 0))))
+    with pytest.raises(KeptRunMismatch) as caught:
+        rebuild(page, kept)
+    assert "noise_std: 0.5 (bench: 0.0)" in str(caught.value)
+
+
+def test_a_section_no_bench_builds_is_named(tmp_path):
+    page = tmp_path / "BENCHMARKS.md"
+    page.write_text("<!-- bench:nonsense -->\n<!-- /bench:nonsense -->\n")
+    with pytest.raises(UnknownSection, match="bench:nonsense"):
+        rebuild(page, tmp_path)
