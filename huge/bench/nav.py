@@ -100,7 +100,7 @@ def nav_table(folder: Path, *, page: Path) -> str:
         f"`{record['command']}` ({record['date']}; {record['machine']}; {record['jobs']} runs side by side, "
         f"1 torch thread each; about {record['elapsed_s']} s in all). Budget {record['max_env_steps']:,} env steps "
         "per run; 'to success' is at the first evaluation with success rate >= 0.9 (medians over the seeds "
-        "that got there).",
+        "that got there)." + (f" {record['note']}." if record.get("note") else ""),
         "",
         "| mode | reached success >= 0.9 | solved (final eval) | final distance (mean +- std) "
         "| env steps to success (median, max) | labels to success (median, max) "

@@ -103,15 +103,23 @@ def test_an_expired_lease_returns_the_query_to_the_pool(make_broker):
 
 
 def test_concurrent_consumers_never_share_a_lease(make_broker):
-    broker = make_broker()
+    # leases long enough that none lapses while the threads drain the pool (a lapsed lease is
+    # rightly offered again, which is another test's subject), however slow the machine is
+    broker = make_broker(lease_seconds=30)
     for i in range(40):
         broker.publish_query(query(n=i), {})
     got, lock = [], threading.Lock()
 
     def worker(name):
-        while (lq := lease(broker, "exp-a", name)) is not None:
-            with lock:
-                got.append(lq.query.query_id)
+        async def drain():  # each thread leases on an event loop of its own, as a server process does
+            try:
+                while (lq := await broker.lease_query("exp-a", name)) is not None:
+                    with lock:
+                        got.append(lq.query.query_id)
+            finally:
+                await broker.aclose()
+
+        asyncio.run(drain())
 
     threads = [threading.Thread(target=worker, args=(f"w{i}",)) for i in range(8)]
     for t in threads:
