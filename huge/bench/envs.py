@@ -69,7 +69,8 @@ def envs_table(folder: Path) -> str:
         f"{record['repeats']} repeats). Steps take random actions (no rendering); images are `render_state` of "
         "stored states (MuJoCo: offscreen EGL, shadows and multisampling off; PyBullet: ER_TINY_RENDERER on the "
         "CPU). A block-task step is a whole pick or place (a place runs 0.25 s of physics); a kitchen step is one "
-        "IK solve and 0.48 s of physics (a 0.08 s robot step and the servo settling).",
+        "IK solve and 0.48 s of physics (a 0.08 s robot step and the servo settling)."
+        + (f" {record['note']}." if record.get("note") else ""),
         "",
         "| env | env steps/s | images/s | image size |",
         "|---|---|---|---|",
