@@ -29,15 +29,17 @@ def test_the_page_is_short_and_every_table_it_shows_has_kept_runs():
 
 
 def test_report_check_exits_nonzero_when_a_table_differs(tmp_path):
-    page = tmp_path / "BENCHMARKS.md"
+    # a copy of the page and its kept runs, in the same places relative to each other
+    page, kept = tmp_path / "BENCHMARKS.md", tmp_path / "docs" / "benchmarks" / "runs"
     shutil.copyfile(PAGE, page)
+    shutil.copytree(KEPT, kept)
     runner = CliRunner()
-    ok = runner.invoke(app, ["bench", "report", "--check", "--benchmarks-file", str(page), "--keep", str(KEPT)])
+    ok = runner.invoke(app, ["bench", "report", "--check", "--benchmarks-file", str(page), "--keep", str(kept)])
     assert ok.exit_code == 0, ok.output
     page.write_text(page.read_text().replace("| huge |", "| huge (edited) |", 1))
-    changed = runner.invoke(app, ["bench", "report", "--check", "--benchmarks-file", str(page), "--keep", str(KEPT)])
+    changed = runner.invoke(app, ["bench", "report", "--check", "--benchmarks-file", str(page), "--keep", str(kept)])
     assert changed.exit_code == 1
-    rebuilt = runner.invoke(app, ["bench", "report", "--benchmarks-file", str(page), "--keep", str(KEPT)])
+    rebuilt = runner.invoke(app, ["bench", "report", "--benchmarks-file", str(page), "--keep", str(kept)])
     assert rebuilt.exit_code == 0 and page.read_text() == PAGE.read_text()
 
 
