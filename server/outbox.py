@@ -112,19 +112,21 @@ class Outbox:
         self.sessions, self.broker, self.dialect, self.interval_seconds = sessions, broker, dialect, interval_seconds
         self.marks = PublishedMarks()
         self.delivery = LabelDelivery(broker, self.marks)
-        self._running: tuple[threading.Thread, threading.Event] | None = None
+        # one thread per start: an app's lifespan may run nested (a test's second client), and each
+        # lifespan's end stops the thread its own start began
+        self._running: list[tuple[threading.Thread, threading.Event]] = []
 
     def start(self) -> None:
-        stop = threading.Event()  # per start: an app may be started more than once (tests)
+        stop = threading.Event()
         thread = threading.Thread(target=self.run, args=(stop,), name="outbox", daemon=True)
         thread.start()
-        self._running = (thread, stop)
+        self._running.append((thread, stop))
 
     def stop(self, *, timeout: float = 30) -> None:
         """Stop the thread once it delivered what is queued (waiting at most ``timeout``)."""
-        if self._running is None:
+        if not self._running:
             return
-        (thread, stop), self._running = self._running, None
+        thread, stop = self._running.pop()
         stop.set()
         thread.join(timeout=timeout)
         if thread.is_alive():
