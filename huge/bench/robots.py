@@ -11,8 +11,6 @@ from pathlib import Path
 import numpy as np
 
 from huge.bench.common import (
-    TrainingRun,
-    check_config,
     keep_runs,
     machine_description,
     median,
@@ -20,9 +18,9 @@ from huge.bench.common import (
     picture,
     read_kept_runs,
     read_record,
-    train_all,
     update_section,
 )
+from huge.bench.training import TrainingRun, check_config, train_all
 from trainer.config import TrainConfig
 from trainer.metrics import read_metrics
 from trainer.plots import plot_curves
