@@ -38,12 +38,15 @@ def test_four_rooms_is_solved_by_a_simulated_crowd_through_the_server(tmp_path):
         # the crowd's labels arrive asynchronously, so no two runs are alike; a run usually stops
         # solved near 20k env steps, but the greedy policy can lose success after first reaching
         # it (a clean-clone CI run: success at 26,790, lost again by 40k): room to get it back.
-        # The stop asks for 98 of 100 fresh episodes and the verdict is taken on 50 more: with the
-        # defaults (38 of 40, then 20) a policy near the 90% bar once stopped and then scored 16/20
-        # (a CI run of 2026-12-15), a coin toss at the bar rather than a failure of the system
+        # The stop asks for all of 100 fresh episodes and the verdict is taken on 50 more. A looser
+        # stop passes by luck: with 98 of 100 a policy at about 96% success (a few goals it loops on)
+        # stopped at 11,547 env steps and then scored 46/50 with a mean final distance of 0.066, over
+        # the 0.05 bar (CI, 2026-12-17); with 38 of 40, then 20, one scored 16/20 (CI, 2026-12-15).
+        # At 96% success 100 of 100 passes 1.7% of the time, at 99% 37%, so the run trains on
+        # until the policy no longer loops on any goal
         cfg = TrainConfig.for_env("four_rooms", feedback="crowd", experiment="e2e", redis_url=REDIS_URL,
                                   key_prefix=prefix, server_url=base, seed=0, max_env_steps=80_000,
-                                  stop_on_success=True, confirm_success_rate=0.98, final_eval_episodes=50,
+                                  stop_on_success=True, confirm_success_rate=1.0, final_eval_episodes=50,
                                   label_timeout_s=30.0)
         run = HuGE(cfg, tmp_path, server_token=TOKEN)
         summary = run.train()
