@@ -13,6 +13,12 @@ x-server-env: &server-env
   HUGE_RATE_LIMIT_PER_IP: ${HUGE_RATE_LIMIT_PER_IP:-600}
   HUGE_RATE_LIMIT_PER_ANNOTATOR: ${HUGE_RATE_LIMIT_PER_ANNOTATOR:-240}
   HUGE_COOKIE_SECURE: ${HUGE_COOKIE_SECURE:-false}
+  # behind a TLS reverse proxy: the origin people open, and the proxy's address (see .env.example)
+  HUGE_PUBLIC_ORIGIN: ${HUGE_PUBLIC_ORIGIN:-}
+  HUGE_FORWARDED_ALLOW_IPS: ${HUGE_FORWARDED_ALLOW_IPS:-}
+  HUGE_ALLOWED_ORIGINS: ${HUGE_ALLOWED_ORIGINS:-}
+  # the trainer reaches the server as http://server:8000
+  HUGE_ALLOWED_HOSTS: server
   HUGE_RUN_DIR: /runs/${HUGE_EXPERIMENT:-four-rooms}
 
 services:

@@ -32,6 +32,7 @@ class LeasedQuery(NamedTuple):
     entry_id: str  # the broker's id of this delivery; complete_query takes it
     query: QueryCreate
     images: Mapping[str, bytes] = {}  # noqa: RUF012 - the PNGs still stored, when leased with images=True
+    lease_left: float | None = None  # seconds left when this is the consumer's open lease again; None: just leased
 
 
 class Delivery(NamedTuple):
@@ -75,9 +76,20 @@ class Broker(ABC):
         """Store the query's PNGs (keys goal, left, right) and put the query in its experiment's pool."""
 
     @abstractmethod
-    async def lease_query(self, experiment: str, consumer: str, *, images: bool = False) -> LeasedQuery | None:
-        """The next waiting query (or one whose lease expired), leased to ``consumer``; None if none.
-        With ``images`` its PNGs come along (``LeasedQuery.images``), in the same round trip where
+    async def lease_query(self, experiment: str, consumer: str, *, images: bool = False,
+                          answered: str | None = None) -> LeasedQuery | None:
+        """A query leased to ``consumer`` (the annotator) for ``lease_seconds``; None if none is free.
+
+        One open lease per consumer: while its lease is live, a second call returns the same entry
+        with what is left of its lease (``LeasedQuery.lease_left``), and does not extend it; once
+        it lapsed, the query is anyone's again. Otherwise a query whose lease lapsed (in Redis the
+        one that lapsed first) or else the next one never delivered. A query that has lost a PNG it
+        was published with (its images expired) is never leased: it leaves the pool, and the next
+        one is tried.
+        ``answered`` is an entry of this consumer's that it has answered, whose completion may not
+        have reached the broker yet (the server's outbox delivers it after the answer): it is
+        completed first, so that the next query comes instead of the same one.
+        With ``images`` the PNGs come along (``LeasedQuery.images``), in the same round trip where
         the broker allows: the server serves them from memory."""
 
     @abstractmethod
@@ -138,51 +150,135 @@ class Broker(ABC):
 
 
 # ==================================================================================================
-# Leasing in one round trip: a query whose lease ran out (idle in the group's pending list for
-# longer than the lease) is claimed first, else the next one never delivered. Entries deleted
-# meanwhile come back from XAUTOCLAIM as nil (Redis 6.2) or not at all (7+).
-# With ARGV[4] = '1' the consumer group is created first (with the stream) unless it exists: the
-# first lease of a stream in this process, or again after Redis lost the group (NOGROUP).
-# With ARGV[5] (the head of the image keys) the query's three PNGs come back too, by the query_id
-# in the entry's JSON: {entry id, fields, goal, left, right}, a PNG no longer stored as nil.
+# Leasing in one round trip. The consumer group's pending entries are the leases, and a sorted set
+# (keys.lease_expiries) scores each by when it lapses, so the lease that lapsed first is found in
+# O(log n) wherever it sits among them: XAUTOCLAIM looks at only 10 x COUNT pending entries from its
+# cursor, and scanning them all (XPENDING IDLE) costs a pass over every live lease on every call.
+# In order:
+# 1. the consumer's open lease (a consumer holds at most one pending entry, so XPENDING with its
+#    name and COUNT 1 finds it): the same entry and the milliseconds left, the lease untouched;
+#    lapsed and taken by nobody since, the consumer takes it again;
+# 2. the lease that lapsed first (XCLAIM with min idle = the lease checks the score: an entry
+#    scored a millisecond early, or claimed without a score, is scored again from its idle time);
+# 3. the next entry never delivered;
+# 4. a lapsed lease the set does not know (taken before it was kept), among the first pending ones.
+# A query that has lost a PNG it was published with (the entry's `images` field names them) is
+# completed instead of leased and the next one is tried, at most `budget` per call. A completion
+# (here and in RedisBroker._complete) acks, deletes and unscores the entry.
+# ARGV: group, consumer, lease ms, '1' to create the group first (the first lease of a stream in
+# this process, or again after Redis lost it: NOGROUP), an entry answered by the consumer to
+# complete first ('' for none), the head of the image keys, '1' to return the PNGs (by the query_id
+# in the entry's JSON). The reply: nil, or {entry id, fields, ms left on an open lease (nil for a
+# lease just taken)[, goal, left, right]}, a PNG no longer stored as nil.
 _LEASE_SCRIPT = """
+local stream, expiries = KEYS[1], KEYS[2]
+local group, consumer, lease_ms, head = ARGV[1], ARGV[2], tonumber(ARGV[3]), ARGV[6]
 if ARGV[4] == '1' then
-    local made = redis.pcall('XGROUP', 'CREATE', KEYS[1], ARGV[1], '0', 'MKSTREAM')
+    local made = redis.pcall('XGROUP', 'CREATE', stream, group, '0', 'MKSTREAM')
     if type(made) == 'table' and made.err and not string.find(made.err, 'BUSYGROUP', 1, true) then
         return redis.error_reply(made.err)
     end
 end
-local function leased(entry)
-    if not ARGV[5] then return entry end
-    local fields = entry[2]
+local clock = redis.call('TIME')
+local now = tonumber(clock[1]) * 1000 + math.floor(tonumber(clock[2]) / 1000)
+local budget = 100  -- dead queries dropped (or entries scored again) per call, at most
+local position = {goal = 1, left = 2, right = 3}
+
+local function complete(id)
+    redis.call('XACK', stream, group, id)
+    redis.call('XDEL', stream, id)
+    redis.call('ZREM', expiries, id)
+end
+
+local function offer(entry, left)  -- the reply for an entry; nil when its query is dead
+    local fields, query, kinds = entry[2], nil, ''
     for i = 1, #fields, 2 do
-        if fields[i] == 'query' then
-            local head = ARGV[5] .. cjson.decode(fields[i + 1])['query_id'] .. ':'
-            local pngs = redis.call('MGET', head .. 'goal', head .. 'left', head .. 'right')
-            return {entry[1], fields, pngs[1], pngs[2], pngs[3]}
-        end
+        if fields[i] == 'query' then query = fields[i + 1] elseif fields[i] == 'images' then kinds = fields[i + 1] end
     end
-    return entry
+    local out = {entry[1], fields, left}
+    if kinds == '' and ARGV[7] ~= '1' then return out end
+    local base = head .. cjson.decode(query)['query_id'] .. ':'
+    if ARGV[7] == '1' then
+        local pngs = redis.call('MGET', base .. 'goal', base .. 'left', base .. 'right')
+        out[4], out[5], out[6] = pngs[1], pngs[2], pngs[3]
+        for kind in string.gmatch(kinds, '%S+') do
+            if not pngs[position[kind]] then return nil end
+        end
+    else
+        local stored = {}
+        for kind in string.gmatch(kinds, '%S+') do stored[#stored + 1] = base .. kind end
+        if redis.call('EXISTS', unpack(stored)) < #stored then return nil end
+    end
+    return out
 end
-local claimed = redis.call('XAUTOCLAIM', KEYS[1], ARGV[1], ARGV[2], ARGV[3], '0-0', 'COUNT', 1)
-for _, entry in ipairs(claimed[2]) do
-    if entry and entry[2] then return leased(entry) end
+
+local function taken(id, entry)  -- a lease just taken (entry nil: deleted meanwhile): scored, or dropped
+    local out = entry and entry[2] and offer(entry, false)
+    if out then redis.call('ZADD', expiries, now + lease_ms, id) else complete(id) end
+    return out
 end
-local reply = redis.call('XREADGROUP', 'GROUP', ARGV[1], ARGV[2], 'COUNT', 1, 'STREAMS', KEYS[1], '>')
-if reply and reply[1][2][1] then return leased(reply[1][2][1]) end
+
+if ARGV[5] ~= '' then complete(ARGV[5]) end
+
+local mine = redis.call('XPENDING', stream, group, '-', '+', 1, consumer)[1]
+if mine then
+    local id, idle = mine[1], mine[3]
+    if idle < lease_ms then
+        local entry = redis.call('XRANGE', stream, id, id)[1]
+        local out = entry and offer(entry, lease_ms - idle)
+        if out then return out end
+        complete(id)
+    else
+        local out = taken(id, redis.call('XCLAIM', stream, group, consumer, lease_ms, id)[1])
+        if out then return out end
+    end
+end
+
+while budget > 0 do
+    local due = redis.call('ZRANGE', expiries, '-inf', now, 'BYSCORE', 'LIMIT', 0, 1)[1]
+    if not due then break end
+    budget = budget - 1
+    local entry = redis.call('XCLAIM', stream, group, consumer, lease_ms, due)[1]
+    if entry then
+        local out = taken(due, entry)
+        if out then return out end
+    else
+        local pending = redis.call('XPENDING', stream, group, due, due, 1)[1]
+        if pending then redis.call('ZADD', expiries, now - pending[3] + lease_ms, due)
+        else redis.call('ZREM', expiries, due) end
+    end
+end
+
+while budget > 0 do
+    local read = redis.call('XREADGROUP', 'GROUP', group, consumer, 'COUNT', 1, 'STREAMS', stream, '>')
+    local entry = read and read[1][2][1]
+    if not entry then break end
+    budget = budget - 1
+    local out = taken(entry[1], entry)
+    if out then return out end
+end
+
+if budget > 0 then
+    local claimed = redis.call('XAUTOCLAIM', stream, group, consumer, lease_ms, '0-0', 'COUNT', 1)[2][1]
+    if claimed then
+        local out = taken(claimed[1], claimed)
+        if out then return out end
+    end
+end
 return false
 """
 # (the image keys are not declared in KEYS: fine on one Redis, not on a Redis Cluster)
 
 
 def _leased(reply: Any) -> LeasedQuery | None:
-    """The lease script's reply: nothing, {entry id, fields} or {entry id, fields, goal, left, right}."""
+    """The lease script's reply: nothing, or {entry id, fields, ms left or nil[, goal, left, right]}."""
     if not reply:
         return None
-    entry_id, fields, *pngs = reply
+    entry_id, fields, left_ms, *pngs = reply
     fields = dict(zip(fields[::2], fields[1::2], strict=True))
     images = {which.value: png for which, png in zip(ImageKind, pngs, strict=False) if png is not None}
-    return LeasedQuery(entry_id.decode(), QueryCreate.model_validate_json(fields[b"query"]), images)
+    return LeasedQuery(entry_id.decode(), QueryCreate.model_validate_json(fields[b"query"]), images,
+                       None if left_ms is None else left_ms / 1000)
 
 
 SOCKET_TIMEOUT = 5.0
@@ -233,7 +329,8 @@ class RedisBroker(Broker):
         ttl = max(1, int(self.image_ttl_seconds))
         for which, png in images.items():
             pipe.set(keys.image_key(self.prefix, query.query_id, which), png, ex=ttl)
-        pipe.xadd(stream, {"query": query.model_dump_json()})
+        # the PNGs it is published with: once one of them has expired, the lease script drops the query
+        pipe.xadd(stream, {"query": query.model_dump_json(), "images": " ".join(images)})
         pipe.execute()
 
     def _grouped(self, stream: str, group: str, action: Callable[[], T]) -> T:
@@ -248,34 +345,39 @@ class RedisBroker(Broker):
             self._group(stream, group)
             return action()
 
-    async def lease_query(self, experiment: str, consumer: str, *, images: bool = False) -> LeasedQuery | None:
+    async def lease_query(self, experiment: str, consumer: str, *, images: bool = False,
+                          answered: str | None = None) -> LeasedQuery | None:
         stream = keys.query_stream(self.prefix, experiment)
+        script_keys = [stream, keys.lease_expiries(self.prefix, experiment)]
         _, script = self._loop_client()
         known = (stream, keys.QUERY_GROUP) in self._groups  # else the script creates the group first
         try:
-            reply = await script(keys=[stream], args=self._lease_args(consumer, images, make_group=not known))
+            reply = await script(keys=script_keys, args=self._lease_args(consumer, images, answered,
+                                                                         make_group=not known))
         except redis.ResponseError as exc:  # Redis lost the group (restart, flush): recreate it once
             if "NOGROUP" not in str(exc):
                 raise
-            reply = await script(keys=[stream], args=self._lease_args(consumer, images, make_group=True))
+            reply = await script(keys=script_keys, args=self._lease_args(consumer, images, answered, make_group=True))
         self._groups.add((stream, keys.QUERY_GROUP))
         return _leased(reply)
 
-    def _lease_args(self, consumer: str, images: bool, *, make_group: bool) -> list[str | int]:
-        args: list[str | int] = [keys.QUERY_GROUP, consumer, int(self.lease_seconds * 1000), int(make_group)]
-        return [*args, keys.image_key_head(self.prefix)] if images else args
+    def _lease_args(self, consumer: str, images: bool, answered: str | None, *, make_group: bool) -> list[str | int]:
+        return [keys.QUERY_GROUP, consumer, int(self.lease_seconds * 1000), int(make_group), answered or "",
+                keys.image_key_head(self.prefix), int(images)]
 
     def complete_query(self, experiment: str, entry_id: str) -> None:
         pipe = self.redis.pipeline(transaction=True)
         self._complete(pipe, experiment, entry_id)
         pipe.execute()
 
-    def _complete(self, pipe: Any, experiment: str, entry_id: str) -> None:
-        """Queue the completion on a MULTI/EXEC pipeline: acknowledged in the group and deleted
-        from the stream, atomically (2 commands)."""
+    def _complete(self, pipe: Any, experiment: str, entry_id: str) -> int:
+        """Queue the completion on a MULTI/EXEC pipeline: acknowledged in the group, deleted from
+        the stream and from the lease expiries, atomically. Returns how many commands it queued."""
         stream = keys.query_stream(self.prefix, experiment)
         pipe.xack(stream, keys.QUERY_GROUP, entry_id)
         pipe.xdel(stream, entry_id)
+        pipe.zrem(keys.lease_expiries(self.prefix, experiment), entry_id)
+        return 3
 
     async def image(self, query_id: str, which: ImageKind | str) -> bytes | None:
         client, _ = self._loop_client()
@@ -317,15 +419,15 @@ class RedisBroker(Broker):
     def deliver(self, deliveries: Sequence[Delivery]) -> list[bool]:
         # one MULTI/EXEC round trip: per delivery the completion and the label's XADD
         pipe = self.redis.pipeline(transaction=True)
+        completions = []
         for d in deliveries:
-            if d.entry_id:
-                self._complete(pipe, d.experiment, d.entry_id)
+            completions.append(self._complete(pipe, d.experiment, d.entry_id) if d.entry_id else 0)
             pipe.xadd(keys.label_stream(self.prefix, d.experiment), {"label": d.label.model_dump_json()})
         results = iter(pipe.execute(raise_on_error=False))
         published = []
-        for d in deliveries:
-            if d.entry_id:
-                next(results), next(results)  # a failed completion only means the query is offered again
+        for commands in completions:
+            for _ in range(commands):
+                next(results)  # a failed completion only means the query is offered again
             published.append(not isinstance(next(results), Exception))
         return published
 
@@ -362,6 +464,7 @@ class RedisBroker(Broker):
 class _Pool:
     entries: dict[str, QueryCreate] = field(default_factory=dict)  # insertion order = arrival order
     leases: dict[str, tuple[str, float]] = field(default_factory=dict)  # entry -> (consumer, expires)
+    published: dict[str, tuple[str, ...]] = field(default_factory=dict)  # entry -> the PNGs it came with
 
 
 @dataclass
@@ -401,28 +504,57 @@ class InProcessBroker(Broker):
         with self._lock:
             for which, png in images.items():
                 self._images[keys.image_key("mem", query.query_id, which)] = (png, expires)
-            self._pools.setdefault(query.experiment, _Pool()).entries[self._next_id()] = query
+            pool = self._pools.setdefault(query.experiment, _Pool())
+            entry_id = self._next_id()
+            pool.entries[entry_id] = query
+            pool.published[entry_id] = tuple(images)
 
-    async def lease_query(self, experiment: str, consumer: str, *, images: bool = False) -> LeasedQuery | None:
+    async def lease_query(self, experiment: str, consumer: str, *, images: bool = False,
+                          answered: str | None = None) -> LeasedQuery | None:
         # in memory, under a lock held for microseconds: no need to leave the event loop
         now = time.monotonic()
         with self._lock:
             pool = self._pools.get(experiment)
             if pool is None:
                 return None
-            for entry_id, query in pool.entries.items():
+            if answered is not None:
+                self._drop(pool, answered)
+            mine = next((e for e, (holder, expires) in pool.leases.items() if holder == consumer and expires > now),
+                        None)
+            if mine is not None:  # the consumer's open lease: the same query again, the lease as it was
+                if self._alive(pool, mine):
+                    return self._leased(pool, mine, images, lease_left=pool.leases[mine][1] - now)
+                self._drop(pool, mine)
+            for entry_id in list(pool.entries):
                 lease = pool.leases.get(entry_id)
                 if lease is None or lease[1] <= now:
+                    if not self._alive(pool, entry_id):
+                        self._drop(pool, entry_id)
+                        continue
                     pool.leases[entry_id] = (consumer, now + self.lease_seconds)
-                    return LeasedQuery(entry_id, query, self._stored_images(query.query_id) if images else {})
+                    return self._leased(pool, entry_id, images)
         return None
+
+    def _alive(self, pool: _Pool, entry_id: str) -> bool:
+        """Whether every PNG the entry was published with is still stored."""
+        query_id = pool.entries[entry_id].query_id
+        return all(self._stored(query_id, which) is not None for which in pool.published.get(entry_id, ()))
+
+    def _leased(self, pool: _Pool, entry_id: str, images: bool, *, lease_left: float | None = None) -> LeasedQuery:
+        query = pool.entries[entry_id]
+        return LeasedQuery(entry_id, query, self._stored_images(query.query_id) if images else {}, lease_left)
 
     def complete_query(self, experiment: str, entry_id: str) -> None:
         with self._lock:
             pool = self._pools.get(experiment)
             if pool is not None:
-                pool.entries.pop(entry_id, None)
-                pool.leases.pop(entry_id, None)
+                self._drop(pool, entry_id)
+
+    @staticmethod
+    def _drop(pool: _Pool, entry_id: str) -> None:
+        pool.entries.pop(entry_id, None)
+        pool.leases.pop(entry_id, None)
+        pool.published.pop(entry_id, None)
 
     async def image(self, query_id: str, which: ImageKind | str) -> bytes | None:
         return self._stored(query_id, which)  # a dict lookup under a lock held for microseconds

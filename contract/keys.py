@@ -23,6 +23,12 @@ def query_stream(prefix: str, experiment: str) -> str:
     return f"{prefix}:exp:{experiment}:queries"
 
 
+def lease_expiries(prefix: str, experiment: str) -> str:
+    """Sorted set of the query stream's leased entries, scored by when each lease lapses (ms): the
+    lease script finds the first lapsed one without scanning the pending entries."""
+    return f"{prefix}:exp:{experiment}:leases"
+
+
 def label_stream(prefix: str, experiment: str) -> str:
     return f"{prefix}:exp:{experiment}:labels"
 

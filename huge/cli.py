@@ -232,11 +232,14 @@ def serve(
     from server.settings import get_settings
 
     try:
-        get_settings()
+        settings = get_settings()
     except ValueError as exc:
         fail(str(exc).splitlines()[-1] if "HUGE_" not in str(exc) else _settings_message(exc))
+    # X-Forwarded-For/-Proto only from HUGE_FORWARDED_ALLOW_IPS (uvicorn's own default believes any
+    # loopback peer, so a client there could pick the address its rate limit counts)
+    trusted = settings.forwarded_allow_ips
     uvicorn.run("server.main:app_factory", factory=True, host=host, port=port, workers=workers,
-                log_level="info", access_log=False)
+                log_level="info", access_log=False, proxy_headers=bool(trusted), forwarded_allow_ips=trusted)
 
 
 def _settings_message(exc: Exception) -> str:

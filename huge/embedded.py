@@ -35,7 +35,8 @@ def start_embedded(*, port: int, host: str, out: Path, crowd: int, noise: float,
                         rate_limit_per_ip=0)
     broker = InProcessBroker(lease_seconds=settings.lease_seconds)
     app = create_app(settings, broker=broker)
-    server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning"))
+    # no proxy in front: X-Forwarded-For/-Proto are believed from no one (uvicorn's default trusts loopback)
+    server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", proxy_headers=False))
     thread = threading.Thread(target=server.run, name="server", daemon=True)
     thread.start()
     deadline = time.monotonic() + 15

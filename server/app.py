@@ -1,14 +1,19 @@
-"""The FastAPI application: wiring, middleware (body limit, CSRF origin check, per-IP rate limit)."""
+"""The FastAPI application: wiring, and our own layers in front of it (the Host check, per-IP rate
+limit, CSRF origin check and security headers; the body limit)."""
 
 from __future__ import annotations
 
 import asyncio
 import gc
+import json
 import logging
 from contextlib import asynccontextmanager
+from urllib.parse import urlsplit
 
 from fastapi import FastAPI, HTTPException, Request
-from fastapi.responses import JSONResponse
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -20,7 +25,13 @@ from server.hotpath import HotPaths
 from server.images import ImageCache
 from server.outbox import Outbox
 from server.routes import admin, annotators, dashboard, experiments, health, pages, queries
-from server.security import CookieSigner, RateLimiter
+from server.security import (
+    DOCS_CONTENT_SECURITY_POLICY,
+    CookieSigner,
+    Hosts,
+    RateLimiter,
+    security_headers,
+)
 from server.settings import Settings, get_settings
 
 log = logging.getLogger(__name__)
@@ -63,27 +74,53 @@ class BodyLimit:
 
 
 class Guard:
-    """Per-IP rate limit and the CSRF origin check, as plain ASGI (cheaper than BaseHTTPMiddleware)."""
+    """Every request, as plain ASGI (cheaper than BaseHTTPMiddleware): a Host the server does not
+    answer to gets 400 (DNS rebinding), then the per-IP rate limit, the CSRF origin check on unsafe
+    methods, and the security headers (built once) on every response, refusals included.
 
-    def __init__(self, app: ASGIApp, ip_limiter: RateLimiter, allowed_origins: list[str]):
-        self.app, self.ip_limiter, self.allowed_origins = app, ip_limiter, allowed_origins
+    The client address is the peer's, or the X-Forwarded-For of a peer in
+    ``HUGE_FORWARDED_ALLOW_IPS`` (uvicorn rewrites it, ``huge serve``); the same goes for the
+    scheme of the request's own origin."""
+
+    DOCS = frozenset({"/docs", "/docs/oauth2-redirect", "/redoc"})
+
+    def __init__(self, app: ASGIApp, *, ip_limiter: RateLimiter, hosts: Hosts, origins: list[str], https: bool):
+        self.app, self.ip_limiter, self.hosts = app, ip_limiter, hosts
+        self.origins = frozenset(origin.encode("latin-1") for origin in origins)
+        self.headers = security_headers(https=https)
+        self.docs_headers = security_headers(https=https, policy=DOCS_CONTENT_SECURITY_POLICY)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
+        extra = self.docs_headers if scope["path"] in self.DOCS else self.headers
+
+        async def secured(message: Message) -> None:
+            if message["type"] == "http.response.start":  # a new list: a response's own may be shared
+                message["headers"] = [*message["headers"], *extra]
+            await send(message)
+
+        for name, value in scope["headers"]:  # clients send Host first
+            if name == b"host":
+                host = value
+                break
+        else:
+            host = b""
+        if not self.hosts.allows(host):
+            return await _reject(secured, 400, f"this server does not answer to the host {host[:100].decode('latin-1')!r}; "
+                                               "set HUGE_PUBLIC_ORIGIN (or HUGE_ALLOWED_HOSTS) to serve it")
         client = scope.get("client")
         if not self.ip_limiter.allow(client[0] if client else "unknown"):
-            return await _reject(send, 429, "too many requests from this address; retry in a minute")
+            return await _reject(secured, 429, "too many requests from this address; retry in a minute")
         if scope["method"] in UNSAFE:
             headers = dict(scope["headers"])
-            origin = headers.get(b"origin", b"").decode("latin-1") or None
-            host = headers.get(b"host", b"").decode("latin-1")
-            own = f"{scope.get('scheme', 'http')}://{host}"
-            if origin is not None and origin != own and origin not in self.allowed_origins:
-                return await _reject(send, 403, f"cross-site request from {origin} refused")
+            origin = headers.get(b"origin") or None
+            if origin is not None and origin not in self.origins \
+                    and origin != (b"https://" if scope.get("scheme") == "https" else b"http://") + host:
+                return await _reject(secured, 403, f"cross-site request from {origin.decode('latin-1')} refused")
             if headers.get(b"sec-fetch-site") == b"cross-site":
-                return await _reject(send, 403, "cross-site request refused")
-        return await self.app(scope, receive, send)
+                return await _reject(secured, 403, "cross-site request refused")
+        return await self.app(scope, receive, secured)
 
 
 class _TooLarge(HTTPException):
@@ -161,19 +198,31 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
     async def service_error(_: Request, exc: services.ServiceError):
         return JSONResponse({"detail": exc.detail}, status_code=exc.status_code)
 
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(_: Request, exc: RequestValidationError):
+        # FastAPI's own 422 body, with ASCII escapes: the errors echo the input, and a lone surrogate
+        # (JSON's "\ud800" is valid) cannot be encoded as UTF-8, which made the 422 a 500
+        body = json.dumps({"detail": jsonable_encoder(exc.errors())}, allow_nan=False, separators=(",", ":"))
+        return Response(body, status_code=422, media_type="application/json")
+
     for module in (queries, annotators, experiments, health, admin, pages, dashboard):  # hot routes first: matched in order
         app.include_router(module.router)
     app.mount("/static", StaticFiles(directory=str(pages.WEBUI / "static")), name="static")
-    # the hot paths innermost of ours: the body limit, per-IP rate limit and CSRF check apply to them too
-    app.front = BodyLimit(Guard(HotPaths(app.fastapi, state=app.state, images=images), ip_limiter=ip_limiter,
-                                allowed_origins=settings.allowed_origins), max_bytes=settings.max_body_bytes)
+    # the hot paths innermost of ours: the Host check, rate limit, CSRF check, security headers and
+    # body limit apply to them too
+    public = [settings.public_origin] if settings.public_origin else []
+    hosts = Hosts([*(urlsplit(origin).hostname or "" for origin in public), *settings.allowed_hosts])
+    app.front = Guard(BodyLimit(HotPaths(app.fastapi, state=app.state, images=images), max_bytes=settings.max_body_bytes),
+                      ip_limiter=ip_limiter, hosts=hosts, origins=[*public, *settings.allowed_origins],
+                      https=settings.cookie_secure)
     return app
 
 
 class App(FastAPI):
-    """FastAPI behind our own layers (``front``: body limit, per-IP rate limit and CSRF check, then
-    the hot paths), which run before FastAPI's own middleware: the label calls skip its
-    per-request layers (telemetry, error pages), about 4% of the server's CPU per label."""
+    """FastAPI behind our own layers (``front``: the Host check, per-IP rate limit, CSRF check and
+    security headers, the body limit, then the hot paths), which run before FastAPI's own
+    middleware: the label calls skip its per-request layers (telemetry, error pages), about 4% of
+    the server's CPU per label."""
 
     front: ASGIApp
 

@@ -20,7 +20,20 @@ from abc import ABC, abstractmethod
 from typing import Any, ClassVar, NamedTuple, cast
 
 from psycopg.types.json import Json
-from sqlalchemy import JSON, Table, bindparam, func, insert, select, text, update
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    Table,
+    and_,
+    bindparam,
+    case,
+    exists,
+    func,
+    insert,
+    select,
+    text,
+    update,
+)
 from sqlalchemy.dialects import sqlite
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -38,6 +51,14 @@ LABELS_DONE = select(func.count()).select_from(_labels).where(_labels.c.annotato
 """An annotator's label count (the progress the lease returns; ``/annotators/me``)."""
 
 
+class Leased(NamedTuple):
+    """What the lease statement returns."""
+
+    done: int  # the annotator's label count
+    lease_expires_at: dt.datetime  # UTC, as the query row now has it
+    answered: bool  # this annotator has labelled the query already (its completion is still on its way)
+
+
 class Answered(NamedTuple):
     """What the answer statement returns: the new label's sequence number and its query's lease."""
 
@@ -52,17 +73,20 @@ class Dialect(ABC):
     name: ClassVar[str]
 
     @abstractmethod
-    async def lease_query(self, row: dict[str, Any], *, touch: bool) -> int:
-        """Write a lease just taken from the broker: the query row (``QUERY_COLUMNS``) on its first
-        serving, else only its lease fields; the annotator's last_seen_at when ``touch``. Returns
-        how many labels the annotator (``row["leased_to"]``) has given."""
+    async def lease_query(self, row: dict[str, Any], *, touch: bool, again: bool) -> Leased:
+        """Write a lease from the broker: the query row (``QUERY_COLUMNS``) on its first serving,
+        else only its lease fields; the annotator's last_seen_at when ``touch``. With ``again`` (the
+        broker returned the annotator's open lease) a row already leased to it with this entry
+        keeps its lease_expires_at: the expiry the first call gave. Returns the annotator's
+        (``row["leased_to"]``) label count, the row's lease expiry, and whether it has answered
+        this query already."""
 
     @abstractmethod
     async def answer_query(self, values: dict[str, Any]) -> Answered | None:
         """Insert the label (``LABEL_COLUMNS``) only if its annotator holds an unexpired lease on
-        its query, committed durably. None when nothing was inserted (no such query, answered
-        before, or no lease: the caller tells which); ``DuplicateRow`` when a racing answer of the
-        same annotator won."""
+        its query and still has a row, committed durably. None when nothing was inserted (no such
+        annotator or query, answered before, or no lease: the caller tells which); ``DuplicateRow``
+        when a racing answer of the same annotator won."""
 
     @abstractmethod
     def relax_commit(self, session: Session) -> None:
@@ -86,23 +110,29 @@ class PostgreSQL(Dialect):
     # label count. A lease lost in a crash only means the query is offered again (the broker holds
     # the lease); a query row lost that way makes its answer a 404 until it is served again (and any
     # later durable commit, such as a label's, flushes the earlier WAL too): so this commit skips
-    # the WAL flush.
+    # the WAL flush. The open lease asked for again keeps its expiry.
     LEASE = f"""
 WITH relaxed AS (SELECT set_config('synchronous_commit', 'off', true) AS setting),
 upsert AS (
     INSERT INTO queries ({", ".join(QUERY_COLUMNS)}) VALUES ({", ".join(f"%({c})s" for c in QUERY_COLUMNS)})
-    ON CONFLICT (id) DO UPDATE SET leased_to = EXCLUDED.leased_to, lease_expires_at = EXCLUDED.lease_expires_at,
-                                   lease_entry_id = EXCLUDED.lease_entry_id
-    RETURNING 1),
+    ON CONFLICT (id) DO UPDATE SET leased_to = EXCLUDED.leased_to, lease_entry_id = EXCLUDED.lease_entry_id,
+        lease_expires_at = CASE WHEN %(again)s AND queries.leased_to = EXCLUDED.leased_to
+                                     AND queries.lease_entry_id = EXCLUDED.lease_entry_id
+                                THEN queries.lease_expires_at ELSE EXCLUDED.lease_expires_at END
+    RETURNING lease_expires_at),
 touch AS (UPDATE annotators SET last_seen_at = %(first_served_at)s WHERE id = %(leased_to)s AND %(touch)s RETURNING 1)
-SELECT (SELECT count(*) FROM labels WHERE annotator_id = %(leased_to)s) AS done, (SELECT setting FROM relaxed)
+SELECT (SELECT count(*) FROM labels WHERE annotator_id = %(leased_to)s) AS done, (SELECT lease_expires_at FROM upsert),
+       EXISTS (SELECT FROM labels WHERE query_id = %(id)s AND annotator_id = %(leased_to)s), (SELECT setting FROM relaxed)
 """
     JSON_COLUMNS = tuple(c for c in QUERY_COLUMNS if isinstance(_queries.c[c].type, JSON))
-    # The answer: inserted only while this annotator holds the lease (a durable commit).
+    # The answer: inserted only while this annotator holds the lease (a durable commit). The
+    # annotator's row is looked up as the foreign key would: a lease taken by an annotator whose row
+    # has since gone (a reset under a running server) takes nothing instead of failing the statement.
     ANSWER = f"""
 WITH lease AS (
     SELECT experiment_id, lease_entry_id FROM queries
-    WHERE id = %(query_id)s AND leased_to = %(annotator_id)s AND lease_expires_at >= %(created_at)s),
+    WHERE id = %(query_id)s AND leased_to = %(annotator_id)s AND lease_expires_at >= %(created_at)s
+      AND EXISTS (SELECT FROM annotators WHERE id = %(annotator_id)s)),
 answer AS (
     INSERT INTO labels ({", ".join(LABEL_COLUMNS)}) SELECT {", ".join(f"%({c})s" for c in LABEL_COLUMNS)} FROM lease
     RETURNING seq)
@@ -113,11 +143,11 @@ SELECT answer.seq, lease.experiment_id, lease.lease_entry_id FROM answer CROSS J
     def __init__(self, direct: DirectStatements):
         self.direct = direct
 
-    async def lease_query(self, row: dict[str, Any], *, touch: bool) -> int:
-        params = {**row, **{c: Json(row[c]) for c in self.JSON_COLUMNS}, "touch": touch}
+    async def lease_query(self, row: dict[str, Any], *, touch: bool, again: bool) -> Leased:
+        params = {**row, **{c: Json(row[c]) for c in self.JSON_COLUMNS}, "touch": touch, "again": again}
         result = await self.direct.one(self.LEASE, params)
         assert result is not None, "the lease statement returns one row"
-        return int(result[0])
+        return Leased(int(result[0]), result[1].astimezone(dt.UTC), bool(result[2]))
 
     async def answer_query(self, values: dict[str, Any]) -> Answered | None:
         found = await self.direct.one(self.ANSWER, values)  # DuplicateRow on the unique (query, annotator)
@@ -134,11 +164,16 @@ SELECT answer.seq, lease.experiment_id, lease.lease_entry_id FROM answer CROSS J
 
 
 def _upsert_renewing_the_lease() -> Any:
-    """INSERT a query row, or on conflict only renew its lease fields."""
+    """INSERT a query row, or on conflict only renew its lease fields (the expiry kept when the
+    annotator's open lease is asked for ``again``); returns the row's lease expiry."""
     stmt = sqlite.insert(_queries)
+    kept = and_(bindparam("again", type_=Boolean), _queries.c.leased_to == stmt.excluded.leased_to,
+                _queries.c.lease_entry_id == stmt.excluded.lease_entry_id)
     return stmt.on_conflict_do_update(
         index_elements=[_queries.c.id],
-        set_={c: stmt.excluded[c] for c in ("leased_to", "lease_expires_at", "lease_entry_id")})
+        set_={"leased_to": stmt.excluded.leased_to, "lease_entry_id": stmt.excluded.lease_entry_id,
+              "lease_expires_at": case((kept, _queries.c.lease_expires_at), else_=stmt.excluded.lease_expires_at)},
+    ).returning(_queries.c.lease_expires_at)
 
 
 class SQLite(Dialect):
@@ -151,12 +186,14 @@ class SQLite(Dialect):
     LEASE_OF = (select(_queries.c.experiment_id, _queries.c.leased_to, _queries.c.lease_expires_at,
                        _queries.c.lease_entry_id).where(_queries.c.id == bindparam("query_id")))
     INSERT_LABEL = insert(_labels).returning(_labels.c.seq)
+    ANSWERED = select(exists().where(_labels.c.query_id == bindparam("b_query"),
+                                     _labels.c.annotator_id == bindparam("b_annotator")))
 
     def __init__(self, db: Db):
         self.db = db
 
-    async def lease_query(self, row: dict[str, Any], *, touch: bool) -> int:
-        return await self.db.run(self._lease, row=row, touch=touch)
+    async def lease_query(self, row: dict[str, Any], *, touch: bool, again: bool) -> Leased:
+        return await self.db.run(self._lease, row=row, touch=touch, again=again)
 
     async def answer_query(self, values: dict[str, Any]) -> Answered | None:
         return await self.db.run(self._answer, values=values)
@@ -171,14 +208,15 @@ class SQLite(Dialect):
         return None  # nothing opened outside the engine, which the app disposes of
 
     @classmethod
-    def _lease(cls, session: Session, *, row: dict[str, Any], touch: bool) -> int:
+    def _lease(cls, session: Session, *, row: dict[str, Any], touch: bool, again: bool) -> Leased:
         connection = session.connection()
-        connection.execute(cls.LEASE, row)
+        expires = connection.execute(cls.LEASE, {**row, "again": again}).scalar_one()
         if touch:
             connection.execute(cls.TOUCH_ANNOTATOR, {"b_id": row["leased_to"], "b_stamp": row["first_served_at"]})
         done = int(connection.execute(LABELS_DONE, {"annotator_id": row["leased_to"]}).scalar() or 0)
+        answered = bool(connection.execute(cls.ANSWERED, {"b_query": row["id"], "b_annotator": row["leased_to"]}).scalar())
         session.commit()
-        return done
+        return Leased(done, utc(expires), answered)
 
     @classmethod
     def _answer(cls, session: Session, *, values: dict[str, Any]) -> Answered | None:
@@ -192,7 +230,9 @@ class SQLite(Dialect):
             session.commit()
         except IntegrityError as exc:
             session.rollback()
-            if "UNIQUE constraint failed" not in str(exc.orig):  # not, say, a foreign key
+            if "FOREIGN KEY constraint failed" in str(exc.orig):  # the annotator's row has gone
+                return None
+            if "UNIQUE constraint failed" not in str(exc.orig):
                 raise
             raise DuplicateRow(str(exc.orig)) from None
         return Answered(seq, lease.experiment_id, lease.lease_entry_id)

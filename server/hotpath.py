@@ -12,8 +12,8 @@ inside the body-limit, rate-limit and CSRF layers, answers those calls directly:
 They call the FastAPI routes' own functions, with the same cookie check, rate limit, body
 model and error bodies (``{"detail": ...}``). Anything unusual goes on to FastAPI unchanged: an
 image not in memory, a body that is not valid JSON for ``LabelCreate`` (FastAPI writes the 422),
-an experiment name that is not a slug, other methods or paths. The OpenAPI schema and every
-other call stay FastAPI's.
+an experiment name that is not a slug, a query id that is not a UUID (the route's 404), other
+methods or paths. The OpenAPI schema and every other call stay FastAPI's.
 """
 
 from __future__ import annotations
@@ -30,13 +30,13 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from server.deps import Server, annotator_of
 from server.images import ImageCache
 from server.routes.queries import answer_query, lease_query
-from server.schemas import LabelCreate
+from server.schemas import QUERY_ID_PATTERN, LabelCreate
 from server.security import ANNOTATOR_COOKIE
 from server.services import ServiceError
 
 NEXT_PATH = re.compile(r"^/api/v1/experiments/([a-z0-9][a-z0-9_-]{0,63})/queries/next$")
-IMAGE_PATH = re.compile(r"^/api/v1/queries/([^/]+)/images/(goal|left|right)\.png$")
-LABEL_PATH = re.compile(r"^/api/v1/queries/([^/]+)/label$")
+IMAGE_PATH = re.compile(rf"^/api/v1/queries/({QUERY_ID_PATTERN})/images/(goal|left|right)\.png$")
+LABEL_PATH = re.compile(rf"^/api/v1/queries/({QUERY_ID_PATTERN})/label$")
 JSON = b"application/json"
 IMAGE_HEADERS = [(b"content-type", b"image/png"), (b"cache-control", b"private, max-age=3600")]
 
@@ -70,7 +70,7 @@ class HotPaths:
         if self.state.signer.annotator_id(cookie) is None:  # FastAPI writes the 401 (its own cookie parsing)
             return await self.app(scope, receive, send)
         try:
-            annotator_id = annotator_of(self.state, cookie)
+            annotator_id = await annotator_of(self.state, cookie)
             leased = await lease_query(experiment, annotator_id, self.server)
         except (HTTPException, ServiceError) as exc:
             return await _error(send, exc)
@@ -92,7 +92,7 @@ class HotPaths:
         except (ValueError, ValidationError):  # FastAPI writes the 401 or 422, from the same body
             return await self.app(scope, _replay(body, receive), send)
         try:
-            annotator_id = annotator_of(self.state, cookie)
+            annotator_id = await annotator_of(self.state, cookie)
             created = await answer_query(query_id, answer, annotator_id, self.server)
         except (HTTPException, ServiceError) as exc:
             return await _error(send, exc)

@@ -10,7 +10,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, NoReturn
 
-from sqlalchemy import func, select, update
+from sqlalchemy import BigInteger, func, literal, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -21,6 +21,7 @@ from server.dialect import LABELS_DONE, Dialect
 from server.images import ImageCache
 from server.models import Annotator, Experiment, Label, Query, new_id, now
 from server.outbox import LabelDelivery, label_event
+from server.schemas import UNKNOWN_ANNOTATOR
 
 
 class ServiceError(Exception):
@@ -29,6 +30,15 @@ class ServiceError(Exception):
     def __init__(self, detail: str):
         super().__init__(detail)
         self.detail = detail
+
+
+class UnknownAnnotator(ServiceError):
+    """A validly signed cookie for an annotator the database lacks (a reset with the same secret)."""
+
+    status_code = 401
+
+    def __init__(self) -> None:
+        super().__init__(UNKNOWN_ANNOTATOR)
 
 
 class NotFound(ServiceError):
@@ -131,7 +141,9 @@ def create_annotator(session: Session, **study_ids: str | None) -> Annotator:
 
 
 def set_demographics(session: Session, *, annotator_id: str, values: dict[str, str | None]) -> None:
-    session.execute(update(Annotator).where(Annotator.id == annotator_id).values(**values))
+    stmt = update(Annotator).where(Annotator.id == annotator_id).values(**values).returning(Annotator.id)
+    if session.scalar(stmt) is None:
+        raise UnknownAnnotator()
     session.commit()
 
 
@@ -154,43 +166,51 @@ async def lease_query(db: Db, dialect: Dialect, broker: Broker, *, experiment: s
     """Lease the next query to this annotator; its states go to SQL when first served. Returns the
     lease and how many labels this annotator has given (for the progress count); None when no
     query is waiting. With ``images`` (and the cache on) the query's PNGs come with the broker's
-    lease (one round trip), for the image requests that follow.
+    lease (one round trip), for the image requests that follow. A second call before answering
+    returns the same query with its remaining lease: the broker's open lease, whose expiry the
+    query row keeps as the first call wrote it.
 
     The experiment (cached after its first use), the broker's lease on the event loop, then the
     dialect's lease statement: the query row on its first serving, the lease fields every time,
-    at most every 30 s the annotator's last_seen_at, and the annotator's label count."""
+    at most every 30 s the annotator's last_seen_at, and the annotator's label count. A query the
+    annotator has answered already (its completion still on its way to the broker: the outbox
+    delivers it after the 201) is completed by the broker's next lease, which brings another."""
     if images is not None and images.max_bytes <= 0:  # the cache is off: no PNGs with the lease
         images = None
     ref = cached_experiment(db.key, experiment)
     if ref is None:
         ref = await db.run(experiment_ref, broker=broker, name=experiment)
-    leased = await broker.lease_query(ref.name, annotator_id, images=images is not None)
-    if leased is None:
-        return None
-    row, lease, seen_at = _lease_row(leased, experiment=ref, annotator_id=annotator_id,
-                                     lease_seconds=broker.lease_seconds, images=images)
-    done = await dialect.lease_query(row, touch=seen_at is not None)
-    if seen_at is not None:
-        _seen[annotator_id] = seen_at
-    return lease, done
+    answered: str | None = None
+    while True:
+        leased = await broker.lease_query(ref.name, annotator_id, images=images is not None, answered=answered)
+        if leased is None:
+            return None
+        row, seen_at = _lease_row(leased, experiment=ref, annotator_id=annotator_id,
+                                  lease_seconds=broker.lease_seconds, images=images)
+        written = await dialect.lease_query(row, touch=seen_at is not None, again=leased.lease_left is not None)
+        if seen_at is not None:
+            _seen[annotator_id] = seen_at
+        if not written.answered or answered is not None:  # (a second one answered: its answer is a 409, as before)
+            return Lease(leased.query.query_id, written.lease_expires_at), written.done
+        answered = leased.entry_id  # completed by the next lease, at most once per call
 
 
 def _lease_row(leased: LeasedQuery, *, experiment: ExperimentRef, annotator_id: str,
-               lease_seconds: float, images: ImageCache | None) -> tuple[dict[str, Any], Lease, float | None]:
-    """The query row of a lease just taken (its PNGs kept in ``images``), the lease, and the
-    moment to remember as this annotator's last_seen_at refresh (None: not due)."""
+               lease_seconds: float, images: ImageCache | None) -> tuple[dict[str, Any], float | None]:
+    """The query row of a lease from the broker (its PNGs kept in ``images``) and the moment to
+    remember as this annotator's last_seen_at refresh (None: not due)."""
     q = leased.query
     if images is not None:
         images.put(q.query_id, leased.images)
     stamp = now()
-    expires = stamp + dt.timedelta(seconds=lease_seconds)
+    expires = stamp + dt.timedelta(seconds=lease_seconds if leased.lease_left is None else leased.lease_left)
     row = {"id": q.query_id, "experiment_id": experiment.id, "left_state": q.left_state, "right_state": q.right_state,
            "goal": q.goal, "oracle_choice": q.oracle_choice.value if q.oracle_choice else None,
            "image_keys": {k: f"{q.query_id}:{k}" for k in ("goal", "left", "right")}, "first_served_at": stamp,
            "leased_to": annotator_id, "lease_expires_at": expires, "lease_entry_id": leased.entry_id}
     monotonic = time.monotonic()
     due = monotonic - _seen.get(annotator_id, -1e9) >= SEEN_EVERY_SECONDS
-    return row, Lease(q.query_id, expires), monotonic if due else None
+    return row, monotonic if due else None
 
 
 async def answer_query(db: Db, dialect: Dialect, delivery: LabelDelivery, *, query_id: str, annotator_id: str,
@@ -200,8 +220,9 @@ async def answer_query(db: Db, dialect: Dialect, delivery: LabelDelivery, *, que
     is retried by the outbox: the rows with published_at NULL).
 
     The dialect's answer statement inserts the label only while this annotator holds an unexpired
-    lease on the query; when it takes nothing, a worker thread finds out why (404, 409 or 410). A
-    second answer racing the first fails on the unique (query, annotator) constraint: 409."""
+    lease on the query and the annotator's row exists; when it takes nothing, a worker thread finds
+    out why (401, 404, 409 or 410). A second answer racing the first fails on the unique (query,
+    annotator) constraint: 409."""
     label = Label(id=new_id(), query_id=query_id, annotator_id=annotator_id, choice=choice.value,
                   response_ms=response_ms, created_at=now())  # not added to any session: the dialect inserts it
     values = {"id": label.id, "query_id": query_id, "annotator_id": annotator_id, "choice": label.choice,
@@ -221,7 +242,10 @@ async def answer_query(db: Db, dialect: Dialect, delivery: LabelDelivery, *, que
 
 
 def _refuse_answer(session: Session, *, query_id: str, annotator_id: str) -> NoReturn:
-    """Why an answer was not taken: no such query (404), answered already (409), or no lease (410)."""
+    """Why an answer was not taken: no such annotator (401), no such query (404), answered already
+    (409), or no lease (410)."""
+    if session.scalar(select(Annotator.id).where(Annotator.id == annotator_id)) is None:
+        raise UnknownAnnotator()
     if session.scalar(select(Query.id).where(Query.id == query_id)) is None:
         raise NotFound(f"no query {query_id!r}")
     if session.scalar(select(Label.id).where(Label.query_id == query_id, Label.annotator_id == annotator_id)):
@@ -230,9 +254,13 @@ def _refuse_answer(session: Session, *, query_id: str, annotator_id: str) -> NoR
 
 
 def labels_after(session: Session, *, experiment: Experiment, after: int, limit: int) -> list[tuple[Label, Query]]:
+    """The labels with seq > after, the cursor bound as a BIGINT: bound with the type of the
+    INTEGER seq column it went out cast ``::INTEGER``, so a cursor past 2**31 - 1 failed the
+    statement (a 500) where it should find nothing."""
     return [(label, query) for label, query in session.execute(
         select(Label, Query).join(Query, Label.query_id == Query.id)
-        .where(Query.experiment_id == experiment.id, Label.seq > after).order_by(Label.seq).limit(limit)
+        .where(Query.experiment_id == experiment.id, Label.seq > literal(after, BigInteger))
+        .order_by(Label.seq).limit(limit)
     )]
 
 

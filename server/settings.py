@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
+import ipaddress
+import json
 from functools import lru_cache
+from typing import Annotated
+from urllib.parse import urlsplit
 
-from pydantic import Field, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 DEFAULT_SECRET = "change-me"  # noqa: S105 - the placeholder the server refuses outside development
 DEFAULT_ADMIN_TOKEN = "change-me-admin"  # noqa: S105
+
+Names = Annotated[list[str], NoDecode]
+"""A list setting written ``a,b`` (or as a JSON list) in the environment."""
 
 
 class Settings(BaseSettings):
@@ -37,8 +44,19 @@ class Settings(BaseSettings):
     """How often each server process publishes labels whose first publish failed."""
     cookie_secure: bool = False
     """Mark cookies Secure (set when served over HTTPS)."""
-    allowed_origins: list[str] = []
-    """Extra origins allowed on unsafe methods besides the server's own (CSRF check)."""
+    public_origin: str | None = None
+    """The origin people reach the server at, e.g. https://crowd.example.org behind a TLS reverse
+    proxy: the CSRF check accepts it, and the server answers to its host name."""
+    allowed_origins: Names = []
+    """Extra origins allowed on unsafe methods besides the server's own and the public one (CSRF check)."""
+    allowed_hosts: Names = []
+    """Extra host names the server answers to besides loopback, IP addresses and the public
+    origin's (e.g. ``server``, the name the trainer uses inside docker compose); any other Host is
+    refused, so a DNS-rebinding page cannot reach a server on this machine or network."""
+    forwarded_allow_ips: Names = []
+    """Peers (IP addresses or networks; ``*`` for all) whose X-Forwarded-For and X-Forwarded-Proto
+    are believed: the reverse proxy's address. None by default, so a client cannot choose the
+    address its rate limit counts."""
     run_dir: str | None = None
     """A trainer's run folder (embedded mode): the dashboard shows its curves.png and heatmap.png."""
     labels_target: int = 30
@@ -52,6 +70,43 @@ class Settings(BaseSettings):
     calls (opened at startup). SQL round trips on one machine are short, so a few threads keep
     the CPU busy; many more only fight over the GIL. Mind PostgreSQL's max_connections (100 by
     default): a server process may hold up to 2 x this + 1."""
+
+    @field_validator("allowed_origins", "allowed_hosts", "forwarded_allow_ips", mode="before")
+    @classmethod
+    def _split_names(cls, value: object) -> object:
+        if isinstance(value, str):
+            value = json.loads(value) if value.lstrip().startswith("[") else value.split(",")
+        return [name.strip() for name in value if name.strip()] if isinstance(value, list) else value
+
+    @field_validator("public_origin")
+    @classmethod
+    def _check_public_origin(cls, value: str | None) -> str | None:
+        if not value:
+            return None
+        parts = urlsplit(value.strip().lower())
+        try:
+            port = parts.port
+        except ValueError:
+            port = -1
+        if parts.scheme not in ("http", "https") or not parts.hostname or parts.path not in ("", "/") \
+                or parts.query or parts.fragment or parts.username or port == -1:
+            raise ValueError(f"HUGE_PUBLIC_ORIGIN must be scheme://host[:port] (e.g. https://crowd.example.org), "
+                             f"got {value!r}")
+        host = f"[{parts.hostname}]" if ":" in parts.hostname else parts.hostname
+        default_port = {"http": 80, "https": 443}[parts.scheme]
+        return f"{parts.scheme}://{host}" if port in (None, default_port) else f"{parts.scheme}://{host}:{port}"
+
+    @field_validator("forwarded_allow_ips")
+    @classmethod
+    def _check_forwarded_allow_ips(cls, value: list[str]) -> list[str]:
+        for peer in value:
+            try:
+                if peer != "*":
+                    ipaddress.ip_network(peer, strict=False)
+            except ValueError:
+                raise ValueError(f"HUGE_FORWARDED_ALLOW_IPS takes IP addresses or networks (or *), got {peer!r}; "
+                                 "give the reverse proxy's address, e.g. 10.0.0.5 or 172.16.0.0/12") from None
+        return value
 
     @model_validator(mode="after")
     def _refuse_default_secrets(self) -> Settings:

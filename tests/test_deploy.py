@@ -79,7 +79,7 @@ from server.settings import Settings
 import huge.crowd, huge.cli, contract.broker
 url = 'sqlite:///{tmp_path / "t.db"}'
 db.upgrade(url)
-app = create_app(Settings(_env_file=None, env='development', database_url=url))
+app = create_app(Settings(_env_file=None, env='development', database_url=url, allowed_hosts=['testserver']))
 from fastapi.testclient import TestClient
 with TestClient(app) as client:
     assert client.get('/readyz').status_code == 200
@@ -88,3 +88,12 @@ print('ok')
 """
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert done.returncode == 0 and done.stdout.strip().endswith("ok"), done.stderr[-2000:]
+
+
+def test_compose_passes_the_reverse_proxy_settings_to_the_server(compose):
+    """Behind a TLS proxy the server needs the public origin and the proxy's address from .env; the
+    trainer reaches it by its service name."""
+    server = compose["services"]["server"]["environment"]
+    for name in ("HUGE_PUBLIC_ORIGIN", "HUGE_FORWARDED_ALLOW_IPS", "HUGE_ALLOWED_ORIGINS"):
+        assert name in server and f"{name}=" in (ROOT / ".env.example").read_text(), name
+    assert server["HUGE_ALLOWED_HOSTS"] == "server"

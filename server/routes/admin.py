@@ -14,8 +14,9 @@ from sqlalchemy.orm import Session
 from contract.broker import Broker
 from contract.wire import Choice
 from server import services, stats
-from server.deps import AdminDep, ServerDep
+from server.deps import AdminDep, QueryIdDep, ServerDep
 from server.models import Query
+from server.routes.queries import Slug
 from server.schemas import AdminQueryPublic, ErrorPublic
 
 router = APIRouter(prefix="/api/v1/admin", tags=["admin"])
@@ -23,7 +24,7 @@ router = APIRouter(prefix="/api/v1/admin", tags=["admin"])
 
 @router.get("/queries/{query_id}", response_model=AdminQueryPublic,
             responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 404: {"model": ErrorPublic}})
-async def admin_query(query_id: str, _: AdminDep, server: ServerDep) -> AdminQueryPublic:
+async def admin_query(_: AdminDep, query_id: QueryIdDep, server: ServerDep) -> AdminQueryPublic:
     """A served query's states and goal (and the oracle's answer when the trainer supplied one)."""
     return await server.db.run(_admin_query, query_id=query_id)
 
@@ -56,7 +57,7 @@ EXPORT_COLUMNS = ["label_id", "query_id", "annotator_id", "choice", "response_ms
 @router.get("/experiments/{experiment}/labels.{fmt}", response_class=Response,
             responses={200: {"content": {"text/csv": {}, "application/x-ndjson": {}}},
                        401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 404: {"model": ErrorPublic}})
-async def export_labels(experiment: str, fmt: str, _: AdminDep, server: ServerDep) -> Response:
+async def export_labels(experiment: Slug, fmt: str, _: AdminDep, server: ServerDep) -> Response:
     """Every label of an experiment with its query's states, as CSV or JSONL."""
     if fmt not in ("csv", "jsonl"):
         raise HTTPException(404, "export formats are labels.csv and labels.jsonl")

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request, Response
 
 from server import services
-from server.deps import AnnotatorDep, ServerDep
+from server.deps import AnnotatorDep, ServerDep, remember_annotator
 from server.schemas import (
     AnnotatorCreate,
     AnnotatorMe,
@@ -19,12 +19,12 @@ router = APIRouter(prefix="/api/v1/annotators", tags=["annotators"])
 
 
 @router.post("", status_code=201, response_model=AnnotatorPublic,
-             responses={403: {"model": ErrorPublic}, 413: {"model": ErrorPublic}, 422: {"model": ErrorPublic},
-                        429: {"model": ErrorPublic}})
+             responses={403: {"model": ErrorPublic}, 413: {"model": ErrorPublic}, 429: {"model": ErrorPublic}})
 async def start_session(request: Request, response: Response, server: ServerDep,
                         body: AnnotatorCreate | None = None) -> AnnotatorPublic:
     """Start an anonymous session: a random annotator id in a signed, HttpOnly, SameSite cookie."""
     annotator = await server.db.run(services.create_annotator, **(body or AnnotatorCreate()).model_dump())
+    remember_annotator(server.db, annotator.id)
     response.set_cookie(ANNOTATOR_COOKIE, request.app.state.signer.annotator_cookie(annotator.id),
                         max_age=COOKIE_MAX_AGE, httponly=True, samesite="lax", secure=server.settings.cookie_secure)
     return AnnotatorPublic(annotator_id=annotator.id)
@@ -39,8 +39,8 @@ async def me(request: Request, annotator_id: AnnotatorDep, server: ServerDep) ->
     return AnnotatorMe(annotator_id=annotator_id, done=done, target=settings.labels_target, completion_code=code)
 
 
-@router.put("/me/demographics", responses={401: {"model": ErrorPublic}, 422: {"model": ErrorPublic}})
+@router.put("/me/demographics", responses={401: {"model": ErrorPublic}})
 async def put_demographics(body: DemographicsUpdate, annotator_id: AnnotatorDep, server: ServerDep) -> dict[str, str]:
-    """Store the demographics form (all fields optional)."""
+    """Store the demographics form (all fields optional; a value outside the form's options is stored as "Other")."""
     await server.db.run(services.set_demographics, annotator_id=annotator_id, values=body.model_dump())
     return {"status": "ok"}

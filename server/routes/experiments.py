@@ -14,6 +14,7 @@ from server.deps import ServerDep, TrainerDep
 from server.models import utc
 from server.routes.queries import Slug
 from server.schemas import (
+    BIGINT_MAX,
     ErrorPublic,
     ExperimentPublic,
     ExperimentsPublic,
@@ -39,7 +40,7 @@ def _experiments(session: Session, broker: Broker) -> ExperimentsPublic:
 @router.get("/{experiment}/labels", response_model=LabelsPublic,
             responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 404: {"model": ErrorPublic}})
 async def backfill_labels(experiment: Slug, _: TrainerDep, server: ServerDep,
-                          after: Annotated[int, Query(ge=0)] = 0,
+                          after: Annotated[int, Query(ge=0, le=BIGINT_MAX)] = 0,
                           limit: Annotated[int, Query(ge=1, le=5000)] = 1000) -> LabelsPublic:
     """Labels with sequence number > after, oldest first, each with its query's states and goal:
     the trainer's backfill after a restart or a broker outage (admin or trainer token)."""

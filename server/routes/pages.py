@@ -11,27 +11,16 @@ from fastapi.templating import Jinja2Templates
 from server import services
 from server.deps import ServerDep
 from server.routes.queries import Slug
+from server.schemas import DEMOGRAPHIC_OPTIONS
 
 WEBUI = Path(__file__).resolve().parents[2] / "webui"
 templates = Jinja2Templates(directory=str(WEBUI / "templates"))
 router = APIRouter(tags=["pages"], include_in_schema=True)
 
-PREFER_NOT = "Prefer not to say"
-COUNTRIES = ["Argentina", "Australia", "Brazil", "Canada", "China", "Colombia", "Egypt", "France", "Germany",
-             "India", "Indonesia", "Iran", "Italy", "Japan", "Kenya", "Mexico", "Netherlands", "Nigeria",
-             "Pakistan", "Philippines", "Poland", "Portugal", "Russia", "South Africa", "South Korea", "Spain",
-             "Sweden", "Switzerland", "Turkey", "Ukraine", "United Kingdom", "United States", "Venezuela",
-             "Vietnam", "Other"]
-DEMOGRAPHIC_FIELDS = [
-    ("country", "Country of residence", [*COUNTRIES, PREFER_NOT]),
-    ("nationality", "Nationality", [*COUNTRIES, PREFER_NOT]),
-    ("gender", "Gender", ["Woman", "Man", "Non-binary", "Other", PREFER_NOT]),
-    ("age_group", "Age group", ["18-24", "25-34", "35-44", "45-54", "55-64", "65 or older", PREFER_NOT]),
-    ("education", "Highest education", ["Primary school", "High school", "Bachelor's degree", "Master's degree",
-                                         "Doctorate", "Other", PREFER_NOT]),
-    ("ethnicity", "Ethnicity", ["Asian", "Black", "Hispanic or Latino", "Middle Eastern or North African",
-                                "White", "Mixed", "Other", PREFER_NOT]),
-]
+DEMOGRAPHIC_LABELS = {"country": "Country of residence", "nationality": "Nationality", "gender": "Gender",
+                      "age_group": "Age group", "education": "Highest education", "ethnicity": "Ethnicity"}
+# the form's options are the API's (server.schemas.DEMOGRAPHIC_OPTIONS): what it sends is what is stored
+DEMOGRAPHIC_FIELDS = [(field, label, DEMOGRAPHIC_OPTIONS[field]) for field, label in DEMOGRAPHIC_LABELS.items()]
 
 
 @router.get("/", response_class=HTMLResponse)

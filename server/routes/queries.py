@@ -8,7 +8,7 @@ from fastapi import APIRouter, HTTPException, Path, Response
 
 from contract.keys import ImageKind
 from server import services
-from server.deps import AnnotatorDep, ServerDep
+from server.deps import AnnotatorDep, QueryIdDep, ServerDep, forget_annotator
 from server.schemas import ErrorPublic, LabelCreate, LabelCreated, Progress, QueryPublic
 
 router = APIRouter(prefix="/api/v1", tags=["queries"])
@@ -19,7 +19,8 @@ Slug = Annotated[str, Path(pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$")]
             responses={204: {"description": "no query is waiting"}, 401: {"model": ErrorPublic},
                        404: {"model": ErrorPublic}, 429: {"model": ErrorPublic}})
 async def lease_query(experiment: Slug, annotator_id: AnnotatorDep, server: ServerDep) -> QueryPublic | Response:
-    """Lease the next query for 30 s (HUGE_LEASE_SECONDS); 204 when none is waiting."""
+    """Lease the next query for 30 s (HUGE_LEASE_SECONDS); 204 when none is waiting. A second call
+    before answering returns the same query with its remaining lease (the same lease_expires_at)."""
     # server.hotpath calls this function too (the same answers without FastAPI's routing)
     leased = await services.lease_query(server.db, server.dialect, server.broker, experiment=experiment,
                                         annotator_id=annotator_id, images=server.images)
@@ -34,7 +35,7 @@ async def lease_query(experiment: Slug, annotator_id: AnnotatorDep, server: Serv
 
 @router.get("/queries/{query_id}/images/{which}.png", response_class=Response,
             responses={200: {"content": {"image/png": {}}}, 404: {"model": ErrorPublic}})
-async def query_image(query_id: str, which: ImageKind, server: ServerDep) -> Response:
+async def query_image(query_id: QueryIdDep, which: ImageKind, server: ServerDep) -> Response:
     """A query's goal, left or right image. (Images of recently leased queries are answered from
     memory before this route: server.images.ImageCache, server.hotpath.)"""
     png = await server.broker.image(query_id, which)
@@ -46,11 +47,16 @@ async def query_image(query_id: str, which: ImageKind, server: ServerDep) -> Res
 @router.post("/queries/{query_id}/label", status_code=201, response_model=LabelCreated,
              responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 404: {"model": ErrorPublic},
                         409: {"model": ErrorPublic}, 410: {"model": ErrorPublic}, 413: {"model": ErrorPublic},
-                        422: {"model": ErrorPublic}, 429: {"model": ErrorPublic}})
-async def answer_query(query_id: str, body: LabelCreate, annotator_id: AnnotatorDep,
+                        429: {"model": ErrorPublic}})
+async def answer_query(query_id: QueryIdDep, body: LabelCreate, annotator_id: AnnotatorDep,
                        server: ServerDep) -> LabelCreated:
     """Answer left / right / unknown. Stored in SQL before the 201, published to the trainer after."""
     # server.hotpath calls this function too (the same answers without FastAPI's routing)
-    label = await services.answer_query(server.db, server.dialect, server.outbox.delivery, query_id=query_id,
-                                        annotator_id=annotator_id, choice=body.choice, response_ms=body.response_ms)
+    try:
+        label = await services.answer_query(server.db, server.dialect, server.outbox.delivery, query_id=query_id,
+                                            annotator_id=annotator_id, choice=body.choice,
+                                            response_ms=body.response_ms)
+    except services.UnknownAnnotator:  # its row went after this process first saw it: look it up again
+        forget_annotator(server.db, annotator_id)
+        raise
     return LabelCreated(label_id=label.id)

@@ -6,7 +6,7 @@ Screenshots of every screen are kept in test-artifacts/browser/ (look at them).
 from pathlib import Path
 
 import pytest
-from sqlalchemy import select
+from sqlalchemy import select, update
 
 from server.models import Annotator, Label
 from trainer.queries import seed_queries
@@ -16,6 +16,8 @@ CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 VIEWPORTS = {"phone": {"width": 360, "height": 740}, "desktop": {"width": 1280, "height": 800}}
+# wait_for_function takes functions ("() => ..."): Playwright evaluates a bare expression again on
+# every poll, which the pages' Content-Security-Policy (no 'unsafe-eval') refuses
 
 
 @pytest.fixture(scope="module")
@@ -51,23 +53,23 @@ def test_an_annotator_labels_three_pairs_by_click_and_three_by_keyboard(service,
         shot("2-demographics")
         page.get_by_role("button", name="Continue").click()
         page.locator("#screen-label").wait_for(state="visible")
-        page.wait_for_function("document.getElementById('img-left').complete")
+        page.wait_for_function("() => document.getElementById('img-left').complete")
         shot("3-pair")
         ready = "#app[data-state=ready]"
         for i, choice in enumerate(["left", "right", "unknown"]):  # three answers by click
             page.locator(ready).wait_for()
             page.locator(f"button.answer.{choice}").click()
-            page.wait_for_function(f"document.getElementById('progress').textContent.startsWith('{i + 1} /')")
+            page.wait_for_function(f"() => document.getElementById('progress').textContent.startsWith('{i + 1} /')")
         for i, key in enumerate(["ArrowLeft", "ArrowDown", "ArrowRight"]):  # and three by keyboard
             page.locator(ready).wait_for()
             page.keyboard.press(key)
-            page.wait_for_function(f"document.getElementById('progress').textContent.startsWith('{i + 4} /')")
+            page.wait_for_function(f"() => document.getElementById('progress').textContent.startsWith('{i + 4} /')")
         shot("4-after-six")
         # two queries left; answer them and the page says nothing is waiting
         for i in range(2):
             page.locator(ready).wait_for()
             page.keyboard.press("ArrowLeft")
-            page.wait_for_function(f"document.getElementById('progress').textContent.startsWith('{i + 7} /')")
+            page.wait_for_function(f"() => document.getElementById('progress').textContent.startsWith('{i + 7} /')")
         page.locator("#screen-wait").wait_for(state="visible")
         shot("5-waiting")
         page.close()
@@ -91,6 +93,11 @@ def test_the_admin_page_shows_labels_and_escapes_what_annotators_typed(service, 
     annotator = service.new_annotator()
     attack = "<script>alert(1)</script>"
     assert annotator.put("/api/v1/annotators/me/demographics", json={"country": attack, "gender": "Woman"}).status_code == 200
+    # the API now stores a value outside the form's options as "Other": put it in the row as an
+    # older server would have stored it
+    with service.app.state.sessions() as session:
+        session.execute(update(Annotator).values(country=attack))
+        session.commit()
     for choice in ("left", "right", "unknown"):
         body = annotator.get("/api/v1/experiments/rooms/queries/next").json()
         annotator.post(f"/api/v1/queries/{body['query_id']}/label", json={"choice": choice, "response_ms": 900})
@@ -101,7 +108,7 @@ def test_the_admin_page_shows_labels_and_escapes_what_annotators_typed(service, 
         page.goto(f"{live.url}/admin")
         page.fill("input[name=token]", service.settings.admin_token)
         page.get_by_role("button", name="Log in").click()
-        page.wait_for_function("document.getElementById('labels-total').textContent === '3'")
+        page.wait_for_function("() => document.getElementById('labels-total').textContent === '3'")
         page.get_by_text(attack).wait_for()
         page.screenshot(path=str(ARTIFACTS / "desktop-6-admin.png"), full_page=True)
         assert dialogs == [], "a script from the demographics ran"
@@ -125,12 +132,12 @@ def test_robot_env_queries_show_on_the_labelling_page(service, browser, env_name
         page.locator("#demographics-skip").click()
         page.locator("#screen-label").wait_for(state="visible")
         for which in ("goal", "left", "right"):
-            page.wait_for_function(f"document.getElementById('img-{which}').complete "
+            page.wait_for_function(f"() => document.getElementById('img-{which}').complete "
                                    f"&& document.getElementById('img-{which}').naturalWidth >= 128")
         page.screenshot(path=str(ARTIFACTS / f"query-{env_name}.png"), full_page=True)
         page.locator("#app[data-state=ready]").wait_for()
         page.keyboard.press("ArrowLeft")
-        page.wait_for_function("document.getElementById('progress').textContent.startsWith('1 /')")
+        page.wait_for_function("() => document.getElementById('progress').textContent.startsWith('1 /')")
         page.close()
     with service.app.state.sessions() as session:
         assert list(session.scalars(select(Label.choice))) == ["left"]

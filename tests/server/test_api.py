@@ -1,6 +1,7 @@
 """The HTTP contract of DESIGN.md section 6 against the real PostgreSQL and Redis."""
 
 import asyncio
+import datetime as dt
 import time
 
 import anyio
@@ -145,6 +146,40 @@ def test_answering_after_the_lease_is_gone(service):
     other = service.new_annotator()
     assert other.get("/api/v1/experiments/exp-a/queries/next").json()["query_id"] == q.query_id
     assert other.post(f"/api/v1/queries/{q.query_id}/label", json={"choice": "left"}).status_code == 201
+
+
+def test_asking_again_before_answering_gives_the_same_query_and_lease(service, monkeypatch):
+    """One open lease per annotator: a second `next` before answering returns the same query with
+    the same lease_expires_at (not now + the lease); after the answer the next query comes, even
+    while the answer's completion is still on its way to the broker."""
+    first_q, second_q, _ = service.seed(n=3)
+    annotator = service.new_annotator()
+    url = "/api/v1/experiments/exp-a/queries/next"
+    first = annotator.get(url).json()
+    time.sleep(0.3)
+    again = annotator.get(url)
+    assert again.status_code == 200 and again.json()["query_id"] == first["query_id"] == first_q.query_id
+    assert again.json()["lease_expires_at"] == first["lease_expires_at"]
+    held = []  # the outbox is slow: the answer's delivery (completing the query in the broker) waits
+    monkeypatch.setattr(service.app.state.server.outbox.delivery, "put", lambda _seq, delivery: held.append(delivery))
+    assert annotator.post(f"/api/v1/queries/{first_q.query_id}/label", json={"choice": "left"}).status_code == 201
+    assert len(held) == 1
+    after = annotator.get(url).json()
+    assert after["query_id"] == second_q.query_id
+    expires = dt.datetime.fromisoformat(after["lease_expires_at"])
+    assert expires > dt.datetime.fromisoformat(first["lease_expires_at"])
+    assert service.broker.queue_depth("exp-a") == 2, "that lease completed the answered query"
+
+
+def test_asking_again_does_not_extend_the_lease(service):
+    (q,) = service.seed()
+    annotator = service.new_annotator()
+    url = "/api/v1/experiments/exp-a/queries/next"
+    assert annotator.get(url).json()["query_id"] == q.query_id
+    time.sleep(0.6)
+    assert annotator.get(url).json()["query_id"] == q.query_id
+    time.sleep(0.6)  # past the first call's lease (1 s), not past one the second call would have given
+    assert annotator.post(f"/api/v1/queries/{q.query_id}/label", json={"choice": "left"}).status_code == 410
 
 
 def test_unsafe_requests_from_another_origin_are_refused(service):
@@ -376,9 +411,12 @@ def test_leasing_and_answering_are_one_self_committing_statement_each(service, m
     through the session."""
     from sqlalchemy import event
 
-    service.seed(n=2)
+    service.seed(n=0)
     annotator = service.new_annotator()
-    annotator.get("/api/v1/experiments/exp-a/queries/next")  # the first looks up the experiment (then cached)
+    # the first looks up the experiment (then cached); nothing to lease yet (asked again before
+    # answering, a lease would only come back)
+    assert annotator.get("/api/v1/experiments/exp-a/queries/next").status_code == 204
+    service.seed()
     engine = service.app.state.sessions.kw["bind"]
     direct = service.app.state.server.dialect.direct
     through_session, direct_calls = [], []

@@ -1,6 +1,7 @@
 """One contract, two brokers: the Redis broker (real Redis) and the in-process one behave the same."""
 
 import asyncio
+import itertools
 import socket
 import threading
 import time
@@ -8,6 +9,7 @@ import uuid
 
 import pytest
 
+from contract import keys
 from contract.broker import Broker, Delivery, InProcessBroker, RedisBroker
 from contract.wire import Choice, LabelPublic, QueryCreate
 from tests.utils.services import REDIS_URL, delete_prefix, fresh_prefix, redis_or_fail
@@ -65,6 +67,17 @@ def lease(broker: Broker, experiment: str, consumer: str, **kwargs):
     return run(broker, broker.lease_query(experiment, consumer, **kwargs))
 
 
+def lease_each(broker: Broker, experiment: str, consumers: list[str]) -> list:
+    """One lease per consumer in turn, on one event loop: many leases well within one lease's time."""
+    async def each():
+        return [await broker.lease_query(experiment, consumer) for consumer in consumers]
+
+    return run(broker, each())
+
+
+PNGS = {"goal": b"\x89PNG goal", "left": b"\x89PNG left", "right": b"\x89PNG right"}
+
+
 def test_queries_are_leased_in_order_and_completed(make_broker):
     broker = make_broker()
     qs = [query(n=i) for i in range(3)]
@@ -112,8 +125,10 @@ def test_concurrent_consumers_never_share_a_lease(make_broker):
 
     def worker(name):
         async def drain():  # each thread leases on an event loop of its own, as a server process does
-            try:
-                while (lq := await broker.lease_query("exp-a", name)) is not None:
+            try:  # a consumer per lease: one consumer asking again would get its open lease back
+                for n in itertools.count():
+                    if (lq := await broker.lease_query("exp-a", f"{name}-{n}")) is None:
+                        break
                     with lock:
                         got.append(lq.query.query_id)
             finally:
@@ -177,6 +192,85 @@ def test_a_lease_brings_the_query_images_when_asked(make_broker):
         broker.complete_query("exp-a", leased.entry_id)
     again = asyncio.run(broker.lease_query("exp-a", "e", images=True))
     assert again is not None and again.query == qs[3] and dict(again.images) == pngs
+
+
+def test_lapsed_leases_are_found_wherever_they_sit_among_the_pending(make_broker):
+    """Issue 23: with 30 queries, 25 leases lapsed and 12 of those leased again, newcomers got 204
+    while most of the pool was free (the lease script looked at the first 10 pending entries
+    only). Every query free or lapsed goes to a newcomer, each to one."""
+    broker = make_broker(lease_seconds=1.0)  # the 32 leases after the lapse run well within one
+    qs = [query(n=i) for i in range(30)]
+    for q in qs:
+        broker.publish_query(q, {})
+    assert all(lease_each(broker, "exp-a", [f"gone-{i}" for i in range(25)]))
+    time.sleep(1.2)  # the 25 leases lapse
+    again = lease_each(broker, "exp-a", [f"other-{i}" for i in range(12)])
+    newcomers = lease_each(broker, "exp-a", [f"new-{i}" for i in range(20)])
+    free = 30 - 12  # 5 never leased and 13 lapsed
+    assert all(again) and all(newcomers[:free]) and newcomers[free:] == [None] * (20 - free)
+    handed = [leased.query.query_id for leased in again + newcomers[:free]]
+    assert sorted(handed) == sorted(q.query_id for q in qs)
+
+
+def test_a_query_whose_images_expired_leaves_the_pool_for_the_next_one(make_broker):
+    """A query is shown with its images: one whose PNGs expired (their TTL), lapsed or never
+    delivered, is not leased but dropped, and the same call leases the next live one."""
+    broker = make_broker(image_ttl_seconds=1)
+    lapsed, waiting = query(n=0), query(n=1)
+    broker.publish_query(lapsed, PNGS)
+    broker.publish_query(waiting, PNGS)
+    assert lease(broker, "exp-a", "gone").query == lapsed
+    time.sleep(1.2)  # its lease (0.4 s) lapsed, and both queries' images expired
+    live, bare = query(n=2), query(n=3)
+    broker.publish_query(live, PNGS)
+    broker.publish_query(bare, {})  # published without images: it has none to lose
+    got = lease(broker, "exp-a", "a", images=True)
+    assert got is not None and got.query == live and dict(got.images) == PNGS
+    assert broker.queue_depth("exp-a") == 2, "the two dead queries left the pool"
+    assert lease(broker, "exp-a", "b").query == bare
+    assert lease(broker, "exp-a", "c") is None
+
+
+def test_a_query_whose_image_keys_are_gone_is_skipped_when_leased_without_images():
+    """The same check when the PNGs do not come with the lease (the server's cache off): one key
+    gone is enough, and an open lease whose images went is dropped, not offered again."""
+    client = redis_or_fail()
+    prefix = fresh_prefix()
+    broker = RedisBroker(REDIS_URL, prefix=prefix, lease_seconds=LEASE)
+    try:
+        dead, live = query(n=0), query(n=1)
+        broker.publish_query(dead, PNGS)
+        broker.publish_query(live, PNGS)
+        client.delete(keys.image_key(prefix, dead.query_id, "left"))
+        got = lease(broker, "exp-a", "a")
+        assert got is not None and got.query == live and broker.queue_depth("exp-a") == 1
+        client.delete(*[keys.image_key(prefix, live.query_id, which) for which in PNGS])
+        assert lease(broker, "exp-a", "a") is None and broker.queue_depth("exp-a") == 0
+    finally:
+        delete_prefix(client, prefix)
+
+
+def test_one_open_lease_per_consumer(make_broker):
+    """A consumer asking again before it answers gets the same entry and what is left of its lease,
+    not extended; once that lapsed the query is anyone's. ``answered`` completes an entry first."""
+    broker = make_broker(lease_seconds=1.0)
+    qs = [query(n=i) for i in range(3)]
+    for q in qs:
+        broker.publish_query(q, PNGS)
+    first = lease(broker, "exp-a", "a", images=True)
+    assert first is not None and first.query == qs[0] and first.lease_left is None
+    time.sleep(0.7)
+    again = lease(broker, "exp-a", "a", images=True)
+    assert again is not None and again.entry_id == first.entry_id and again.query == qs[0]
+    assert dict(again.images) == PNGS and 0 < again.lease_left <= 0.31, again.lease_left
+    assert lease(broker, "exp-a", "b").query == qs[1]  # b's lease runs 0.5 s past the next steps
+    time.sleep(0.5)  # past the first lease's end (had the second call extended it, not yet)
+    taken = lease(broker, "exp-a", "c")
+    assert taken is not None and taken.query == qs[0] and taken.lease_left is None
+    assert lease(broker, "exp-a", "a").query == qs[2], "a's open lease went with its lapse"
+    # c answered, and the completion has not reached the broker yet: completed first, nothing else is free
+    assert lease(broker, "exp-a", "c", answered=taken.entry_id) is None
+    assert broker.queue_depth("exp-a") == 2
 
 
 def test_a_lease_recreates_a_lost_consumer_group():

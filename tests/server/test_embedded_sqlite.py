@@ -16,7 +16,8 @@ BASE = "http://testserver"
 def test_a_labelling_round_trip_on_sqlite(tmp_path):
     url = f"sqlite:///{tmp_path / 'embedded.db'}"
     db.upgrade(url)
-    app = create_app(Settings(_env_file=None, env="development", database_url=url, lease_seconds=1.0))
+    app = create_app(Settings(_env_file=None, env="development", database_url=url, lease_seconds=1.0,
+                              allowed_hosts=["testserver"]))
     broker = app.state.broker
     with TestClient(app, base_url=BASE) as client:
         with app.state.sessions() as session:
@@ -43,3 +44,24 @@ def test_a_labelling_round_trip_on_sqlite(tmp_path):
             time.sleep(0.05)
         assert [e.label.query_id for e in events] == [first["query_id"]]
         assert broker.queue_depth("exp-e") == 1  # the answered query left the pool; the other is back in it
+
+
+def test_asking_again_before_answering_gives_the_same_query_and_lease_on_sqlite(tmp_path):
+    url = f"sqlite:///{tmp_path / 'embedded.db'}"
+    db.upgrade(url)
+    app = create_app(Settings(_env_file=None, env="development", database_url=url, lease_seconds=1.0,
+                              allowed_hosts=["testserver"]))
+    with TestClient(app, base_url=BASE) as client:
+        with app.state.sessions() as session:
+            services.ensure_experiment(session, name="exp-e", env="four_rooms")
+        q = QueryCreate(query_id=str(uuid.uuid4()), experiment="exp-e", left_state=[0.1, 0.2],
+                        right_state=[0.3, 0.4], goal=[0.8, 0.7], oracle_choice=Choice.LEFT)
+        app.state.broker.publish_query(q, {"goal": b"\x89PNG-g", "left": b"\x89PNG-l", "right": b"\x89PNG-r"})
+        assert client.post("/api/v1/annotators").status_code == 201
+        first = client.get("/api/v1/experiments/exp-e/queries/next").json()
+        time.sleep(0.3)
+        again = client.get("/api/v1/experiments/exp-e/queries/next").json()
+        assert again["query_id"] == first["query_id"] == q.query_id
+        assert again["lease_expires_at"] == first["lease_expires_at"]
+        time.sleep(0.8)  # past the first call's lease, not past one the second call would have given
+        assert client.post(f"/api/v1/queries/{q.query_id}/label", json={"choice": "left"}).status_code == 410

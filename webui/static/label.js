@@ -22,13 +22,38 @@
   function progress() { $("progress").textContent = `${Math.min(done, target)} / ${target} answered`; }
   const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
 
-  async function request(method, path, body) {
+  function send(method, path, body) {
     const options = { method, headers: {}, credentials: "same-origin" };
     if (body !== undefined) {
       options.headers["Content-Type"] = "application/json";
       options.body = JSON.stringify(body);
     }
     return fetch(api(path), options);
+  }
+
+  // A new session (a new cookie), with the study ids Prolific put in the page's URL.
+  function startSession() {
+    const params = new URLSearchParams(location.search);
+    const ids = {};
+    for (const [key, name] of [["prolific_pid", "PROLIFIC_PID"], ["study_id", "STUDY_ID"], ["session_id", "SESSION_ID"]]) {
+      if (params.get(name)) ids[key] = params.get(name).slice(0, 64);
+    }
+    return send("POST", "/annotators", ids);
+  }
+
+  // Every call: a 401 (no session yet, or one the server no longer knows, as after a database
+  // reset) starts a new session and makes the call once more; a second 401 goes to the caller.
+  async function request(method, path, body) {
+    const response = await send(method, path, body);
+    if (response.status !== 401) return response;
+    const started = await startSession();
+    if (!started.ok) return response;
+    return send(method, path, body);
+  }
+
+  function sessionLost() {
+    clearTimeout(leaseTimer);
+    status("Could not start a session with the server; please reload the page.");
   }
 
   // Retries network failures with backoff; HTTP answers (even errors) are returned to the caller.
@@ -43,16 +68,10 @@
     }
   }
 
-  async function ensureSession() {
+  async function ensureSession() {  // this cookie's session, or a new one (request() starts it on a 401)
     const me = await withRetry(() => request("GET", "/annotators/me"));
-    if (me.ok) return me.json();
-    const params = new URLSearchParams(location.search);
-    const ids = {};
-    for (const [key, name] of [["prolific_pid", "PROLIFIC_PID"], ["study_id", "STUDY_ID"], ["session_id", "SESSION_ID"]]) {
-      if (params.get(name)) ids[key] = params.get(name).slice(0, 64);
-    }
-    await withRetry(() => request("POST", "/annotators", ids));
-    return (await withRetry(() => request("GET", "/annotators/me"))).json();
+    if (!me.ok) { sessionLost(); return null; }
+    return me.json();
   }
 
   function loadImage(img, url) {
@@ -79,7 +98,7 @@
       waitDelay = Math.min(waitDelay * 1.6, 20000);
       return next();
     }
-    if (response.status === 401) { await ensureSession(); return next(); }
+    if (response.status === 401) return sessionLost();  // request() started a new session, and that failed
     if (!response.ok) { status(`The server said ${response.status}; trying again shortly.`); await sleep(3000); return next(); }
     waitDelay = 2000;
     const query = await response.json();
@@ -105,9 +124,11 @@
     const responseMs = Math.round(performance.now() - shownAt);
     document.querySelectorAll(".answer").forEach((b) => (b.disabled = true));
     const response = await withRetry(() => request("POST", `/queries/${query.query_id}/label`, { choice, response_ms: responseMs }));
-    // 201 stored; 409 means an earlier attempt of this same answer was stored already (a retry after a lost reply)
+    // 201 stored; 409 means an earlier attempt of this same answer was stored already (a retry after a lost reply);
+    // 410: the lease expired, or it was the old session's (request() had to start a new one)
     if (response.status === 201 || response.status === 409) done += 1;
     else if (response.status === 410) status("That one timed out, here is a new one.");
+    else if (response.status === 401) { busy = false; return sessionLost(); }
     else if (response.status === 429) { status("Slow down a little…"); await sleep(3000); }
     document.querySelectorAll(".answer").forEach((b) => (b.disabled = false));
     busy = false;
@@ -119,9 +140,9 @@
   async function thanks() {
     thanked = true;
     clearTimeout(leaseTimer);
-    const me = await (await withRetry(() => request("GET", "/annotators/me"))).json();
+    const me = await withRetry(() => request("GET", "/annotators/me"));
     $("thanks-count").textContent = String(done);
-    $("completion-code").textContent = me.completion_code || "";
+    $("completion-code").textContent = (me.ok && (await me.json()).completion_code) || "";
     show("thanks");
   }
 
@@ -131,7 +152,7 @@
     const key = { ArrowLeft: "left", ArrowRight: "right", ArrowDown: "unknown" }[event.key];
     if (key) { event.preventDefault(); answer(key); }
   });
-  $("consent-yes").addEventListener("click", async () => { await ensureSession(); show("demographics"); });
+  $("consent-yes").addEventListener("click", async () => { if (await ensureSession()) show("demographics"); });
   $("demographics-skip").addEventListener("click", () => next());
   $("demographics").addEventListener("submit", async (event) => {
     event.preventDefault();
