@@ -2,6 +2,8 @@
 # simulated crowd). Settings come from .env (copy .env.example). Usage:
 #   docker compose up                   # people label at http://localhost:${HUGE_PORT}
 #   docker compose --profile crowd up   # plus 20 simulated annotators
+#   docker compose --profile tls up     # a public study: Caddy with automatic HTTPS for HUGE_DOMAIN
+#                                       # in front (see the README's "Run a study"; .env.example)
 x-server-env: &server-env
   HUGE_ENV: production
   HUGE_DATABASE_URL: postgresql+psycopg://huge:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD in .env (see .env.example)}@postgres:5432/huge
@@ -15,7 +17,8 @@ x-server-env: &server-env
   HUGE_COOKIE_SECURE: ${HUGE_COOKIE_SECURE:-false}
   # behind a TLS reverse proxy: the origin people open, and the proxy's address (see .env.example)
   HUGE_PUBLIC_ORIGIN: ${HUGE_PUBLIC_ORIGIN:-}
-  HUGE_FORWARDED_ALLOW_IPS: ${HUGE_FORWARDED_ALLOW_IPS:-}
+  # the proxy service's fixed address: only it may set X-Forwarded-For / -Proto
+  HUGE_FORWARDED_ALLOW_IPS: ${HUGE_FORWARDED_ALLOW_IPS:-172.28.0.10}
   HUGE_ALLOWED_ORIGINS: ${HUGE_ALLOWED_ORIGINS:-}
   # the trainer reaches the server as http://server:8000
   HUGE_ALLOWED_HOSTS: server
@@ -66,7 +69,8 @@ services:
     command: ["huge", "serve", "--host", "0.0.0.0", "--port", "8000", "--workers", "${HUGE_SERVER_WORKERS:-2}"]
     environment: *server-env
     ports:
-      - "${HUGE_PORT:-8000}:8000"
+      # with the tls profile set HUGE_SERVER_BIND=127.0.0.1: then the world reaches it only through the proxy
+      - "${HUGE_SERVER_BIND:-0.0.0.0}:${HUGE_PORT:-8000}:8000"
     volumes:
       - runs:/runs:ro  # the trainer's curves and heat map, for the admin dashboard
     depends_on:
@@ -117,7 +121,35 @@ services:
       server:
         condition: service_healthy
 
+  proxy:  # optional: docker compose --profile tls up (HUGE_DOMAIN, HUGE_PUBLIC_ORIGIN, HUGE_COOKIE_SECURE in .env)
+    profiles: ["tls"]
+    image: caddy:2
+    ports:
+      - "80:80"
+      - "443:443"
+    environment:
+      HUGE_DOMAIN: ${HUGE_DOMAIN:-localhost}
+    volumes:
+      - ./deploy/Caddyfile:/etc/caddy/Caddyfile:ro
+      - caddydata:/data  # its certificates: kept, so a restart does not ask for new ones
+      - caddyconfig:/config
+    networks:
+      default:
+        ipv4_address: 172.28.0.10
+    depends_on:
+      server:
+        condition: service_healthy
+    restart: unless-stopped
+
+networks:
+  default:
+    ipam:
+      config:
+        - subnet: 172.28.0.0/24  # fixed, so that the server knows the proxy's address
+
 volumes:
   pgdata:
   redisdata:
   runs:
+  caddydata:
+  caddyconfig:

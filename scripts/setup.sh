@@ -3,11 +3,13 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # System packages (Debian's): Chromium for the browser tests (Playwright never downloads one),
-# docker-compose, which validates docker-compose.yml (no Docker engine is needed for that), and
-# the offscreen GL libraries MuJoCo renders with.
+# docker-compose, which validates docker-compose.yml (no Docker engine is needed for that), Caddy,
+# the TLS reverse proxy the tests put in front of the server, and the offscreen GL libraries
+# MuJoCo renders with.
 missing=""
 command -v chromium >/dev/null 2>&1 || missing="$missing chromium"
 command -v docker-compose >/dev/null 2>&1 || missing="$missing docker-compose"
+command -v caddy >/dev/null 2>&1 || missing="$missing caddy"
 # offscreen OpenGL for the MuJoCo envs' images: EGL (Mesa), with OSMesa as the fallback
 ldconfig -p 2>/dev/null | grep -q "libEGL.so.1" || missing="$missing libegl1"
 ldconfig -p 2>/dev/null | grep -q "libOSMesa.so" || missing="$missing libosmesa6"

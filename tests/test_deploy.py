@@ -24,7 +24,7 @@ def compose() -> dict:
 
 def test_compose_declares_the_services_with_healthchecks(compose):
     services = compose["services"]
-    assert set(services) == {"postgres", "redis", "migrate", "server", "trainer", "crowd"}
+    assert set(services) == {"postgres", "redis", "migrate", "server", "trainer", "crowd", "proxy"}
     for name in ("postgres", "redis", "server"):
         assert services[name]["healthcheck"]["test"], name
     assert "pg_isready" in " ".join(services["postgres"]["healthcheck"]["test"])
@@ -33,6 +33,7 @@ def test_compose_declares_the_services_with_healthchecks(compose):
     assert {v["target"] if isinstance(v, dict) else v.split(":")[1]
             for v in services["postgres"]["volumes"]} == {"/var/lib/postgresql/data"}
     assert services["crowd"]["profiles"] == ["crowd"]
+    assert services["proxy"]["profiles"] == ["tls"]
 
 
 def test_compose_orders_startup_and_runs_the_right_commands(compose):
@@ -42,7 +43,8 @@ def test_compose_orders_startup_and_runs_the_right_commands(compose):
     assert s["server"]["depends_on"]["migrate"]["condition"] == "service_completed_successfully"
     assert s["trainer"]["depends_on"]["server"]["condition"] == "service_healthy"
     assert s["server"]["command"][:2] == ["huge", "serve"] and "0.0.0.0" in s["server"]["command"]
-    assert s["server"]["ports"] == [{"published": 8000, "target": 8000}]
+    assert s["server"]["ports"] in ([{"published": 8000, "target": 8000, "host_ip": "0.0.0.0"}],
+                                    ["0.0.0.0:8000:8000/tcp"])  # (docker-compose 1.x writes the short form)
     train = s["trainer"]["command"]
     for flag, value in (("--feedback", "crowd"), ("--experiment", "four-rooms"), ("--redis-url", "redis://redis:6379/0"),
                         ("--server-url", "http://server:8000")):
@@ -97,3 +99,21 @@ def test_compose_passes_the_reverse_proxy_settings_to_the_server(compose):
     for name in ("HUGE_PUBLIC_ORIGIN", "HUGE_FORWARDED_ALLOW_IPS", "HUGE_ALLOWED_ORIGINS"):
         assert name in server and f"{name}=" in (ROOT / ".env.example").read_text(), name
     assert server["HUGE_ALLOWED_HOSTS"] == "server"
+
+
+def test_the_tls_profile_puts_caddy_in_front_with_the_shipped_caddyfile(compose, tmp_path):
+    """`docker compose --profile tls up`: Caddy on 80/443 with deploy/Caddyfile, at the fixed address
+    the server trusts for X-Forwarded-For; the Caddyfile itself is valid for Caddy."""
+    proxy, server = compose["services"]["proxy"], compose["services"]["server"]
+    assert proxy["image"].startswith("caddy:")
+    assert any("deploy/Caddyfile" in str(v) for v in proxy["volumes"])
+    address = proxy["networks"]["default"]["ipv4_address"]
+    assert server["environment"]["HUGE_FORWARDED_ALLOW_IPS"] == address
+    assert {str(p.get("published") if isinstance(p, dict) else p.split(":")[0]) for p in proxy["ports"]} >= {"80", "443"}
+    if shutil.which("caddy") is None:
+        pytest.fail("caddy is not installed; scripts/setup.sh installs Debian's caddy package")
+    done = subprocess.run(["caddy", "validate", "--adapter", "caddyfile", "--config", str(ROOT / "deploy" / "Caddyfile")],
+                          capture_output=True, text=True, timeout=60,
+                          env={"PATH": "/usr/bin:/bin", "HUGE_DOMAIN": "crowd.example.org", "HOME": str(tmp_path),
+                               "XDG_DATA_HOME": str(tmp_path), "XDG_CONFIG_HOME": str(tmp_path)})
+    assert done.returncode == 0 and "Valid configuration" in done.stdout + done.stderr, done.stderr[-2000:]
