@@ -14,6 +14,11 @@ x-server-env: &server-env
   HUGE_LEASE_SECONDS: ${HUGE_LEASE_SECONDS:-30}
   HUGE_RATE_LIMIT_PER_IP: ${HUGE_RATE_LIMIT_PER_IP:-600}
   HUGE_RATE_LIMIT_PER_ANNOTATOR: ${HUGE_RATE_LIMIT_PER_ANNOTATOR:-240}
+  HUGE_RATE_LIMIT_SESSIONS_PER_IP: ${HUGE_RATE_LIMIT_SESSIONS_PER_IP:-30}
+  # the crowd profile's simulated annotators share the server's network namespace and come from its
+  # loopback, where nobody else can (the host's port and the proxy arrive over the network): the
+  # per-IP limits do not count that address, so 20 bots are not one client over its limits
+  HUGE_RATE_LIMIT_EXEMPT_IPS: ${HUGE_RATE_LIMIT_EXEMPT_IPS:-127.0.0.1,::1}
   HUGE_COOKIE_SECURE: ${HUGE_COOKIE_SECURE:-false}
   # behind a TLS reverse proxy: the origin people open, and the proxy's address (see .env.example)
   HUGE_PUBLIC_ORIGIN: ${HUGE_PUBLIC_ORIGIN:-}

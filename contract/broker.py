@@ -138,7 +138,9 @@ class Broker(ABC):
 
     @abstractmethod
     def ack_labels(self, experiment: str, entry_ids: Sequence[str]) -> None:
-        """The trainer has ingested these label events."""
+        """The trainer has ingested these label events. The stream then drops the events no reader
+        still needs (acknowledged by every consumer group, in Redis), so it stays as long as what
+        is unacknowledged; those are all still read again by ``read_labels``."""
 
     @abstractmethod
     def queue_depth(self, experiment: str) -> int:
@@ -281,6 +283,41 @@ def _leased(reply: Any) -> LeasedQuery | None:
                        None if left_ms is None else left_ms / 1000)
 
 
+# Acking label events, then trimming the label stream below what every consumer group still needs,
+# in one round trip (the trainer's ack, never a request of the server). A group needs its first
+# pending entry (delivered, not acked: the trainer reads it again after a restart) or, with nothing
+# pending, the one after its last delivered id; XTRIM MINID keeps every entry from the smallest of
+# those on. A stream no group reads yet is kept whole: a reader's group starts at its first entry.
+# A failed trim (pcall) leaves the stream as it was and never fails the ack; it is tried again at
+# the next one. ARGV: group, entry ids. The reply: entries trimmed, -1 when the trim failed.
+_ACK_SCRIPT = """
+local stream, group = KEYS[1], ARGV[1]
+for i = 2, #ARGV, 1000 do
+    redis.call('XACK', stream, group, unpack(ARGV, i, math.min(i + 999, #ARGV)))
+end
+local function trim()
+    local floor, floor_ms, floor_seq
+    for _, info in ipairs(redis.call('XINFO', 'GROUPS', stream)) do
+        local fields = {}
+        for i = 1, #info, 2 do fields[info[i]] = info[i + 1] end
+        local first, next_one = fields['last-delivered-id'], 1  -- nothing pending: the id after it
+        if fields['pending'] > 0 then first, next_one = redis.call('XPENDING', stream, fields['name'])[2], 0 end
+        local ms, seq = string.match(first, '^(%d+)-(%d+)$')
+        seq = tonumber(seq) + next_one
+        if not floor or tonumber(ms) < floor_ms or (tonumber(ms) == floor_ms and seq < floor_seq) then
+            floor, floor_ms, floor_seq = string.format('%s-%d', ms, seq), tonumber(ms), seq
+        end
+    end
+    if not floor then return 0 end
+    return redis.call('XTRIM', stream, 'MINID', floor)
+end
+if redis.call('EXISTS', stream) == 0 then return 0 end
+local ok, trimmed = pcall(trim)
+if ok then return trimmed end
+return -1
+"""
+
+
 SOCKET_TIMEOUT = 5.0
 
 class RedisBroker(Broker):
@@ -300,6 +337,7 @@ class RedisBroker(Broker):
                                                retry=Retry(NoBackoff(), 1))  # sync|async unions
         self.prefix = prefix
         self._groups: set[tuple[str, str]] = set()
+        self._ack = self.redis.register_script(_ACK_SCRIPT)
         self.url = url
         # per event loop: its asyncio client and that client's handle on the lease script (aclose drops them)
         self._loop_clients: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, tuple[Any, Any]] = (
@@ -447,7 +485,7 @@ class RedisBroker(Broker):
 
     def ack_labels(self, experiment: str, entry_ids: Sequence[str]) -> None:
         if entry_ids:
-            self.redis.xack(keys.label_stream(self.prefix, experiment), keys.LABEL_GROUP, *entry_ids)
+            self._ack(keys=[keys.label_stream(self.prefix, experiment)], args=[keys.LABEL_GROUP, *entry_ids])
 
     def queue_depth(self, experiment: str) -> int:
         return int(self.redis.xlen(keys.query_stream(self.prefix, experiment)))
@@ -469,9 +507,9 @@ class _Pool:
 
 @dataclass
 class _LabelLog:
-    entries: list[tuple[str, LabelPublic]] = field(default_factory=list)
-    delivered: dict[str, str] = field(default_factory=dict)  # entry -> consumer, until acked
-    acked: set[str] = field(default_factory=set)
+    entries: list[tuple[str, LabelPublic]] = field(default_factory=list)  # from the first one not acked on
+    delivered: dict[str, str] = field(default_factory=dict)  # entry -> consumer, until trimmed
+    acked: set[str] = field(default_factory=set)  # acked, behind an entry not acked yet (trimmed with it)
     cursor: int = 0  # next never-delivered index
 
 
@@ -598,7 +636,16 @@ class InProcessBroker(Broker):
 
     def ack_labels(self, experiment: str, entry_ids: Sequence[str]) -> None:
         with self._lock:
-            self._labels.setdefault(experiment, _LabelLog()).acked.update(entry_ids)
+            log = self._labels.setdefault(experiment, _LabelLog())
+            log.acked.update(i for i in entry_ids if i in log.delivered)
+            done = 0  # the delivered and acked entries at the front leave the log (Redis trims them)
+            while done < log.cursor and log.entries[done][0] in log.acked:
+                done += 1
+            for entry_id, _ in log.entries[:done]:
+                log.acked.discard(entry_id)
+                log.delivered.pop(entry_id, None)
+            del log.entries[:done]
+            log.cursor -= done
 
     def queue_depth(self, experiment: str) -> int:
         with self._lock:

@@ -40,3 +40,14 @@ def image_key_head(prefix: str) -> str:
 
 def image_key(prefix: str, query_id: str, which: ImageKind | str) -> str:
     return f"{image_key_head(prefix)}{query_id}:{ImageKind(which)}"
+
+
+def rate_limit_head(prefix: str) -> str:
+    """What every rate-limit key starts with; the ``limits`` library appends
+    ``{rule}/{client}/{amount}/{multiples}/{granularity}`` (``server.security.RateLimits``)."""
+    return f"{prefix}:limits"
+
+
+def admin_session(prefix: str, session_id: str) -> str:
+    """A live admin (dashboard) session; deleted at logout, expires with its cookie."""
+    return f"{prefix}:admin-session:{session_id}"

@@ -16,6 +16,7 @@ import yaml
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
+from rich.text import Text
 
 from envs import ENVS, LayoutError
 from trainer.breadcrumbs import Mode
@@ -146,17 +147,30 @@ def train(
     _print_summary(summary, out_dir)
 
 
+class _TrainProgress(Progress):
+    """The progress bar, with what the feedback source says is wrong (a silent crowd) on a line of
+    its own under it, full width, so the crowd's address is not cut off."""
+
+    problem: str | None = None
+
+    def get_renderables(self):
+        yield self.make_tasks_table(self.tasks)
+        if self.problem:
+            yield Text(self.problem, style="yellow")
+
+
 def _train_with_progress(run, quiet: bool) -> dict:
     if quiet:
         return run.train()
     columns = [TextColumn("env steps"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                TextColumn("{task.fields[status]}")]
-    with Progress(*columns, console=console, transient=False) as progress:
+    with _TrainProgress(*columns, console=console, transient=False) as progress:
         task = progress.add_task("train", total=run.cfg.max_env_steps, status="")
 
         def update(p) -> None:
             success = "-" if p.success_rate is None else f"{p.success_rate:.2f}"
             dist = "-" if p.final_distance is None else f"{p.final_distance:.3f}"
+            progress.problem = p.feedback_problem
             progress.update(task, completed=min(p.env_steps, p.max_env_steps),
                             status=f"ep {p.episode}  success {success}  dist {dist}  labels {p.labels}")
 
@@ -364,14 +378,30 @@ def db_current(database_url: DatabaseUrl = "sqlite:///huge.db") -> None:
 
 
 def _run_db(action, database_url: str) -> None:
-    from sqlalchemy.exc import SQLAlchemyError
+    from rich import markup
 
     from server import db
 
     try:
         action(db)
-    except (SQLAlchemyError, OSError) as exc:
-        fail(f"cannot migrate {database_url}: {str(exc).splitlines()[0]}")
+    except Exception as exc:  # noqa: BLE001 - one line with the password masked: a traceback would show it
+        said = (str(exc).splitlines() or [""])[0] or type(exc).__name__
+        fail(f"cannot migrate {markup.escape(_without_password(database_url, database_url))}: "
+             f"{markup.escape(_without_password(said, database_url))}")
+
+
+def _without_password(text: str, database_url: str) -> str:
+    """``text`` with the database URL's password, and that of any URL in it, shown as ***."""
+    from urllib.parse import unquote
+
+    try:
+        password = urlparse(database_url).password
+    except ValueError:  # not a URL at all
+        password = None
+    for form in {password, unquote(password)} if password else ():
+        if len(form) >= 3:  # a shorter one would mask letters of the message, not a secret
+            text = text.replace(form, "***")
+    return re.sub(r"(://[^/:@\s]*:)[^@\s]*@", r"\1***@", text)
 
 
 def _db_current(database_url: str) -> str:

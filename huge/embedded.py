@@ -32,7 +32,7 @@ def start_embedded(*, port: int, host: str, out: Path, crowd: int, noise: float,
     admin_token = secrets.token_urlsafe(24)
     settings = Settings(_env_file=None, env="development", database_url=database_url, redis_url=None,
                         admin_token=admin_token, secret_key=secrets.token_urlsafe(32), run_dir=str(out.resolve()),
-                        rate_limit_per_ip=0)
+                        rate_limit_per_ip=0, rate_limit_sessions_per_ip=0)  # --crowd N: N sessions from loopback
     broker = InProcessBroker(lease_seconds=settings.lease_seconds)
     app = create_app(settings, broker=broker)
     # no proxy in front: X-Forwarded-For/-Proto are believed from no one (uvicorn's default trusts loopback)

@@ -7,6 +7,7 @@ import asyncio
 import gc
 import json
 import logging
+from collections.abc import Sequence
 from contextlib import asynccontextmanager
 from urllib.parse import urlsplit
 
@@ -27,9 +28,11 @@ from server.outbox import Outbox
 from server.routes import admin, annotators, dashboard, experiments, health, pages, queries
 from server.security import (
     DOCS_CONTENT_SECURITY_POLICY,
+    AdminSessions,
     CookieSigner,
     Hosts,
-    RateLimiter,
+    RateLimits,
+    SharedRedis,
     security_headers,
 )
 from server.settings import Settings, get_settings
@@ -75,8 +78,10 @@ class BodyLimit:
 
 class Guard:
     """Every request, as plain ASGI (cheaper than BaseHTTPMiddleware): a Host the server does not
-    answer to gets 400 (DNS rebinding), then the per-IP rate limit, the CSRF origin check on unsafe
-    methods, and the security headers (built once) on every response, refusals included.
+    answer to gets 400 (DNS rebinding), then the per-IP rate limit (shared by every server process,
+    ``RateLimits``; one Redis round trip, none when the limit is 0 or the address exempt), the
+    CSRF origin check on unsafe methods, and the security headers (built once) on every response,
+    refusals included.
 
     The client address is the peer's, or the X-Forwarded-For of a peer in
     ``HUGE_FORWARDED_ALLOW_IPS`` (uvicorn rewrites it, ``huge serve``); the same goes for the
@@ -84,8 +89,8 @@ class Guard:
 
     DOCS = frozenset({"/docs", "/docs/oauth2-redirect", "/redoc"})
 
-    def __init__(self, app: ASGIApp, *, ip_limiter: RateLimiter, hosts: Hosts, origins: list[str], https: bool):
-        self.app, self.ip_limiter, self.hosts = app, ip_limiter, hosts
+    def __init__(self, app: ASGIApp, *, limits: RateLimits, hosts: Hosts, origins: list[str], https: bool):
+        self.app, self.limits, self.hosts = app, limits, hosts
         self.origins = frozenset(origin.encode("latin-1") for origin in origins)
         self.headers = security_headers(https=https)
         self.docs_headers = security_headers(https=https, policy=DOCS_CONTENT_SECURITY_POLICY)
@@ -109,9 +114,13 @@ class Guard:
         if not self.hosts.allows(host):
             return await _reject(secured, 400, f"this server does not answer to the host {host[:100].decode('latin-1')!r}; "
                                                "set HUGE_PUBLIC_ORIGIN (or HUGE_ALLOWED_HOSTS) to serve it")
-        client = scope.get("client")
-        if not self.ip_limiter.allow(client[0] if client else "unknown"):
-            return await _reject(secured, 429, "too many requests from this address; retry in a minute")
+        if (rule := self.limits.per_ip) is not None:
+            client = scope.get("client")
+            address = client[0] if client else "unknown"
+            if address not in self.limits.exempt and not await self.limits.hit(rule, address):
+                # a minute's window: all of it has passed by then
+                return await _reject(secured, 429, "too many requests from this address; retry in a minute",
+                                     headers=[(b"retry-after", b"60")])
         if scope["method"] in UNSAFE:
             headers = dict(scope["headers"])
             origin = headers.get(b"origin") or None
@@ -130,10 +139,11 @@ class _TooLarge(HTTPException):
         super().__init__(413, detail)
 
 
-async def _reject(send: Send, status: int, detail: str) -> None:
+async def _reject(send: Send, status: int, detail: str, *, headers: Sequence[tuple[bytes, bytes]] = ()) -> None:
     body = JSONResponse({"detail": detail}, status_code=status).body
     await send({"type": "http.response.start", "status": status,
-                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                            *headers]})
     await send({"type": "http.response.body", "body": body})
 
 
@@ -169,6 +179,12 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
     outbox = Outbox(sessions, broker, dialect, interval_seconds=settings.outbox_interval_seconds)
     # an image is asked for right after its query is leased; keep it for two leases' time
     images = ImageCache(max_bytes=int(settings.image_cache_mb * 2**20), keep_seconds=2 * settings.lease_seconds)
+    # rate limits and admin sessions: in Redis, shared by every server process; else in memory
+    shared = SharedRedis(settings.redis_url, prefix=settings.key_prefix) if settings.redis_url else None
+    limits = RateLimits(redis=shared, per_ip=settings.rate_limit_per_ip, per_annotator=settings.rate_limit_per_annotator,
+                        sessions_per_ip=settings.rate_limit_sessions_per_ip,
+                        admin_failures=settings.rate_limit_admin_failures, exempt=settings.rate_limit_exempt_ips)
+    admin_sessions = AdminSessions(secret=settings.secret_key, admin_token=settings.admin_token, redis=shared)
 
     @asynccontextmanager
     async def lifespan(_: FastAPI):
@@ -181,6 +197,8 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
         yield
         outbox.stop()
         await broker.aclose()
+        if shared is not None:
+            await shared.aclose()
         await dialect.aclose()
         engine.dispose()
 
@@ -188,11 +206,9 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
               description="Crowdsourced state comparisons for HuGE (annotator, trainer and admin APIs).")
     app.state.sessions = sessions
     app.state.server = Server(settings=settings, db=database, dialect=dialect, broker=broker, outbox=outbox,
-                              images=images)
+                              images=images, limits=limits, admin_sessions=admin_sessions)
     app.state.broker = broker
     app.state.signer = CookieSigner(settings.secret_key)
-    app.state.annotator_limiter = RateLimiter(settings.rate_limit_per_annotator)
-    ip_limiter = RateLimiter(settings.rate_limit_per_ip)
 
     @app.exception_handler(services.ServiceError)
     async def service_error(_: Request, exc: services.ServiceError):
@@ -213,7 +229,7 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
     public = [settings.public_origin] if settings.public_origin else []
     hosts = Hosts([*(urlsplit(origin).hostname or "" for origin in public), *settings.allowed_hosts])
     app.front = Guard(BodyLimit(HotPaths(app.fastapi, state=app.state, images=images), max_bytes=settings.max_body_bytes),
-                      ip_limiter=ip_limiter, hosts=hosts, origins=[*public, *settings.allowed_origins],
+                      limits=limits, hosts=hosts, origins=[*public, *settings.allowed_origins],
                       https=settings.cookie_secure)
     return app
 

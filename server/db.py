@@ -1,11 +1,13 @@
 """The database: engine and sessions, ``Db`` (a unit of work in a worker thread),
-``DirectStatements`` (single statements on psycopg's asyncio connections), and running the
-Alembic migrations programmatically (``huge db upgrade``)."""
+``DirectStatements`` (single statements on psycopg's asyncio connections), running the
+Alembic migrations programmatically (``huge db upgrade``) and telling whether a database is at
+their head (``/readyz``)."""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
@@ -13,8 +15,8 @@ from typing import Any, TypeVar
 import anyio
 import anyio.to_thread
 import psycopg
-from sqlalchemy import Engine, create_engine, event, make_url
-from sqlalchemy.orm import sessionmaker
+from sqlalchemy import Engine, create_engine, event, make_url, text
+from sqlalchemy.orm import Session, sessionmaker
 
 ROOT = Path(__file__).resolve().parent.parent
 T = TypeVar("T")
@@ -195,3 +197,27 @@ def current_revision(url: str) -> str | None:
             return MigrationContext.configure(connection).get_current_revision()
     finally:
         engine.dispose()
+
+
+@functools.cache
+def migration_heads() -> frozenset[str]:
+    """The revisions this version's migrations end at (Alembic's heads), read once per process:
+    a server's first ``/readyz`` imports Alembic's script reader, in a worker thread."""
+    from alembic.script import ScriptDirectory  # (see above: not with this module)
+
+    return frozenset(ScriptDirectory.from_config(_alembic_config("")).get_heads())
+
+
+def schema_revisions(session: Session) -> frozenset[str] | None:
+    """The revisions the database's schema is at (Alembic's version table; empty: never migrated),
+    or None when the database does not answer. One plain statement when the table is there."""
+    try:
+        return frozenset(session.scalars(text("SELECT version_num FROM alembic_version")))
+    except Exception:  # noqa: BLE001 - no version table, or no database: the next statement tells which
+        with contextlib.suppress(Exception):
+            session.rollback()
+    try:
+        session.execute(text("SELECT 1"))
+    except Exception:  # noqa: BLE001 - any failure means the database does not answer
+        return None
+    return frozenset()

@@ -136,9 +136,13 @@ def _replay(body: bytes, receive: Receive) -> Receive:
 
 
 async def _error(send: Send, exc: HTTPException | ServiceError) -> None:
-    """The error body FastAPI's handlers write: {"detail": ...}, rendered as Starlette's JSONResponse does."""
+    """The error body FastAPI's handlers write: {"detail": ...}, rendered as Starlette's JSONResponse
+    does, with the exception's headers (the rate limit's Retry-After)."""
     body = json.dumps({"detail": exc.detail}, ensure_ascii=False, allow_nan=False, separators=(",", ":"))
-    await _respond(send, exc.status_code, body.encode(), [(b"content-type", JSON)])
+    headers = [(b"content-type", JSON)]
+    for name, value in (getattr(exc, "headers", None) or {}).items():
+        headers.append((name.lower().encode("latin-1"), value.encode("latin-1")))
+    await _respond(send, exc.status_code, body.encode(), headers)
 
 
 async def _respond(send: Send, status: int, body: bytes, headers: list[tuple[bytes, bytes]]) -> None:

@@ -5,8 +5,9 @@ SQL is the source of truth: the answer's 201 waits for the label's commit only. 
 ``published_at IS NULL`` are the outbox. Per server process one thread (``Outbox``) delivers the
 labels its requests committed, in batches (``LabelDelivery``: one Redis round trip per batch),
 writes the published_at marks of those in one UPDATE every couple of seconds (``PublishedMarks``),
-and publishes the labels whose delivery failed, or that were still queued when their process died
-(``Outbox.publish_pending``). Delivery is at least once; readers deduplicate by label id.
+and on the same timer, however busy its queue, publishes the labels whose delivery failed, or that
+were still queued when their process died (``Outbox.publish_pending``). Delivery is at least once;
+readers deduplicate by label id.
 """
 
 from __future__ import annotations
@@ -72,9 +73,20 @@ class LabelDelivery:
     def __init__(self, broker: Broker, marks: PublishedMarks, *, batch: int = 500):
         self.broker, self.marks, self.batch = broker, marks, batch
         self._queue: queue.SimpleQueue[tuple[int, Delivery]] = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._queued: dict[int, dt.datetime] = {}  # seq -> created_at of each label put and not yet delivered
 
     def put(self, seq: int, delivery: Delivery) -> None:
+        if delivery.label.created_at is not None:
+            with self._lock:
+                self._queued[seq] = delivery.label.created_at
         self._queue.put((seq, delivery))
+
+    def oldest_queued(self) -> dt.datetime | None:
+        """When the oldest label still queued here was created (None: none is): the outbox leaves
+        the labels from then on to this queue."""
+        with self._lock:
+            return min(self._queued.values(), default=None)
 
     def run(self, *, timeout: float) -> int:
         """Deliver what is queued (waiting up to ``timeout`` for the first); returns how many were published."""
@@ -92,6 +104,10 @@ class LabelDelivery:
         except Exception:  # noqa: BLE001 - the labels are safe in SQL; the outbox publishes them later
             log.warning("delivering %d labels to the broker failed; they stay in the outbox", len(items), exc_info=True)
             return 0
+        finally:
+            with self._lock:
+                for seq, _ in items:
+                    self._queued.pop(seq, None)
         for (seq, _), ok in zip(items, published, strict=True):
             if ok:
                 self.marks.add(seq)
@@ -102,14 +118,17 @@ class LabelDelivery:
 
 
 MARKS_PER_STATEMENT = 5000  # one bound parameter each; PostgreSQL takes at most 65,535 per statement
+GRACE_SECONDS = 10.0  # a label's age before another process's outbox may publish it (its delivery may be on its way)
 
 
 class Outbox:
     """One server process's outbox thread (``start``, ``stop``) with its ``delivery`` queue and
     published ``marks``."""
 
-    def __init__(self, sessions: sessionmaker, broker: Broker, dialect: Dialect, *, interval_seconds: float = 2.0):
+    def __init__(self, sessions: sessionmaker, broker: Broker, dialect: Dialect, *, interval_seconds: float = 2.0,
+                 grace_seconds: float = GRACE_SECONDS):
         self.sessions, self.broker, self.dialect, self.interval_seconds = sessions, broker, dialect, interval_seconds
+        self.grace_seconds = grace_seconds
         self.marks = PublishedMarks()
         self.delivery = LabelDelivery(broker, self.marks)
         # one thread per start: an app's lifespan may run nested (a test's second client), and each
@@ -134,9 +153,13 @@ class Outbox:
                         "publishes what it leaves", self.delivery.pending())
 
     def run(self, stop: threading.Event) -> None:
-        """Deliver committed labels as they come; every ``interval_seconds`` write the published_at
-        marks and publish the labels whose delivery failed (not while deliveries are queued here:
-        a backlog older than the outbox's grace would be published twice)."""
+        """Deliver committed labels as they come; every ``interval_seconds``, whatever is queued,
+        write the published_at marks and publish the labels whose delivery failed.
+
+        The outbox takes only labels older than the oldest one still queued here, which this
+        queue delivers itself: a backlog older than the grace is not published twice. (It used
+        to wait for an empty queue instead, which under steady load never came: a failed
+        publish then waited for the load to stop.)"""
         next_flush = time.monotonic() + self.interval_seconds
         while not stop.is_set():
             try:
@@ -144,11 +167,10 @@ class Outbox:
                 if time.monotonic() >= next_flush:
                     next_flush = time.monotonic() + self.interval_seconds
                     self._mark_published()
-                    if not self.delivery.pending():
-                        with self.sessions() as session:
-                            sent = self.publish_pending(session)
-                        if sent:
-                            log.info("published %d labels from the outbox", sent)
+                    with self.sessions() as session:
+                        sent = self.publish_pending(session, before=self.delivery.oldest_queued())
+                    if sent:
+                        log.info("published %d labels from the outbox", sent)
             except Exception:  # noqa: BLE001 - broker or SQL down, or a bug: log it, keep the thread alive
                 log.warning("the outbox round failed; trying again", exc_info=True)
                 stop.wait(1.0)
@@ -160,8 +182,9 @@ class Outbox:
         try:
             with self.sessions() as session:
                 self.flush_marks(session)
-        except Exception:  # noqa: BLE001 - SQL down: the marks wait for the next round
-            log.debug("marking published labels failed", exc_info=True)
+        except Exception as exc:  # noqa: BLE001 - SQL down: the marks wait for the next round
+            # (a mark that never lands only means one more publish, which readers dedupe)
+            log.warning("marking published labels failed (%s: %s); trying again next round", type(exc).__name__, exc)
 
     def flush_marks(self, session: Session) -> int:
         """Set published_at on every label published since the last flush (one relaxed transaction)."""
@@ -180,18 +203,22 @@ class Outbox:
             raise
         return len(seqs)
 
-    def publish_pending(self, session: Session, *, limit: int = 500, grace_seconds: float = 10.0) -> int:
+    def publish_pending(self, session: Session, *, limit: int = 500, before: dt.datetime | None = None) -> int:
         """Publish labels whose delivery failed (the outbox), completing their queries too; returns
         how many went out.
 
         Only labels older than ``grace_seconds`` are taken, so a label still on its way through a
-        delivery thread is not raced; the rows are locked (SKIP LOCKED), so two server processes
+        delivery thread is not raced, and only those created ``before`` (the oldest label still in
+        this process's delivery queue); the rows are locked (SKIP LOCKED), so two server processes
         never publish the same label twice (SQLite has no row locks: SQLAlchemy leaves the clause
         out there, and the embedded mode has one process)."""
+        cutoff = now() - dt.timedelta(seconds=self.grace_seconds)
+        if before is not None:
+            cutoff = min(cutoff, before)
         stmt = (
             select(Label, Experiment.name, Query.lease_entry_id).join(Query, Label.query_id == Query.id)
             .join(Experiment, Query.experiment_id == Experiment.id)
-            .where(Label.published_at.is_(None), Label.created_at < now() - dt.timedelta(seconds=grace_seconds))
+            .where(Label.published_at.is_(None), Label.created_at < cutoff)
             .order_by(Label.seq).limit(limit).with_for_update(of=Label, skip_locked=True)
         )
         rows = session.execute(stmt).all()

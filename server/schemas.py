@@ -51,6 +51,10 @@ class ErrorPublic(BaseModel):
     detail: str
 
 
+BODY_NOT_TEXT = {"model": ErrorPublic, "description": "the body could not be read as text (not UTF-8)"}
+"""The 400 of every route with a JSON body, written by FastAPI before the body is validated."""
+
+
 UNKNOWN_ANNOTATOR = ("unknown annotator session (this server has no such annotator, e.g. after a database reset); "
                      "start a new one with POST /api/v1/annotators")
 """The 401's detail for a validly signed cookie whose annotator the database lacks."""

@@ -158,6 +158,7 @@ class Lease:
 
 
 SEEN_EVERY_SECONDS = 30.0  # an annotator's last_seen_at is refreshed at most this often by leasing
+SEEN_MAX = 100_000  # annotators whose last refresh is remembered per process (about 10 MB at most)
 _seen: dict[str, float] = {}
 
 
@@ -189,6 +190,8 @@ async def lease_query(db: Db, dialect: Dialect, broker: Broker, *, experiment: s
                                   lease_seconds=broker.lease_seconds, images=images)
         written = await dialect.lease_query(row, touch=seen_at is not None, again=leased.lease_left is not None)
         if seen_at is not None:
+            if len(_seen) >= SEEN_MAX:  # anyone may start a session; the refresh rides in the lease's statement
+                _seen.clear()
             _seen[annotator_id] = seen_at
         if not written.answered or answered is not None:  # (a second one answered: its answer is a 409, as before)
             return Lease(leased.query.query_id, written.lease_expires_at), written.done

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import hmac
 import ipaddress
 import json
 from functools import lru_cache
 from typing import Annotated
 from urllib.parse import urlsplit
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, ValidationInfo, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 DEFAULT_SECRET = "change-me"  # noqa: S105 - the placeholder the server refuses outside development
@@ -36,9 +37,23 @@ class Settings(BaseSettings):
     lease_seconds: float = 30.0
     image_ttl_seconds: float = 24 * 3600
     rate_limit_per_ip: int = 600
-    """Requests per minute from one IP address."""
+    """Requests per minute from one IP address (in any 60 s; 0 = no limit). The rate limits are
+    counted in Redis, so they hold across every server process; without Redis, per process."""
     rate_limit_per_annotator: int = 240
-    """Requests per minute from one annotator."""
+    """Requests per minute from one annotator session (0 = no limit)."""
+    rate_limit_sessions_per_ip: int = 30
+    """Annotator sessions started per hour from one IP address (0 = no limit). 30 lets a lab or
+    a classroom behind one address start together, and a person who clears their cookies start
+    again, while one address can make at most 30 fresh annotators an hour, each under the
+    per-annotator limit (so a new session does not buy a fresh limit without end)."""
+    rate_limit_admin_failures: int = 10
+    """Wrong admin tokens from one IP address in 15 minutes, counted apart for the login form and
+    for bearer tokens; past it, every login (or bearer token) from that address gets 429 with
+    Retry-After, the right one too, until the window has room (0 = no limit)."""
+    rate_limit_exempt_ips: Names = []
+    """Peers (IP addresses or networks, ``*`` for all) that the per-IP limits (requests, sessions)
+    do not count: docker compose sets its loopback, from where its simulated crowd (sharing the
+    server's network namespace) comes, and nobody else can."""
     max_body_bytes: int = 4096
     outbox_interval_seconds: float = 2.0
     """How often each server process publishes labels whose first publish failed."""
@@ -71,7 +86,7 @@ class Settings(BaseSettings):
     the CPU busy; many more only fight over the GIL. Mind PostgreSQL's max_connections (100 by
     default): a server process may hold up to 2 x this + 1."""
 
-    @field_validator("allowed_origins", "allowed_hosts", "forwarded_allow_ips", mode="before")
+    @field_validator("allowed_origins", "allowed_hosts", "forwarded_allow_ips", "rate_limit_exempt_ips", mode="before")
     @classmethod
     def _split_names(cls, value: object) -> object:
         if isinstance(value, str):
@@ -96,17 +111,34 @@ class Settings(BaseSettings):
         default_port = {"http": 80, "https": 443}[parts.scheme]
         return f"{parts.scheme}://{host}" if port in (None, default_port) else f"{parts.scheme}://{host}:{port}"
 
-    @field_validator("forwarded_allow_ips")
+    @field_validator("forwarded_allow_ips", "rate_limit_exempt_ips")
     @classmethod
-    def _check_forwarded_allow_ips(cls, value: list[str]) -> list[str]:
+    def _check_peers(cls, value: list[str], info: ValidationInfo) -> list[str]:
         for peer in value:
             try:
                 if peer != "*":
                     ipaddress.ip_network(peer, strict=False)
             except ValueError:
-                raise ValueError(f"HUGE_FORWARDED_ALLOW_IPS takes IP addresses or networks (or *), got {peer!r}; "
-                                 "give the reverse proxy's address, e.g. 10.0.0.5 or 172.16.0.0/12") from None
+                example = "the reverse proxy's address" if info.field_name == "forwarded_allow_ips" else "addresses"
+                raise ValueError(f"HUGE_{str(info.field_name).upper()} takes IP addresses or networks (or *), "
+                                 f"got {peer!r}; give {example}, e.g. 10.0.0.5 or 172.16.0.0/12") from None
         return value
+
+    @model_validator(mode="after")
+    def _refuse_shared_secrets(self) -> Settings:
+        given = [("HUGE_SECRET_KEY", self.secret_key), ("HUGE_ADMIN_TOKEN", self.admin_token)]
+        if self.trainer_token is not None:
+            given.append(("HUGE_TRAINER_TOKEN", self.trainer_token))
+        for i, (name, value) in enumerate(given):
+            for other, other_value in given[i + 1:]:
+                if hmac.compare_digest(value.encode(), other_value.encode()):
+                    raise ValueError(
+                        f"{name} and {other} are the same value; give each its own random value "
+                        "(python -c 'import secrets; print(secrets.token_urlsafe(32))'): the admin token is "
+                        "typed into the login form and given to trainers or a crowd, the secret key signs "
+                        "every cookie, and the trainer token may only read labels, so one must not give away another"
+                    )
+        return self
 
     @model_validator(mode="after")
     def _refuse_default_secrets(self) -> Settings:

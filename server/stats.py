@@ -1,4 +1,5 @@
-"""Aggregates for the admin dashboard: label counts, annotators, demographics, per-annotator quality."""
+"""Aggregates for the admin dashboard: label counts, annotators, demographics, per-annotator quality,
+and the labels the broker has not had yet."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from server.services import active_experiments
 
 DEMOGRAPHICS = ("country", "nationality", "gender", "age_group", "education", "ethnicity")
 ACTIVE_MINUTES = 5
+UNDELIVERED_AFTER_S = 60  # the outbox retries every couple of seconds: a label this old and unpublished is stuck
 
 
 def dashboard_stats(session: Session, broker: Broker, *, hours: int = 24) -> dict:
@@ -43,8 +45,20 @@ def dashboard_stats(session: Session, broker: Broker, *, hours: int = 24) -> dic
             "active_window_minutes": ACTIVE_MINUTES,
         },
         "per_annotator": per_annotator(session),
+        "outbox": undelivered(session, before=stamp - dt.timedelta(seconds=UNDELIVERED_AFTER_S)),
         "generated_at": stamp.isoformat(),
     }
+
+
+def undelivered(session: Session, *, before: dt.datetime) -> dict:
+    """Labels committed before ``before`` that the outbox has not marked as published to the broker
+    (published_at NULL), so the trainer may not have them: above zero, the outbox keeps failing (the
+    server's warnings say why). The trainer's own channel failures are in its summary.json, in a
+    process this server cannot see."""
+    count, oldest = session.execute(select(func.count(), func.min(Label.created_at))
+                                    .where(Label.published_at.is_(None), Label.created_at < before)).one()
+    return {"undelivered": int(count or 0), "undelivered_after_s": UNDELIVERED_AFTER_S,
+            "oldest_undelivered_at": None if oldest is None else utc(oldest).isoformat()}
 
 
 def per_annotator(session: Session, limit: int = 200) -> list[dict]:

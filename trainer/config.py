@@ -30,6 +30,9 @@ class TrainConfig:
     """crowd: the server, for the label backfill after --resume (needs admin_token)."""
     label_timeout_s: float = 30.0
     """crowd: the longest wait for a batch's answers before training goes on without them."""
+    label_silence_s: float = 600.0
+    """crowd: after this long without a label while queries wait, the progress line (and a warning)
+    says so, with where the labels should come from."""
     seed: int = 0
     max_env_steps: int = 40_000
     """Budget of real environment steps for exploration (evaluation steps are not counted)."""

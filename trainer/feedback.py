@@ -12,7 +12,9 @@ import logging
 import os
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from pathlib import Path
+from urllib.parse import urlsplit, urlunsplit
 
 import httpx
 import numpy as np
@@ -44,6 +46,10 @@ class FeedbackSource(ABC):
     def summary(self) -> dict:
         """Figures for summary.json beyond the label counts."""
         return {}
+
+    def problem(self) -> str | None:
+        """What the run's progress line should say about this source, or None while all is well."""
+        return None
 
     def state_dict(self) -> dict:
         return {}
@@ -194,20 +200,82 @@ class LabelBackfill:
         return rows
 
 
+class ChannelFailures:
+    """The crowd channel's failed calls, counted per kind: ``publish`` (queries to the broker),
+    ``read`` (the label stream), ``ack`` (acknowledging label events), ``backfill`` (the server's
+    label API).
+
+    Each failure is logged at warning level with its cause. A long outage must not flood the log,
+    so a repeat of the same kind and exception type is logged at most once every ``every_s``
+    seconds, with how many there were since; the first success after failures is logged too, so
+    the log shows where an outage ended."""
+
+    KINDS = ("publish", "read", "ack", "backfill")
+
+    def __init__(self, *, every_s: float = 60.0, clock: Callable[[], float] = time.monotonic):
+        self.every_s, self.clock = every_s, clock
+        self.counts = dict.fromkeys(self.KINDS, 0)
+        self.failing: dict[str, tuple[int, str]] = {}  # kind -> (failures since its last success, last cause)
+        self._logged: dict[str, tuple[str, float, int]] = {}  # kind -> (exception type, when logged, not logged since)
+
+    def failed(self, kind: str, what: str, exc: BaseException, advice: str) -> None:
+        """Count a failed ``what`` (e.g. "reading labels from the broker") and log it with ``exc``."""
+        self.counts[kind] += 1
+        cause = f"{type(exc).__name__}: {exc}"
+        self.failing[kind] = (self.failing.get(kind, (0, ""))[0] + 1, cause)
+        now, logged = self.clock(), self._logged.get(kind)
+        if logged is None or logged[0] != type(exc).__name__:
+            log.warning("crowd channel: %s failed (%s); %s", what, cause, advice)
+            self._logged[kind] = (type(exc).__name__, now, 0)
+        elif now - logged[1] >= self.every_s:
+            log.warning("crowd channel: %s failed again, %d times in the last %.0f s (%s); %s", what, logged[2] + 1,
+                        now - logged[1], cause, advice)
+            self._logged[kind] = (logged[0], now, 0)
+        else:
+            self._logged[kind] = (logged[0], logged[1], logged[2] + 1)
+
+    def succeeded(self, kind: str) -> None:
+        if kind in self.failing:
+            failures, cause = self.failing.pop(kind)
+            self._logged.pop(kind, None)
+            log.warning("crowd channel: %s works again after %d failed calls (the last: %s)", kind, failures, cause)
+
+
+def redacted(url: str) -> str:
+    """``url`` without its password (a Redis URL may carry one)."""
+    parts = urlsplit(url)
+    if parts.password is None:
+        return url
+    host = parts.hostname or ""
+    netloc = f"{parts.username or ''}:***@{host}" + (f":{parts.port}" if parts.port else "")
+    return urlunsplit(parts._replace(netloc=netloc))
+
+
+def _duration(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.0f} min"
+
+
 class CrowdFeedback(FeedbackSource):
     """Real people through the server: queries go out through the broker, labels come back on the
     experiment's label stream. Each request waits at most ``timeout_s`` for the new queries' answers,
     then returns whatever arrived (late answers to older queries included). "I don't know" answers
     are returned too (the goal selector counts them and does not train on them). Label events are
-    deduplicated by label id and acknowledged once ingested. If the broker is unreachable, training
-    goes on without labels: a warning is logged once and the next request tries again.
+    deduplicated by label id and acknowledged once ingested.
+
+    A failed call to the broker or the server does not stop training: it is counted per kind and
+    logged with its cause (``ChannelFailures``; summary.json's ``channel_failures``), it ends that
+    request's exchange, and the next request tries again. Once no label has come for
+    ``silence_s`` seconds while queries wait (or while calls fail), ``problem()`` says so for the
+    progress line, naming where the labels should come from (``crowd_url``, the labelling page, or
+    else ``broker_name``), and a warning is logged.
 
     With a ``backfill`` (the server's label API), every request also reads the labels committed to
     SQL since the last one, so each label is used exactly once even when Redis lost its event or the
     trainer restarted from a checkpoint (``catch_up``)."""
 
     def __init__(self, broker, env: HuGEEnvLike, *, experiment: str, env_name: str | None = None, timeout_s: float = 30.0,
-                 consumer: str = "trainer", backfill: LabelBackfill | None = None):
+                 consumer: str = "trainer", backfill: LabelBackfill | None = None, silence_s: float = 600.0,
+                 crowd_url: str | None = None, broker_name: str = "the label broker"):
         self.broker = broker
         self.env = env
         self.experiment = experiment
@@ -220,32 +288,61 @@ class CrowdFeedback(FeedbackSource):
         self.unmatched = 0
         self.backfilled = 0  # labels that reached this trainer through the backfill, not the stream
         self.latencies_s: list[float] = []  # label committed to SQL -> ingested here
-        self._warned: set[str] = set()
+        self.failures = ChannelFailures()
+        self.silence_s = silence_s
+        self.crowd_url, self.broker_name = crowd_url, broker_name
+        self._heard_at: float | None = None  # the last label's arrival (or the first request), time.monotonic()
+        self._silence_logged = False
 
     def request(self, queries: list[Query]) -> list[Label]:
-        labels = self._exchange(queries)
-        return labels + self.catch_up()
+        if self._heard_at is None:
+            self._heard_at = time.monotonic()
+        labels = self._exchange(queries) + self.catch_up()
+        problem = self.problem()
+        if problem is not None and not self._silence_logged:
+            log.warning("crowd channel: %s", problem)
+        self._silence_logged = problem is not None
+        return labels
 
     def _exchange(self, queries: list[Query]) -> list[Label]:
-        labels: list[Label] = []  # kept if the broker fails half-way: these are already marked seen
+        """Publish ``queries``, then read labels until they are answered or ``timeout_s`` has passed.
+        A failed call ends the exchange (the next request starts again from the top): when one
+        broker call fails the next one nearly always fails the same way."""
+        labels: list[Label] = []  # kept if a read fails half-way: these are already marked seen
+        broker = self.broker_name
+        advice = "training goes on without these labels, and the next request tries again"
         try:
             self.broker.announce_experiment(self.experiment, self.env_name)
             for q in queries:
                 publish(self.broker, self.env, q, experiment=self.experiment)
                 self.pending[q.query_id] = q
-            waiting = {q.query_id for q in queries}
-            deadline = time.monotonic() + self.timeout_s
-            while True:
-                remaining = deadline - time.monotonic()
+        except Exception as exc:  # noqa: BLE001 - whatever failed: count it, log it, train on
+            what = f"publishing {len(queries)} queries to {broker}" if queries else f"announcing the experiment to {broker}"
+            self.failures.failed("publish", what, exc, "is it unreachable? Training goes on without labels, and the "
+                                                       "next request tries again")
+            return labels
+        self.failures.succeeded("publish")
+        waiting = {q.query_id for q in queries}
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            try:
                 events = self.broker.read_labels(self.experiment, self.consumer, count=500,
                                                  block_seconds=max(0.0, min(remaining, 1.0)) if waiting else 0.0)
-                self._ingest(events, waiting, labels)
-                if not waiting or remaining <= 0 or (not events and not queries):
-                    break
-            self._warned.discard("broker")
-        except Exception as exc:  # noqa: BLE001 - the broker is down: train on, warn once
-            self._warn_once("broker", "label broker unreachable (%s); training goes on without labels", exc)
-        return labels
+            except Exception as exc:  # noqa: BLE001
+                self.failures.failed("read", f"reading labels from {broker}", exc, advice)
+                return labels
+            self.failures.succeeded("read")
+            self._ingest(events, waiting, labels)
+            if events:
+                try:
+                    self.broker.ack_labels(self.experiment, [e.entry_id for e in events])
+                except Exception as exc:  # noqa: BLE001 - unacknowledged events are read again (and dropped by id)
+                    self.failures.failed("ack", f"acknowledging {len(events)} label events on {broker}", exc, advice)
+                    return labels
+                self.failures.succeeded("ack")
+            if not waiting or remaining <= 0 or (not events and not queries):
+                return labels
 
     def catch_up(self) -> list[Label]:
         """Labels committed to SQL that the stream has not delivered (none without a backfill)."""
@@ -253,10 +350,11 @@ class CrowdFeedback(FeedbackSource):
             return []
         try:
             rows = self.backfill.fetch()
-        except Exception as exc:  # noqa: BLE001 - the server is down: the next request tries again
-            self._warn_once("backfill", "label backfill from the server failed (%s); will retry", exc)
+        except Exception as exc:  # noqa: BLE001 - the server is down or refuses: the next request tries again
+            self.failures.failed("backfill", f"reading labels back from {self.backfill.client.base_url}", exc,
+                                 "is the crowd server reachable, and the token right? The next request tries again")
             return []
-        self._warned.discard("backfill")
+        self.failures.succeeded("backfill")
         labels = []
         for row in rows:
             if row["label_id"] in self.seen:
@@ -264,6 +362,7 @@ class CrowdFeedback(FeedbackSource):
             self.seen.add(row["label_id"])
             self.pending.pop(row["query_id"], None)
             self.backfilled += 1
+            self._heard()
             self._latency(row["created_at"])
             labels.append(Label(row["query_id"], np.asarray(row["left_state"], np.float32),
                                 np.asarray(row["right_state"], np.float32), np.asarray(row["goal"], np.float32),
@@ -283,10 +382,12 @@ class CrowdFeedback(FeedbackSource):
                     self.unmatched += 1
                 continue  # the backfill brings it, with its states
             self.seen.add(wire.label_id)
+            self._heard()
             self._latency(wire.created_at)
             labels.append(Label(query.query_id, query.left_state, query.right_state, query.goal, wire.choice))
-        if events:
-            self.broker.ack_labels(self.experiment, [e.entry_id for e in events])
+
+    def _heard(self) -> None:
+        self._heard_at = time.monotonic()
 
     def _latency(self, created_at) -> None:
         if isinstance(created_at, str):
@@ -298,22 +399,33 @@ class CrowdFeedback(FeedbackSource):
         ms = np.asarray(self.latencies_s) * 1000.0
         latency = ({"label_latency_ms_p50": round(float(np.percentile(ms, 50)), 1),
                     "label_latency_ms_p99": round(float(np.percentile(ms, 99)), 1)} if len(ms) else {})
-        return {"labels_backfilled": self.backfilled, "labels_unmatched": self.unmatched, **latency}
+        return {"labels_backfilled": self.backfilled, "labels_unmatched": self.unmatched,
+                "channel_failures": dict(self.failures.counts), **latency}
 
-    def _warn_once(self, what: str, message: str, *args) -> None:
-        if what not in self._warned:
-            log.warning(message, *args)
-            self._warned.add(what)
+    def problem(self) -> str | None:
+        """Once no label has come for ``silence_s`` while queries wait or calls fail: how long, how
+        many wait, what fails, and where the labels should come from."""
+        if self._heard_at is None:
+            return None
+        silent = time.monotonic() - self._heard_at
+        if silent < self.silence_s or not (self.pending or self.failures.failing):
+            return None
+        waiting = f" while {len(self.pending)} queries wait" if self.pending else ""
+        where = f"crowd: {self.crowd_url}" if self.crowd_url else f"labels come through {self.broker_name}"
+        failing = "".join(f"; {kind} failed {n} times ({cause})" for kind, (n, cause) in self.failures.failing.items())
+        return f"no label for {_duration(silent)}{waiting} — is the crowd server reachable? ({where}){failing}"
 
     def state_dict(self) -> dict:
         return {"seen": sorted(self.seen), "unmatched": self.unmatched, "backfilled": self.backfilled,
                 "backfill_after": self.backfill.after if self.backfill else None,
+                "channel_failures": dict(self.failures.counts),
                 "pending": {k: (q.left_state, q.right_state, q.goal) for k, q in self.pending.items()}}
 
     def load_state_dict(self, state: dict) -> None:
         self.seen = set(state["seen"])
         self.unmatched = state["unmatched"]
         self.backfilled = state.get("backfilled", 0)
+        self.failures.counts.update(state.get("channel_failures", {}))
         if self.backfill is not None:
             saved = state.get("backfill_after")
             self.backfill.after = 0 if saved is None else saved  # never read before the checkpoint: read all
@@ -331,6 +443,10 @@ def make_crowd_feedback(cfg: TrainConfig, env: HuGEEnvLike, *, broker=None, serv
             raise ValueError(f"--server-url {cfg.server_url} needs a token for the label backfill: set "
                              "HUGE_TRAINER_TOKEN (or HUGE_ADMIN_TOKEN) to the server's token")
         backfill = LabelBackfill(cfg.server_url, token, experiment)
-    broker = broker or RedisBroker(cfg.redis_url, prefix=cfg.key_prefix)
+    broker_name = "the label broker"
+    if broker is None:
+        broker = RedisBroker(cfg.redis_url, prefix=cfg.key_prefix)
+        broker_name = f"the label broker at {redacted(cfg.redis_url)} (key prefix {cfg.key_prefix!r})"
     return CrowdFeedback(broker, env, experiment=experiment, env_name=cfg.env, timeout_s=cfg.label_timeout_s,
-                         backfill=backfill)
+                         backfill=backfill, silence_s=cfg.label_silence_s, broker_name=broker_name,
+                         crowd_url=f"{cfg.server_url.rstrip('/')}/e/{experiment}" if cfg.server_url else None)

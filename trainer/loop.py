@@ -49,6 +49,8 @@ class Progress:
     success_rate: float | None
     final_distance: float | None
     labels: int
+    feedback_problem: str | None = None
+    """What the feedback source says is wrong (a crowd that has been silent too long), or None."""
 
 
 @dataclass
@@ -331,7 +333,8 @@ class HuGE:
     def _progress(self) -> Progress:
         e = self.last_eval
         return Progress(self.counters.env_steps, self.cfg.max_env_steps, self.counters.episode,
-                        e.success_rate if e else None, e.final_distance if e else None, self.counters.labels_used)
+                        e.success_rate if e else None, e.final_distance if e else None, self.counters.labels_used,
+                        self.feedback.problem() if self.feedback else None)
 
     class _Timer:
         def __init__(self, timings: dict[str, float], key: str):

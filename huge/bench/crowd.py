@@ -48,7 +48,8 @@ def run_distributed(*, seed: int, out: Path, annotators: int, noise: float, skip
     url = f"http://127.0.0.1:{port}"
     token = uuid.uuid4().hex * 2
     env = {**os.environ, "HUGE_ENV": "production", "HUGE_DATABASE_URL": database_url, "HUGE_REDIS_URL": redis_url,
-           "HUGE_KEY_PREFIX": prefix, "HUGE_RATE_LIMIT_PER_IP": "0", "HUGE_SECRET_KEY": uuid.uuid4().hex * 2,
+           "HUGE_KEY_PREFIX": prefix, "HUGE_RATE_LIMIT_PER_IP": "0", "HUGE_RATE_LIMIT_SESSIONS_PER_IP": "0",
+           "HUGE_SECRET_KEY": uuid.uuid4().hex * 2,
            "HUGE_ADMIN_TOKEN": token, "HUGE_TRAINER_TOKEN": uuid.uuid4().hex * 2, "OMP_NUM_THREADS": "1"}
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "processes.log"

@@ -276,6 +276,7 @@ def run_server_bench(*, levels: list[int], seconds: float, workers: int, port: i
     url = f"http://127.0.0.1:{port}"
     env = {**os.environ, "HUGE_ENV": "development", "HUGE_DATABASE_URL": database_url, "HUGE_REDIS_URL": redis_url,
            "HUGE_KEY_PREFIX": prefix, "HUGE_RATE_LIMIT_PER_IP": "0", "HUGE_RATE_LIMIT_PER_ANNOTATOR": "0",
+           "HUGE_RATE_LIMIT_SESSIONS_PER_IP": "0",
            "HUGE_SECRET_KEY": uuid.uuid4().hex * 2, "HUGE_ADMIN_TOKEN": uuid.uuid4().hex * 2}
     server_log = Path(tempfile.gettempdir()) / f"{prefix}-server.log"
     console.print(f"  server log: {server_log}")

@@ -1,4 +1,5 @@
-"""Admin API (bearer token or the dashboard's session cookie)."""
+"""Admin API (bearer token or the dashboard's session cookie; 429 after too many wrong tokens from one
+address, ``server.deps.require_admin``)."""
 
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ router = APIRouter(prefix="/api/v1/admin", tags=["admin"])
 
 
 @router.get("/queries/{query_id}", response_model=AdminQueryPublic,
-            responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 404: {"model": ErrorPublic}})
+            responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 429: {"model": ErrorPublic}, 404: {"model": ErrorPublic}})
 async def admin_query(_: AdminDep, query_id: QueryIdDep, server: ServerDep) -> AdminQueryPublic:
     """A served query's states and goal (and the oracle's answer when the trainer supplied one)."""
     return await server.db.run(_admin_query, query_id=query_id)
@@ -38,13 +39,13 @@ def _admin_query(session: Session, *, query_id: str) -> AdminQueryPublic:
                             oracle_choice=Choice(query.oracle_choice) if query.oracle_choice else None)
 
 
-@router.get("/stats", responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}})
+@router.get("/stats", responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 429: {"model": ErrorPublic}})
 async def admin_stats(_: AdminDep, server: ServerDep) -> dict:
     """Labels per experiment / hour / choice, annotators total and active now, per-annotator quality."""
     return await server.db.run(stats.dashboard_stats, broker=server.broker)
 
 
-@router.get("/demographics", responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}})
+@router.get("/demographics", responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 429: {"model": ErrorPublic}})
 async def admin_demographics(_: AdminDep, server: ServerDep) -> dict:
     """Counts and percentages per demographics field (the paper's tables)."""
     return await server.db.run(stats.demographics_tables)
@@ -56,7 +57,7 @@ EXPORT_COLUMNS = ["label_id", "query_id", "annotator_id", "choice", "response_ms
 
 @router.get("/experiments/{experiment}/labels.{fmt}", response_class=Response,
             responses={200: {"content": {"text/csv": {}, "application/x-ndjson": {}}},
-                       401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 404: {"model": ErrorPublic}})
+                       401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 429: {"model": ErrorPublic}, 404: {"model": ErrorPublic}})
 async def export_labels(experiment: Slug, fmt: str, _: AdminDep, server: ServerDep) -> Response:
     """Every label of an experiment with its query's states, as CSV or JSONL."""
     if fmt not in ("csv", "jsonl"):
@@ -79,7 +80,7 @@ def _export_rows(session: Session, broker: Broker, *, experiment: str) -> list[d
 
 
 @router.get("/run/{name}.png", response_class=Response,
-            responses={200: {"content": {"image/png": {}}}, 401: {"model": ErrorPublic}, 403: {"model": ErrorPublic},
+            responses={200: {"content": {"image/png": {}}}, 401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 429: {"model": ErrorPublic},
                        404: {"model": ErrorPublic}})
 def run_plot(name: str, request: Request, _: AdminDep) -> Response:
     """The embedded trainer's live plots (curves or heatmap), when this server runs beside it."""

@@ -38,7 +38,8 @@ def _experiments(session: Session, broker: Broker) -> ExperimentsPublic:
 
 
 @router.get("/{experiment}/labels", response_model=LabelsPublic,
-            responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 404: {"model": ErrorPublic}})
+            responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 404: {"model": ErrorPublic},
+                       429: {"model": ErrorPublic, "description": "too many wrong tokens from this address (Retry-After)"}})
 async def backfill_labels(experiment: Slug, _: TrainerDep, server: ServerDep,
                           after: Annotated[int, Query(ge=0, le=BIGINT_MAX)] = 0,
                           limit: Annotated[int, Query(ge=1, le=5000)] = 1000) -> LabelsPublic:

@@ -9,7 +9,14 @@ from fastapi import APIRouter, HTTPException, Path, Response
 from contract.keys import ImageKind
 from server import services
 from server.deps import AnnotatorDep, QueryIdDep, ServerDep, forget_annotator
-from server.schemas import ErrorPublic, LabelCreate, LabelCreated, Progress, QueryPublic
+from server.schemas import (
+    BODY_NOT_TEXT,
+    ErrorPublic,
+    LabelCreate,
+    LabelCreated,
+    Progress,
+    QueryPublic,
+)
 
 router = APIRouter(prefix="/api/v1", tags=["queries"])
 Slug = Annotated[str, Path(pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$")]
@@ -45,7 +52,7 @@ async def query_image(query_id: QueryIdDep, which: ImageKind, server: ServerDep)
 
 
 @router.post("/queries/{query_id}/label", status_code=201, response_model=LabelCreated,
-             responses={401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 404: {"model": ErrorPublic},
+             responses={400: BODY_NOT_TEXT, 401: {"model": ErrorPublic}, 403: {"model": ErrorPublic}, 404: {"model": ErrorPublic},
                         409: {"model": ErrorPublic}, 410: {"model": ErrorPublic}, 413: {"model": ErrorPublic},
                         429: {"model": ErrorPublic}})
 async def answer_query(query_id: QueryIdDep, body: LabelCreate, annotator_id: AnnotatorDep,

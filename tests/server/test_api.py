@@ -225,11 +225,16 @@ def test_label_backfill_pages_through_the_labels(service):
 
 
 def test_rate_limits_give_429(service):
-    service.app.state.annotator_limiter.per_minute = 3
-    annotator = service.new_annotator()
-    service.seed()
-    codes = [annotator.get("/api/v1/experiments/exp-a/queries/next").status_code for _ in range(5)]
-    assert codes[-1] == 429
+    from fastapi.testclient import TestClient
+
+    from server.app import create_app
+
+    settings = service.settings.model_copy(update={"rate_limit_per_annotator": 3})
+    with TestClient(create_app(settings, broker=service.broker), base_url=BASE) as annotator:
+        assert annotator.post("/api/v1/annotators").status_code == 201
+        service.seed()
+        answers = [annotator.get("/api/v1/experiments/exp-a/queries/next") for _ in range(5)]
+    assert answers[-1].status_code == 429 and answers[-1].headers["retry-after"] == "60"
 
 
 def test_a_label_survives_a_broker_failure_and_is_published_later(service, monkeypatch):

@@ -2,7 +2,6 @@
 public origin, the hosts the server answers to, whose X-Forwarded-For the rate limit believes, and
 the security headers on every response."""
 
-import time
 import uuid
 
 import httpx
@@ -99,16 +98,6 @@ def until_refused(base: str, headers: dict[str, str]) -> list[int]:
     return codes
 
 
-def in_one_window(check) -> None:
-    """Run ``check`` inside one of the rate limiter's one-minute windows (again if it straddled two)."""
-    for _ in range(2):
-        window = int(time.time() // 60)
-        outcome = check()
-        if int(time.time() // 60) == window:
-            return outcome
-    raise AssertionError("two tries straddled a minute boundary")
-
-
 def test_x_forwarded_for_from_a_loopback_client_is_not_believed_by_default(servers):
     bases, _ = servers
 
@@ -118,7 +107,7 @@ def test_x_forwarded_for_from_a_loopback_client_is_not_believed_by_default(serve
                    for address in ("203.0.113.7", "203.0.113.8")]
         return codes, spoofed
 
-    codes, spoofed = in_one_window(check)
+    codes, spoofed = check()  # the limit is a moving window: no minute boundary to straddle
     assert codes[-1] == 429, codes
     assert spoofed == [429, 429]
 
@@ -131,7 +120,7 @@ def test_x_forwarded_for_from_a_trusted_proxy_is_the_address_counted(servers):
         other = httpx.get(f"{bases['trusting']}/healthz", headers={"X-Forwarded-For": "203.0.113.8"})
         return first, other.status_code
 
-    first, other = in_one_window(check)
+    first, other = check()
     assert first == [200] * LIMIT + [429]  # this address's own budget, not the readiness checks'
     assert other == 200
 

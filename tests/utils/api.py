@@ -30,7 +30,7 @@ def service_context(*, lease_seconds: float, **settings_overrides):
     prefix = fresh_prefix()
     settings = Settings(_env_file=None, env="test", database_url=url, redis_url=REDIS_URL, key_prefix=prefix,
                         admin_token=ADMIN_TOKEN, secret_key="secret-for-tests-0123456789abcdef", lease_seconds=lease_seconds,
-                        rate_limit_per_ip=10_000, rate_limit_per_annotator=10_000,
+                        rate_limit_per_ip=10_000, rate_limit_per_annotator=10_000, rate_limit_sessions_per_ip=10_000,
                         allowed_hosts=["testserver"],  # TestClient's host name
                         **settings_overrides)
     app = create_app(settings)

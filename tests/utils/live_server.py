@@ -44,6 +44,7 @@ def server_env(*, database_url: str, redis_url: str, prefix: str, admin_token: s
 
     return {**os.environ, "HUGE_ENV": "test", "HUGE_DATABASE_URL": database_url, "HUGE_REDIS_URL": redis_url,
             "HUGE_KEY_PREFIX": prefix, "HUGE_RATE_LIMIT_PER_IP": "0", "HUGE_RATE_LIMIT_PER_ANNOTATOR": "0",
+            "HUGE_RATE_LIMIT_SESSIONS_PER_IP": "0",
             "HUGE_SECRET_KEY": "test-secret-0123456789abcdefghij", "HUGE_ADMIN_TOKEN": admin_token,
             "OMP_NUM_THREADS": "1"}
 

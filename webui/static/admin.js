@@ -39,6 +39,8 @@
     for (const c of ["left", "right", "unknown"]) text($(`labels-${c}`), stats.labels.by_choice[c]);
     text($("annotators-total"), stats.annotators.total);
     text($("annotators-active"), stats.annotators.active_now);
+    text($("labels-undelivered"), stats.outbox.undelivered);
+    $("undelivered-tile").classList.toggle("alert", stats.outbox.undelivered > 0);
     chart(stats.labels.per_hour);
     $("experiments").replaceChildren(...stats.experiments.map((e) => {
       const tr = document.createElement("tr");
