@@ -439,6 +439,51 @@ def bench_server(
                      console=console)
 
 
+@bench_app.command("crowd-abuse")
+def bench_crowd_abuse(
+    annotators: Annotated[int, typer.Option(min=20, max=2000, help="Simulated annotators: 80% honest, 5% each "
+                                            "hoarders, abandoners, replayers and hostile clients.")] = 1000,
+    seconds: Annotated[float, typer.Option(min=10, max=900, help="How long they run.")] = 300,
+    workers: Annotated[int, typer.Option(min=1, max=8, help="uvicorn worker processes.")] = 2,
+    lease_seconds: Annotated[float, typer.Option(min=1, max=120, help="HUGE_LEASE_SECONDS: short, so leases "
+                                                 "lapse within the run.")] = 10,
+    think: Annotated[str, typer.Option(help="Seconds an honest annotator looks at a pair, min-max.")] = "1-5",
+    per_ip_limit: Annotated[int, typer.Option(min=0, help="HUGE_RATE_LIMIT_PER_IP (127.0.0.1 is exempt).")] = 600,
+    per_annotator_limit: Annotated[int, typer.Option(min=0, help="HUGE_RATE_LIMIT_PER_ANNOTATOR.")] = 240,
+    sessions_limit: Annotated[int, typer.Option(min=0, help="HUGE_RATE_LIMIT_SESSIONS_PER_IP (127.0.0.1 is "
+                                                "exempt).")] = 30,
+    processes: Annotated[int, typer.Option(min=0, max=8, help="Load-generator processes; 0: one up to 250 "
+                                           "annotators, else two.")] = 0,
+    port: Annotated[int, typer.Option(min=0, max=65535, help="0 picks a free port.")] = 0,
+    database_admin_url: Annotated[str, typer.Option(help="PostgreSQL DSN used to create a fresh database.")] =
+        "postgresql://postgres@127.0.0.1:5432/postgres",
+    redis_url: Annotated[str, typer.Option()] = "redis://127.0.0.1:6379/0",
+    benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
+    kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept (run-NN.json).")] = Path("docs/benchmarks/runs"),
+) -> None:
+    """Honest annotators beside hoarders, abandoners, replayers and hostile clients against uvicorn +
+    PostgreSQL + Redis on 127.0.0.1; exits 1 when something was lost or doubled, a 5xx was sent or a limit
+    was bypassed. Records in BENCHMARKS.md."""
+    from huge.bench.abuse import Limits, run_abuse_bench
+
+    low, _, high = think.partition("-")
+    try:
+        think_range = (float(low), float(high or low))
+    except ValueError:
+        fail(f"--think expects min-max seconds such as 1-5, got {think!r}")
+    if not 0 <= think_range[0] <= think_range[1] < lease_seconds:
+        fail(f"--think {think} must be a range within the lease ({lease_seconds:g} s), or honest answers lapse")
+    record = run_abuse_bench(annotators=annotators, seconds=seconds, workers=workers, lease_seconds=lease_seconds,
+                             think=think_range, limits=Limits(per_ip=per_ip_limit, per_annotator=per_annotator_limit,
+                                                              sessions_per_ip=sessions_limit),
+                             processes=processes, port=port, database_admin_url=database_admin_url,
+                             redis_url=redis_url, kept=kept, benchmarks_file=benchmarks_file, console=console)
+    if record["missed"]:
+        console.print("[yellow]targets missed: " + "; ".join(record["missed"]) + "[/yellow]")
+    if record["failures"]:
+        fail("correctness checks failed: " + "; ".join(record["failures"]), code=1)
+
+
 @bench_app.command("robots")
 def bench_robots(
     envs: Annotated[str, typer.Option(help="Comma-separated robot tasks.")] = "pusher,kitchen,block_stacking,bandu",

@@ -7,6 +7,7 @@ import asyncio
 import gc
 import json
 import logging
+import math
 from collections.abc import Sequence
 from contextlib import asynccontextmanager
 from urllib.parse import urlsplit
@@ -162,6 +163,17 @@ async def _warm(dialect: Dialect, broker: Broker, *, connections: int, timeout: 
             log.warning("could not connect to %s at startup (%s); connecting on demand", what, task.exception())
 
 
+def _finite(value):
+    """``value`` with every float that JSON cannot hold (inf, nan) written as its text."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite(v) for v in value]
+    return value
+
+
 def make_broker(settings: Settings) -> Broker:
     kwargs = {"lease_seconds": settings.lease_seconds, "image_ttl_seconds": settings.image_ttl_seconds}
     if settings.redis_url:
@@ -218,7 +230,8 @@ def create_app(settings: Settings | None = None, *, broker: Broker | None = None
     async def validation_error(_: Request, exc: RequestValidationError):
         # FastAPI's own 422 body, with ASCII escapes: the errors echo the input, and a lone surrogate
         # (JSON's "\ud800" is valid) cannot be encoded as UTF-8, which made the 422 a 500
-        body = json.dumps({"detail": jsonable_encoder(exc.errors())}, allow_nan=False, separators=(",", ":"))
+        # (and a number JSON cannot hold, 1e400 read as inf, is echoed as its text)
+        body = json.dumps({"detail": _finite(jsonable_encoder(exc.errors()))}, allow_nan=False, separators=(",", ":"))
         return Response(body, status_code=422, media_type="application/json")
 
     for module in (queries, annotators, experiments, health, admin, pages, dashboard):  # hot routes first: matched in order

@@ -6,7 +6,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from huge.bench import crowd, envs, nav, robots, server
+from huge.bench import abuse, crowd, envs, nav, robots, server
 
 MARKER = re.compile(r"<!-- bench:(?P<key>[^ ]+) -->\n.*?<!-- /bench:(?P=key) -->\n", re.S)
 
@@ -25,10 +25,12 @@ def build_section(key: str, kept: Path, page: Path) -> str:
         return server.server_table(kept / key)
     if key == "crowd":
         return crowd.crowd_table(kept / "crowd")
+    if key == abuse.KEY:
+        return abuse.abuse_table(kept / abuse.KEY)
     if key == "envs":
         return envs.envs_table(kept / "envs")
     raise UnknownSection(f"{page} marks a section 'bench:{key}' that no bench builds; expected nav:<env>-noise<sigma>, "
-                         "robots, server, server-think<seconds>, crowd or envs")
+                         "robots, server, server-think<seconds>, crowd, crowd-abuse or envs")
 
 
 def rebuild(page: Path, kept: Path) -> str:

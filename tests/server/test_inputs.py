@@ -55,6 +55,18 @@ def test_a_lone_surrogate_is_a_422_not_a_500(service, path):
     assert [error["loc"] for error in response.json()["detail"]] == [["body", field]]
 
 
+@pytest.mark.parametrize("body", ['{"choice": "left", "response_ms": 1e400}', '{"choice": -1e400}'])
+def test_a_number_json_cannot_hold_is_a_422_not_a_500(service, body):
+    """1e400 reads as inf; the 422 echoes it, and JSON has no inf (found by `huge bench crowd-abuse`)."""
+    (q,) = service.seed()
+    annotator = annotator_of(service)
+    annotator.get("/api/v1/experiments/exp-a/queries/next")
+    response = annotator.post(f"/api/v1/queries/{q.query_id}/label", content=body,
+                              headers={"content-type": "application/json"})
+    assert response.status_code == 422, response.text
+    assert "inf" in response.text
+
+
 @pytest.mark.parametrize("field", ["prolific_pid", "study_id", "session_id"])
 def test_a_nul_in_a_study_id_is_a_422_naming_the_field(service, field):
     client = client_of(service)

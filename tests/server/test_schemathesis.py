@@ -18,7 +18,7 @@ import httpx
 import pytest
 
 from contract.broker import RedisBroker
-from huge.bench.common import wait_ready
+from huge.bench.common import stop, wait_ready
 from tests.utils.live_server import prepare_service
 from tests.utils.services import REDIS_URL, delete_prefix, redis_or_fail
 from trainer.queries import png, seed_queries
@@ -118,7 +118,6 @@ def test_every_operation_conforms_to_the_openapi_document(tmp_path):
         assert done.returncode == 0, done.stdout[-6000:] + done.stderr[-2000:]
         assert "Selected: " in done.stdout and "Authentication failed" not in done.stdout, done.stdout[-3000:]
     finally:
-        server.kill()
-        server.wait()
+        stop(server)  # a terminate, so that uvicorn ends its worker processes too (a kill orphans them)
         delete_prefix(client, setup.prefix)
         setup.drop()
