@@ -55,8 +55,8 @@ class Leased(NamedTuple):
     """What the lease statement returns."""
 
     done: int  # the annotator's label count
-    lease_expires_at: dt.datetime  # UTC, as the query row now has it
-    answered: bool  # this annotator has labelled the query already (its completion is still on its way)
+    lease_expires_at: dt.datetime | None  # UTC, as the query row now has it (None: answered, so not leased)
+    answered: bool  # someone has labelled the query already (its completion is still on its way to the broker)
 
 
 class Answered(NamedTuple):
@@ -78,8 +78,8 @@ class Dialect(ABC):
         else only its lease fields; the annotator's last_seen_at when ``touch``. With ``again`` (the
         broker returned the annotator's open lease) a row already leased to it with this entry
         keeps its lease_expires_at: the expiry the first call gave. Returns the annotator's
-        (``row["leased_to"]``) label count, the row's lease expiry, and whether it has answered
-        this query already."""
+        (``row["leased_to"]``) label count, the row's lease expiry, and whether anyone has answered
+        this query already (then the caller completes it and leases another)."""
 
     @abstractmethod
     async def answer_query(self, values: dict[str, Any]) -> Answered | None:
@@ -110,7 +110,8 @@ class PostgreSQL(Dialect):
     # label count. A lease lost in a crash only means the query is offered again (the broker holds
     # the lease); a query row lost that way makes its answer a 404 until it is served again (and any
     # later durable commit, such as a label's, flushes the earlier WAL too): so this commit skips
-    # the WAL flush. The open lease asked for again keeps its expiry.
+    # the WAL flush. The open lease asked for again keeps its expiry; an answered query (its
+    # completion still on its way to the broker) keeps its last lease, so nobody else may answer it.
     LEASE = f"""
 WITH relaxed AS (SELECT set_config('synchronous_commit', 'off', true) AS setting),
 upsert AS (
@@ -119,10 +120,11 @@ upsert AS (
         lease_expires_at = CASE WHEN %(again)s AND queries.leased_to = EXCLUDED.leased_to
                                      AND queries.lease_entry_id = EXCLUDED.lease_entry_id
                                 THEN queries.lease_expires_at ELSE EXCLUDED.lease_expires_at END
+        WHERE NOT EXISTS (SELECT FROM labels WHERE labels.query_id = EXCLUDED.id)
     RETURNING lease_expires_at),
 touch AS (UPDATE annotators SET last_seen_at = %(first_served_at)s WHERE id = %(leased_to)s AND %(touch)s RETURNING 1)
 SELECT (SELECT count(*) FROM labels WHERE annotator_id = %(leased_to)s) AS done, (SELECT lease_expires_at FROM upsert),
-       EXISTS (SELECT FROM labels WHERE query_id = %(id)s AND annotator_id = %(leased_to)s), (SELECT setting FROM relaxed)
+       EXISTS (SELECT FROM labels WHERE query_id = %(id)s), (SELECT setting FROM relaxed)
 """
     JSON_COLUMNS = tuple(c for c in QUERY_COLUMNS if isinstance(_queries.c[c].type, JSON))
     # The answer: inserted only while this annotator holds the lease (a durable commit). The
@@ -147,7 +149,7 @@ SELECT answer.seq, lease.experiment_id, lease.lease_entry_id FROM answer CROSS J
         params = {**row, **{c: Json(row[c]) for c in self.JSON_COLUMNS}, "touch": touch, "again": again}
         result = await self.direct.one(self.LEASE, params)
         assert result is not None, "the lease statement returns one row"
-        return Leased(int(result[0]), result[1].astimezone(dt.UTC), bool(result[2]))
+        return Leased(int(result[0]), result[1] and result[1].astimezone(dt.UTC), bool(result[2]))
 
     async def answer_query(self, values: dict[str, Any]) -> Answered | None:
         found = await self.direct.one(self.ANSWER, values)  # DuplicateRow on the unique (query, annotator)
@@ -165,7 +167,8 @@ SELECT answer.seq, lease.experiment_id, lease.lease_entry_id FROM answer CROSS J
 
 def _upsert_renewing_the_lease() -> Any:
     """INSERT a query row, or on conflict only renew its lease fields (the expiry kept when the
-    annotator's open lease is asked for ``again``); returns the row's lease expiry."""
+    annotator's open lease is asked for ``again``; nothing when the query has a label, so that
+    no second annotator holds a lease on it); returns the row's lease expiry."""
     stmt = sqlite.insert(_queries)
     kept = and_(bindparam("again", type_=Boolean), _queries.c.leased_to == stmt.excluded.leased_to,
                 _queries.c.lease_entry_id == stmt.excluded.lease_entry_id)
@@ -173,6 +176,7 @@ def _upsert_renewing_the_lease() -> Any:
         index_elements=[_queries.c.id],
         set_={"leased_to": stmt.excluded.leased_to, "lease_entry_id": stmt.excluded.lease_entry_id,
               "lease_expires_at": case((kept, _queries.c.lease_expires_at), else_=stmt.excluded.lease_expires_at)},
+        where=~exists().where(_labels.c.query_id == stmt.excluded.id),  # an answered query keeps its last lease
     ).returning(_queries.c.lease_expires_at)
 
 
@@ -186,8 +190,7 @@ class SQLite(Dialect):
     LEASE_OF = (select(_queries.c.experiment_id, _queries.c.leased_to, _queries.c.lease_expires_at,
                        _queries.c.lease_entry_id).where(_queries.c.id == bindparam("query_id")))
     INSERT_LABEL = insert(_labels).returning(_labels.c.seq)
-    ANSWERED = select(exists().where(_labels.c.query_id == bindparam("b_query"),
-                                     _labels.c.annotator_id == bindparam("b_annotator")))
+    ANSWERED = select(exists().where(_labels.c.query_id == bindparam("b_query")))
 
     def __init__(self, db: Db):
         self.db = db
@@ -210,13 +213,13 @@ class SQLite(Dialect):
     @classmethod
     def _lease(cls, session: Session, *, row: dict[str, Any], touch: bool, again: bool) -> Leased:
         connection = session.connection()
-        expires = connection.execute(cls.LEASE, {**row, "again": again}).scalar_one()
+        expires = connection.execute(cls.LEASE, {**row, "again": again}).scalar()  # None: answered, not leased
         if touch:
             connection.execute(cls.TOUCH_ANNOTATOR, {"b_id": row["leased_to"], "b_stamp": row["first_served_at"]})
         done = int(connection.execute(LABELS_DONE, {"annotator_id": row["leased_to"]}).scalar() or 0)
-        answered = bool(connection.execute(cls.ANSWERED, {"b_query": row["id"], "b_annotator": row["leased_to"]}).scalar())
+        answered = bool(connection.execute(cls.ANSWERED, {"b_query": row["id"]}).scalar())
         session.commit()
-        return Leased(done, utc(expires), answered)
+        return Leased(done, expires and utc(expires), answered)
 
     @classmethod
     def _answer(cls, session: Session, *, values: dict[str, Any]) -> Answered | None:

@@ -159,6 +159,7 @@ class Lease:
 
 SEEN_EVERY_SECONDS = 30.0  # an annotator's last_seen_at is refreshed at most this often by leasing
 SEEN_MAX = 100_000  # annotators whose last refresh is remembered per process (about 10 MB at most)
+ANSWERED_RETRIES = 5  # leases per call that may bring queries answered but not yet completed in the broker
 _seen: dict[str, float] = {}
 
 
@@ -174,39 +175,44 @@ async def lease_query(db: Db, dialect: Dialect, broker: Broker, *, experiment: s
     The experiment (cached after its first use), the broker's lease on the event loop, then the
     dialect's lease statement: the query row on its first serving, the lease fields every time,
     at most every 30 s the annotator's last_seen_at, and the annotator's label count. A query the
-    annotator has answered already (its completion still on its way to the broker: the outbox
-    delivers it after the 201) is completed by the broker's next lease, which brings another."""
+    query someone has answered already (its completion still on its way to the broker: the outbox
+    delivers it after the 201, and meanwhile its lease may lapse there) is completed by the
+    broker's next lease, which brings another: a query takes one label."""
     if images is not None and images.max_bytes <= 0:  # the cache is off: no PNGs with the lease
         images = None
     ref = cached_experiment(db.key, experiment)
     if ref is None:
         ref = await db.run(experiment_ref, broker=broker, name=experiment)
     answered: str | None = None
-    while True:
+    for _ in range(ANSWERED_RETRIES):
+        # the lease's clock starts before the broker's does: the expiry we give is never later than
+        # the moment the broker offers the query to someone else
+        started = now()
         leased = await broker.lease_query(ref.name, annotator_id, images=images is not None, answered=answered)
         if leased is None:
             return None
         row, seen_at = _lease_row(leased, experiment=ref, annotator_id=annotator_id,
-                                  lease_seconds=broker.lease_seconds, images=images)
+                                  lease_seconds=broker.lease_seconds, images=images, started=started)
         written = await dialect.lease_query(row, touch=seen_at is not None, again=leased.lease_left is not None)
         if seen_at is not None:
             if len(_seen) >= SEEN_MAX:  # anyone may start a session; the refresh rides in the lease's statement
                 _seen.clear()
             _seen[annotator_id] = seen_at
-        if not written.answered or answered is not None:  # (a second one answered: its answer is a 409, as before)
+        if not written.answered and written.lease_expires_at is not None:
             return Lease(leased.query.query_id, written.lease_expires_at), written.done
-        answered = leased.entry_id  # completed by the next lease, at most once per call
+        answered = leased.entry_id  # completed by the next lease
+    return None  # (only answered queries came back: their completions are on their way; ask again)
 
 
-def _lease_row(leased: LeasedQuery, *, experiment: ExperimentRef, annotator_id: str,
-               lease_seconds: float, images: ImageCache | None) -> tuple[dict[str, Any], float | None]:
+def _lease_row(leased: LeasedQuery, *, experiment: ExperimentRef, annotator_id: str, lease_seconds: float,
+               images: ImageCache | None, started: dt.datetime) -> tuple[dict[str, Any], float | None]:
     """The query row of a lease from the broker (its PNGs kept in ``images``) and the moment to
     remember as this annotator's last_seen_at refresh (None: not due)."""
     q = leased.query
     if images is not None:
         images.put(q.query_id, leased.images)
     stamp = now()
-    expires = stamp + dt.timedelta(seconds=lease_seconds if leased.lease_left is None else leased.lease_left)
+    expires = started + dt.timedelta(seconds=lease_seconds if leased.lease_left is None else leased.lease_left)
     row = {"id": q.query_id, "experiment_id": experiment.id, "left_state": q.left_state, "right_state": q.right_state,
            "goal": q.goal, "oracle_choice": q.oracle_choice.value if q.oracle_choice else None,
            "image_keys": {k: f"{q.query_id}:{k}" for k in ("goal", "left", "right")}, "first_served_at": stamp,

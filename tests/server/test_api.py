@@ -171,6 +171,24 @@ def test_asking_again_before_answering_gives_the_same_query_and_lease(service, m
     assert service.broker.queue_depth("exp-a") == 2, "that lease completed the answered query"
 
 
+def test_an_answered_query_whose_lease_lapses_before_its_completion_is_not_leased_again(service, monkeypatch):
+    """Under load the outbox may complete an answered query in the broker after its lease there has
+    lapsed; the next annotator then gets another query, and the answered one keeps its one label
+    (`huge bench crowd-abuse` at 1,000 annotators found 24 queries with two labels)."""
+    first_q, second_q = service.seed(n=2)
+    a, b = service.new_annotator(), service.new_annotator()
+    url = "/api/v1/experiments/exp-a/queries/next"
+    assert a.get(url).json()["query_id"] == first_q.query_id
+    held = []  # the outbox is slow: the answer's completion in the broker waits
+    monkeypatch.setattr(service.app.state.server.outbox.delivery, "put", lambda _seq, delivery: held.append(delivery))
+    assert a.post(f"/api/v1/queries/{first_q.query_id}/label", json={"choice": "left"}).status_code == 201
+    time.sleep(1.2)  # past the lease (1 s): in the broker the answered query is free again
+    assert b.get(url).json()["query_id"] == second_q.query_id
+    assert b.post(f"/api/v1/queries/{first_q.query_id}/label", json={"choice": "right"}).status_code == 410
+    with service.app.state.sessions() as session:
+        assert session.scalar(select(func.count()).select_from(Label).where(Label.query_id == first_q.query_id)) == 1
+
+
 def test_asking_again_does_not_extend_the_lease(service):
     (q,) = service.seed()
     annotator = service.new_annotator()
