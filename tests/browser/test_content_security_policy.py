@@ -1,11 +1,10 @@
 """The pages work under their Content-Security-Policy (no inline script, handler or style is
 blocked), and the policy is enforced: a script injected inline does not run."""
 
-from pathlib import Path
 
 import pytest
 
-from tests.browser.test_labelling_page import ARGS, CHROMIUM, VIEWPORTS
+from tests.browser.chromium import VIEWPORTS
 from trainer.queries import seed_queries
 
 # every CSP violation of the page, as the browser reports it to the page itself
@@ -16,16 +15,6 @@ document.addEventListener("securitypolicyviolation",
 """
 
 
-@pytest.fixture(scope="module")
-def browser():
-    if not Path(CHROMIUM).exists():
-        pytest.fail("Chromium is missing: `apt-get install -y chromium` (scripts/setup.sh does it)")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        yield browser
-        browser.close()
 
 
 @pytest.mark.slow

@@ -3,33 +3,13 @@
 Screenshots of every screen are kept in test-artifacts/browser/ (look at them).
 """
 
-from pathlib import Path
 
 import pytest
 from sqlalchemy import select, update
 
 from server.models import Annotator, Label
+from tests.browser.chromium import ARTIFACTS, VIEWPORTS
 from trainer.queries import seed_queries
-
-ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts" / "browser"
-CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-VIEWPORTS = {"phone": {"width": 360, "height": 740}, "desktop": {"width": 1280, "height": 800}}
-# wait_for_function takes functions ("() => ..."): Playwright evaluates a bare expression again on
-# every poll, which the pages' Content-Security-Policy (no 'unsafe-eval') refuses
-
-
-@pytest.fixture(scope="module")
-def browser():
-    if not Path(CHROMIUM).exists():
-        pytest.fail("Chromium is missing: `apt-get install -y chromium` (scripts/setup.sh does it)")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        yield browser
-        browser.close()
 
 
 @pytest.mark.slow

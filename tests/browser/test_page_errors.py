@@ -10,7 +10,7 @@ import pytest
 from sqlalchemy import select
 
 from server.models import Annotator, Label
-from tests.browser.test_labelling_page import ARTIFACTS, VIEWPORTS, browser  # noqa: F401 - the module's browser fixture
+from tests.browser.chromium import ARTIFACTS, VIEWPORTS
 from trainer.queries import seed_queries
 
 READY = "#app[data-state=ready]"

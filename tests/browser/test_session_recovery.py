@@ -12,7 +12,7 @@ from sqlalchemy import select
 
 from server.models import Annotator, Label
 from server.security import ANNOTATOR_COOKIE
-from tests.browser.test_labelling_page import VIEWPORTS, browser  # noqa: F401 - the module's browser fixture
+from tests.browser.chromium import VIEWPORTS
 from trainer.queries import seed_queries
 
 READY = "#app[data-state=ready]"

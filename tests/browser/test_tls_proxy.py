@@ -23,8 +23,8 @@ import pytest
 from sqlalchemy import create_engine, text
 
 from contract.broker import RedisBroker
-from huge.bench.common import free_port
-from tests.browser.test_labelling_page import ARGS, ARTIFACTS, CHROMIUM, VIEWPORTS
+from huge.bench.common import free_port, stop
+from tests.browser.chromium import ARTIFACTS, VIEWPORTS
 from tests.utils.live_server import prepare_service
 from tests.utils.services import REDIS_URL, delete_prefix, redis_or_fail
 from trainer.queries import seed_queries
@@ -77,12 +77,9 @@ def wait_https(url: str, cert: Path, *, seconds: float = 60.0) -> None:
 
 
 @pytest.mark.slow
-def test_a_study_behind_a_tls_proxy_stores_exactly_what_the_annotator_answered(tmp_path):
+def test_a_study_behind_a_tls_proxy_stores_exactly_what_the_annotator_answered(tmp_path, browser):
     if shutil.which("caddy") is None:
         pytest.fail("caddy is not installed; scripts/setup.sh installs Debian's caddy package")
-    if not Path(CHROMIUM).exists():
-        pytest.fail("Chromium is missing: `apt-get install -y chromium` (scripts/setup.sh does it)")
-    from playwright.sync_api import sync_playwright
 
     client = redis_or_fail()
     setup = prepare_service("tls", redis_url=REDIS_URL, admin_token=TOKEN)
@@ -98,31 +95,29 @@ def test_a_study_behind_a_tls_proxy_stores_exactly_what_the_annotator_answered(t
         wait_https(f"{origin}/readyz", cert)
         seed_queries(RedisBroker(REDIS_URL, prefix=setup.prefix), experiment=EXPERIMENT, env_name="four_rooms", count=3)
         ARTIFACTS.mkdir(parents=True, exist_ok=True)
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-            context = browser.new_context(ignore_https_errors=True, viewport=VIEWPORTS["phone"], is_mobile=True)
-            page = context.new_page()
-            shot = lambda name: page.screenshot(path=str(ARTIFACTS / f"tls-{name}.png"), full_page=True)  # noqa: E731
-            page.goto(f"{origin}/e/{EXPERIMENT}?PROLIFIC_PID=tls-participant-1")
-            page.get_by_role("button", name="I agree, start").click()
-            page.locator("#screen-demographics").wait_for(state="visible")
-            page.select_option("select[name=country]", "Spain")
-            page.select_option("select[name=gender]", "Prefer not to say")
-            page.select_option("select[name=age_group]", "25-34")
-            shot("1-demographics")
-            page.get_by_role("button", name="Continue").click()
-            page.locator("#screen-label").wait_for(state="visible")
-            page.wait_for_function("() => document.getElementById('img-right').complete "
-                                   "&& document.getElementById('img-right').naturalWidth > 0")
-            shot("2-pair")
-            for i, choice in enumerate(["left", "right", "unknown"]):
-                page.locator("#app[data-state=ready]").wait_for()
-                page.locator(f"button.answer.{choice}").click()
-                page.wait_for_function(f"() => document.getElementById('progress').textContent.startsWith('{i + 1} /')")
-            page.locator("#screen-wait").wait_for(state="visible")
-            shot("3-waiting")
-            cookies = {c["name"]: c for c in context.cookies()}
-            browser.close()
+        context = browser.new_context(ignore_https_errors=True, viewport=VIEWPORTS["phone"], is_mobile=True)
+        page = context.new_page()
+        shot = lambda name: page.screenshot(path=str(ARTIFACTS / f"tls-{name}.png"), full_page=True)  # noqa: E731
+        page.goto(f"{origin}/e/{EXPERIMENT}?PROLIFIC_PID=tls-participant-1")
+        page.get_by_role("button", name="I agree, start").click()
+        page.locator("#screen-demographics").wait_for(state="visible")
+        page.select_option("select[name=country]", "Spain")
+        page.select_option("select[name=gender]", "Prefer not to say")
+        page.select_option("select[name=age_group]", "25-34")
+        shot("1-demographics")
+        page.get_by_role("button", name="Continue").click()
+        page.locator("#screen-label").wait_for(state="visible")
+        page.wait_for_function("() => document.getElementById('img-right').complete "
+                               "&& document.getElementById('img-right').naturalWidth > 0")
+        shot("2-pair")
+        for i, choice in enumerate(["left", "right", "unknown"]):
+            page.locator("#app[data-state=ready]").wait_for()
+            page.locator(f"button.answer.{choice}").click()
+            page.wait_for_function(f"() => document.getElementById('progress').textContent.startsWith('{i + 1} /')")
+        page.locator("#screen-wait").wait_for(state="visible")
+        shot("3-waiting")
+        cookies = {c["name"]: c for c in context.cookies()}
+        context.close()
         assert cookies and all(c["secure"] and c["httpOnly"] for c in cookies.values()), cookies
 
         # the export and the demographics tables, over TLS verified against the test's certificate,
@@ -147,11 +142,6 @@ def test_a_study_behind_a_tls_proxy_stores_exactly_what_the_annotator_answered(t
         engine.dispose()
     finally:
         for process in (caddy, server):
-            process.terminate()
-            try:
-                process.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
+            stop(process)
         delete_prefix(client, setup.prefix)
         setup.drop()
