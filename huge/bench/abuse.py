@@ -177,14 +177,7 @@ class _Browser(_Client):
             head += f"Content-Type: {content_type}\r\n"
         if method != "GET":
             head += f"Content-Length: {len(body or b'')}\r\n"
-        try:
-            async with asyncio.timeout(self.timeout):
-                return await self._exchange((head + "\r\n").encode("latin-1") + (body or b""))
-        except (OSError, asyncio.IncompleteReadError, ValueError, TimeoutError) as exc:
-            self.close()
-            if isinstance(exc, TimeoutError):
-                raise
-            raise HttpError(f"{type(exc).__name__}: {exc}") from None
+        return await self.round_trip((head + "\r\n").encode("latin-1") + (body or b""))
 
     async def _exchange(self, request: bytes) -> tuple[int, bytes]:
         if self.source != EXEMPT and (self._writer is None or time.monotonic() - self._last_used > self.IDLE_SECONDS):

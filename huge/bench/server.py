@@ -137,9 +137,14 @@ class _Client:
             head += "Content-Type: application/json\r\n"
         if method != "GET":
             head += f"Content-Length: {len(body)}\r\n"
+        return await self.round_trip((head + "\r\n").encode() + body)
+
+    async def round_trip(self, request: bytes) -> tuple[int, bytes]:
+        """(status, body) for a request's bytes, within the timeout; a broken connection is closed
+        and raised as HttpError (a timeout as TimeoutError)."""
         try:
             async with asyncio.timeout(self.timeout):
-                return await self._exchange((head + "\r\n").encode() + body)
+                return await self._exchange(request)
         except (OSError, asyncio.IncompleteReadError, ValueError, TimeoutError) as exc:
             self.close()
             if isinstance(exc, TimeoutError):
