@@ -30,6 +30,7 @@ from sqlalchemy import (
     exists,
     func,
     insert,
+    or_,
     select,
     text,
     update,
@@ -55,8 +56,14 @@ class Leased(NamedTuple):
     """What the lease statement returns."""
 
     done: int  # the annotator's label count
-    lease_expires_at: dt.datetime | None  # UTC, as the query row now has it (None: answered, so not leased)
+    lease_expires_at: dt.datetime | None  # UTC, as the query row now has it (None: not leased, see below)
     answered: bool  # someone has labelled the query already (its completion is still on its way to the broker)
+
+    @property
+    def superseded(self) -> bool:
+        """Not written: the row holds a later lease, which the broker gave someone after this one
+        lapsed (two lease statements committed in the other order than the broker gave them)."""
+        return self.lease_expires_at is None and not self.answered
 
 
 class Answered(NamedTuple):
@@ -77,7 +84,10 @@ class Dialect(ABC):
         """Write a lease from the broker: the query row (``QUERY_COLUMNS``) on its first serving,
         else only its lease fields; the annotator's last_seen_at when ``touch``. With ``again`` (the
         broker returned the annotator's open lease) a row already leased to it with this entry
-        keeps its lease_expires_at: the expiry the first call gave. Returns the annotator's
+        keeps its lease_expires_at: the expiry the first call gave. A lease whose expiry is not
+        later than the row's is not written (``Leased.superseded``): under load a statement may
+        commit after one for the lease the broker gave next, once this one had lapsed, and the row
+        must keep that one, or its annotator's answer is refused. Returns the annotator's
         (``row["leased_to"]``) label count, the row's lease expiry, and whether anyone has answered
         this query already (then the caller completes it and leases another)."""
 
@@ -111,7 +121,8 @@ class PostgreSQL(Dialect):
     # the lease); a query row lost that way makes its answer a 404 until it is served again (and any
     # later durable commit, such as a label's, flushes the earlier WAL too): so this commit skips
     # the WAL flush. The open lease asked for again keeps its expiry; an answered query (its
-    # completion still on its way to the broker) keeps its last lease, so nobody else may answer it.
+    # completion still on its way to the broker) keeps its last lease, so nobody else may answer it;
+    # a lease that commits after a later one (see Dialect.lease_query) is not written.
     LEASE = f"""
 WITH relaxed AS (SELECT set_config('synchronous_commit', 'off', true) AS setting),
 upsert AS (
@@ -121,6 +132,9 @@ upsert AS (
                                      AND queries.lease_entry_id = EXCLUDED.lease_entry_id
                                 THEN queries.lease_expires_at ELSE EXCLUDED.lease_expires_at END
         WHERE NOT EXISTS (SELECT FROM labels WHERE labels.query_id = EXCLUDED.id)
+          AND (queries.lease_expires_at IS NULL OR EXCLUDED.lease_expires_at > queries.lease_expires_at
+               OR (%(again)s AND queries.leased_to = EXCLUDED.leased_to
+                   AND queries.lease_entry_id = EXCLUDED.lease_entry_id))
     RETURNING lease_expires_at),
 touch AS (UPDATE annotators SET last_seen_at = %(first_served_at)s WHERE id = %(leased_to)s AND %(touch)s RETURNING 1)
 SELECT (SELECT count(*) FROM labels WHERE annotator_id = %(leased_to)s) AS done, (SELECT lease_expires_at FROM upsert),
@@ -172,11 +186,13 @@ def _upsert_renewing_the_lease() -> Any:
     stmt = sqlite.insert(_queries)
     kept = and_(bindparam("again", type_=Boolean), _queries.c.leased_to == stmt.excluded.leased_to,
                 _queries.c.lease_entry_id == stmt.excluded.lease_entry_id)
+    newer = or_(_queries.c.lease_expires_at.is_(None), stmt.excluded.lease_expires_at > _queries.c.lease_expires_at)
     return stmt.on_conflict_do_update(
         index_elements=[_queries.c.id],
         set_={"leased_to": stmt.excluded.leased_to, "lease_entry_id": stmt.excluded.lease_entry_id,
               "lease_expires_at": case((kept, _queries.c.lease_expires_at), else_=stmt.excluded.lease_expires_at)},
-        where=~exists().where(_labels.c.query_id == stmt.excluded.id),  # an answered query keeps its last lease
+        # an answered query keeps its last lease; a lease the broker has given since wins over this one
+        where=and_(~exists().where(_labels.c.query_id == stmt.excluded.id), or_(kept, newer)),
     ).returning(_queries.c.lease_expires_at)
 
 

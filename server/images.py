@@ -16,8 +16,10 @@ from collections.abc import Mapping
 
 
 class ImageCache:
-    """PNGs by (query id, which), each kept ``keep_seconds`` after it is put; at most ``max_bytes``
-    in all (the oldest go first). Thread-safe (a lock), though the lease puts and the hot path gets on the event loop."""
+    """PNGs by (query id, which), each kept ``keep_seconds`` after it is put, and dropped then (at
+    the next put, so the cache holds what recent leases brought, not up to its bound whatever the
+    load); at most ``max_bytes`` in all (the oldest go first). Thread-safe (a lock), though the
+    lease puts and the hot path gets on the event loop."""
 
     def __init__(self, *, max_bytes: int, keep_seconds: float):
         self.max_bytes, self.keep_seconds = max_bytes, keep_seconds
@@ -28,7 +30,8 @@ class ImageCache:
     def put(self, query_id: str, images: Mapping[str, bytes]) -> None:
         if self.max_bytes <= 0:
             return
-        expires = time.monotonic() + self.keep_seconds
+        now = time.monotonic()
+        expires = now + self.keep_seconds
         with self._lock:
             for which, png in images.items():
                 old = self._items.pop((query_id, which), None)
@@ -36,7 +39,9 @@ class ImageCache:
                     self._bytes -= len(old[0])
                 self._items[(query_id, which)] = (png, expires)
                 self._bytes += len(png)
-            while self._bytes > self.max_bytes and self._items:
+            # the oldest first: those past their time (puts come in time order, all kept as long), then
+            # any over the bound
+            while self._items and (self._bytes > self.max_bytes or next(iter(self._items.values()))[1] <= now):
                 _, (png, _) = self._items.popitem(last=False)
                 self._bytes -= len(png)
 

@@ -159,7 +159,7 @@ class Lease:
 
 SEEN_EVERY_SECONDS = 30.0  # an annotator's last_seen_at is refreshed at most this often by leasing
 SEEN_MAX = 100_000  # annotators whose last refresh is remembered per process (about 10 MB at most)
-ANSWERED_RETRIES = 5  # leases per call that may bring queries answered but not yet completed in the broker
+ANSWERED_RETRIES = 5  # leases per call that may bring queries answered (not yet completed in the broker) or superseded
 _seen: dict[str, float] = {}
 
 
@@ -174,10 +174,12 @@ async def lease_query(db: Db, dialect: Dialect, broker: Broker, *, experiment: s
 
     The experiment (cached after its first use), the broker's lease on the event loop, then the
     dialect's lease statement: the query row on its first serving, the lease fields every time,
-    at most every 30 s the annotator's last_seen_at, and the annotator's label count. A query the
-    query someone has answered already (its completion still on its way to the broker: the outbox
+    at most every 30 s the annotator's last_seen_at, and the annotator's label count. A query
+    someone has answered already (its completion still on its way to the broker: the outbox
     delivers it after the 201, and meanwhile its lease may lapse there) is completed by the
-    broker's next lease, which brings another: a query takes one label."""
+    broker's next lease, which brings another: a query takes one label. A lease whose statement
+    commits after that of the lease the broker gave next (this one lapsed meanwhile) is not
+    written: the row keeps the later lease, and this annotator gets another query."""
     if images is not None and images.max_bytes <= 0:  # the cache is off: no PNGs with the lease
         images = None
     ref = cached_experiment(db.key, experiment)
@@ -200,8 +202,10 @@ async def lease_query(db: Db, dialect: Dialect, broker: Broker, *, experiment: s
             _seen[annotator_id] = seen_at
         if not written.answered and written.lease_expires_at is not None:
             return Lease(leased.query.query_id, written.lease_expires_at), written.done
-        answered = leased.entry_id  # completed by the next lease
-    return None  # (only answered queries came back: their completions are on their way; ask again)
+        # answered: completed by the next lease; superseded (a lapsed lease, since given to someone
+        # else, whose statement committed after theirs): the broker has taken it from this annotator
+        answered = leased.entry_id if written.answered else None
+    return None  # (only answered or superseded queries came back: their completions are on their way; ask again)
 
 
 def _lease_row(leased: LeasedQuery, *, experiment: ExperimentRef, annotator_id: str, lease_seconds: float,

@@ -12,6 +12,7 @@ import logging
 import os
 import time
 from abc import ABC, abstractmethod
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from urllib.parse import urlsplit, urlunsplit
@@ -255,6 +256,10 @@ def _duration(seconds: float) -> str:
     return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.0f} min"
 
 
+PENDING_KEPT = 20_000  # unanswered queries remembered (their states, to pair with a late label)
+LATENCIES_KEPT = 10_000  # the latest labels' latencies, for summary.json's percentiles
+
+
 class CrowdFeedback(FeedbackSource):
     """Real people through the server: queries go out through the broker, labels come back on the
     experiment's label stream. Each request waits at most ``timeout_s`` for the new queries' answers,
@@ -271,7 +276,12 @@ class CrowdFeedback(FeedbackSource):
 
     With a ``backfill`` (the server's label API), every request also reads the labels committed to
     SQL since the last one, so each label is used exactly once even when Redis lost its event or the
-    trainer restarted from a checkpoint (``catch_up``)."""
+    trainer restarted from a checkpoint (``catch_up``).
+
+    What it keeps is bounded by the run's labels: the ids seen (as many as the goal selector's
+    training pairs), the last ``PENDING_KEPT`` unanswered queries (an older one's late label still
+    arrives through the backfill, with its states; without one it counts as unmatched) and the
+    last ``LATENCIES_KEPT`` latencies."""
 
     def __init__(self, broker, env: HuGEEnvLike, *, experiment: str, env_name: str | None = None, timeout_s: float = 30.0,
                  consumer: str = "trainer", backfill: LabelBackfill | None = None, silence_s: float = 600.0,
@@ -286,8 +296,9 @@ class CrowdFeedback(FeedbackSource):
         self.pending: dict[str, Query] = {}
         self.seen: set[str] = set()
         self.unmatched = 0
+        self.forgotten = 0  # queries dropped from ``pending`` unanswered (PENDING_KEPT)
         self.backfilled = 0  # labels that reached this trainer through the backfill, not the stream
-        self.latencies_s: list[float] = []  # label committed to SQL -> ingested here
+        self.latencies_s: deque[float] = deque(maxlen=LATENCIES_KEPT)  # label committed to SQL -> ingested here
         self.failures = ChannelFailures()
         self.silence_s = silence_s
         self.crowd_url, self.broker_name = crowd_url, broker_name
@@ -316,6 +327,9 @@ class CrowdFeedback(FeedbackSource):
             for q in queries:
                 publish(self.broker, self.env, q, experiment=self.experiment)
                 self.pending[q.query_id] = q
+                if len(self.pending) > PENDING_KEPT:  # the oldest unanswered query is forgotten here
+                    del self.pending[next(iter(self.pending))]
+                    self.forgotten += 1
         except Exception as exc:  # noqa: BLE001 - whatever failed: count it, log it, train on
             what = f"publishing {len(queries)} queries to {broker}" if queries else f"announcing the experiment to {broker}"
             self.failures.failed("publish", what, exc, "is it unreachable? Training goes on without labels, and the "
@@ -400,6 +414,7 @@ class CrowdFeedback(FeedbackSource):
         latency = ({"label_latency_ms_p50": round(float(np.percentile(ms, 50)), 1),
                     "label_latency_ms_p99": round(float(np.percentile(ms, 99)), 1)} if len(ms) else {})
         return {"labels_backfilled": self.backfilled, "labels_unmatched": self.unmatched,
+                "queries_forgotten": self.forgotten,
                 "channel_failures": dict(self.failures.counts), **latency}
 
     def problem(self) -> str | None:

@@ -111,6 +111,8 @@ class LeaseRecord:
     received_at: float  # epoch seconds, when the lease's 200 arrived
     expires_at: float  # epoch seconds, the response's lease_expires_at
     answered: bool = False
+    profile: str = ""
+    sent_at: float = 0.0  # epoch seconds, when the lease's request left
 
 
 @dataclass
@@ -263,6 +265,7 @@ class _Person:
 
     async def lease(self) -> LeaseRecord | None:
         """The next query (None on 204, 429 or an error, after a pause fit for each)."""
+        sent = time.time()
         got = await self.call("next", "GET", self.next_path)
         if self.profile == "honest":
             self.tally.honest_next += 1
@@ -271,7 +274,7 @@ class _Person:
             return None
         status, body = got
         if status == 200:
-            return self._leased(json.loads(body))
+            return self._leased(json.loads(body), sent)
         if status == 204 and self.profile == "honest":
             self.tally.honest_no_query += 1
             if await _free_queries(self.redis, self.plan) > 0:
@@ -281,7 +284,7 @@ class _Person:
             await self.sleep({204: 1.0, 429: 60.0}.get(status, 0.5))
         return None
 
-    def _leased(self, query: dict) -> LeaseRecord:
+    def _leased(self, query: dict, sent: float) -> LeaseRecord:
         qid, expires, now = query["query_id"], _epoch(query["lease_expires_at"]), time.time()
         last = self.current
         if last is not None and not last.answered:
@@ -292,7 +295,7 @@ class _Person:
                 self.tally.repeat_violations.append(
                     f"{self.profile} {self.index}: held {last.query_id} until {last.expires_at:.3f}, "
                     f"got {qid} until {expires:.3f} at {now:.3f}")
-        self.current = LeaseRecord(qid, self.index, now, expires)
+        self.current = LeaseRecord(qid, self.index, now, expires, profile=self.profile, sent_at=sent)
         self.tally.leases.append(self.current)
         return self.current
 
@@ -739,33 +742,49 @@ def _labelled_twice(database_url: str) -> int:
 def lapses(leases: list[LeaseRecord], end: float, target: float = REOFFER_TARGET_S) -> dict:
     """Each lease not answered, if it lapsed at least ``target`` s before ``end``: how long after
     it lapsed its query was leased again (to anyone); and whether any query was leased to a second
-    annotator while a first still held it, or leased again after it was answered."""
+    annotator while a first still held it (both leases unexpired when the later of the two arrived),
+    or leased again after it was answered. Up to 20 examples of each finding come with the counts."""
     by_query: dict[str, list[LeaseRecord]] = {}
     for lease in leases:
         by_query.setdefault(lease.query_id, []).append(lease)
     delays, not_again, same, overlapping, after_answer, counted = [], 0, 0, 0, 0, 0
+    examples: list[str] = []
+    missing: list[str] = []
     for held in by_query.values():
         held.sort(key=lambda lease: lease.received_at)
         for i, lease in enumerate(held):
             later = held[i + 1:]
             if lease.answered:
-                after_answer += len(later)
+                # (a later lease that lapsed before this one arrived was given before it: not counted)
+                after_answer += sum(1 for x in later if x.expires_at > lease.received_at + 0.25)
                 continue
-            overlapping += sum(1 for x in later if x.annotator != lease.annotator
-                               and x.received_at < lease.expires_at - 0.25)
+            # both held it when the later one arrived (a lease that arrives late may have lapsed already)
+            doubled = [x for x in later if x.annotator != lease.annotator
+                       and x.received_at < min(lease.expires_at, x.expires_at) - 0.25]
+            overlapping += len(doubled)
+            examples += [f"{lease.query_id}: {lease.profile} {lease.annotator} asked {lease.sent_at:.3f}, got it "
+                         f"{lease.received_at:.3f} until {lease.expires_at:.3f}; {x.profile} {x.annotator} asked "
+                         f"{x.sent_at:.3f}, got it {x.received_at:.3f} until {x.expires_at:.3f}"
+                         for x in doubled][:max(0, 20 - len(examples))]
             if lease.expires_at + target > end:
                 continue
             counted += 1
-            again = next((x for x in later if x.received_at >= lease.expires_at - 0.25), None)
+            # (the next holder may have got it before this lease's late answer arrived: any order)
+            again = min((x for x in held if x is not lease and x.received_at >= lease.expires_at - 0.25),
+                        key=lambda x: x.received_at, default=None)
             if again is None:
                 not_again += 1
+                if len(missing) < 20:
+                    missing.append(f"{lease.query_id}: {lease.profile} {lease.annotator} got it {lease.received_at:.3f} "
+                                   f"until {lease.expires_at:.3f} (lease {i + 1} of {len(held)}; run ends {end:.3f})")
             else:
                 delays.append(max(0.0, again.received_at - lease.expires_at))
                 same += again.annotator == lease.annotator
     return {"leases": len(leases), "lapsed_counted": counted, "reoffer_p50_s": _pct(delays, .5),
             "reoffer_p99_s": _pct(delays, .99), "reoffer_max_s": max(delays, default=None),
-            "not_reoffered": not_again, "late": sum(1 for d in delays if d > target),
-            "retaken_by_same": same, "overlapping": overlapping, "leased_after_answer": after_answer}
+            "not_reoffered": not_again, "not_reoffered_examples": missing,
+            "late": sum(1 for d in delays if d > target), "retaken_by_same": same, "overlapping": overlapping,
+            "overlapping_examples": examples, "leased_after_answer": after_answer}
 
 
 def max_in_window(times: list[float], window: float) -> int:

@@ -44,9 +44,12 @@ def test_a_lapsed_lease_counts_until_its_query_is_leased_again():
     leases = [LeaseRecord("a", 1, 0.0, 10.0), LeaseRecord("a", 2, 10.4, 20.4, answered=True),
               LeaseRecord("b", 3, 1.0, 11.0), LeaseRecord("b", 3, 11.1, 21.1, answered=True),
               LeaseRecord("c", 4, 2.0, 12.0), LeaseRecord("c", 5, 4.0, 14.0, answered=True),
-              LeaseRecord("d", 6, 28.0, 38.0)]  # lapses after the run's end: not counted
+              LeaseRecord("d", 6, 28.0, 38.0),  # lapses after the run's end: not counted
+              # 8 asked for its open lease just before it lapsed, and the answer came after 7 had got
+              # the query: not a double lease, and the query was offered again
+              LeaseRecord("e", 7, 5.0, 15.0, answered=True), LeaseRecord("e", 8, 5.05, 4.9)]
     found = lapses(leases, end=30.0)
-    assert found["lapsed_counted"] == 3 and found["not_reoffered"] == 1  # c: leased again early, not after
+    assert found["lapsed_counted"] == 4 and found["not_reoffered"] == 1  # c: leased again early, not after
     assert found["reoffer_max_s"] == pytest.approx(0.4) and found["retaken_by_same"] == 1
     assert found["overlapping"] == 1 and found["leased_after_answer"] == 0
 

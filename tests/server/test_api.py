@@ -6,10 +6,11 @@ import time
 
 import anyio
 import httpx
+from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
 from contract.wire import Choice
-from server.models import Annotator, Label
+from server.models import Annotator, Label, Query, utc
 from server.outbox import Outbox
 from server.security import ANNOTATOR_COOKIE
 from tests.utils.api import BASE, service_context
@@ -187,6 +188,48 @@ def test_an_answered_query_whose_lease_lapses_before_its_completion_is_not_lease
     assert b.post(f"/api/v1/queries/{first_q.query_id}/label", json={"choice": "right"}).status_code == 410
     with service.app.state.sessions() as session:
         assert session.scalar(select(func.count()).select_from(Label).where(Label.query_id == first_q.query_id)) == 1
+
+
+def test_a_lapsed_lease_whose_statement_commits_late_does_not_take_the_query_from_its_next_holder(service, monkeypatch):
+    """A asks again just before its lease lapses; its lease statement is slow, and commits after B's,
+    who got the query once A's lease lapsed. The row must keep B's lease: B's answer is taken, and
+    A gets nothing (`huge bench crowd-abuse` at 1,000 annotators: hoarders' statements overwrote
+    honest annotators' leases, whose answers were then refused, and the bench saw double leases)."""
+    from server import services
+
+    (q,) = service.seed()
+    server = service.app.state.server
+    a_id, b_id = (service.client.post("/api/v1/annotators").json()["annotator_id"] for _ in range(2))
+    written = server.dialect.lease_query
+
+    async def a_commits_late(row, **kwargs):
+        if row["leased_to"] == a_id and kwargs["again"]:
+            await asyncio.sleep(0.6)
+        return await written(row, **kwargs)
+
+    monkeypatch.setattr(server.dialect, "lease_query", a_commits_late)
+
+    async def race():
+        def lease(annotator_id):
+            return services.lease_query(server.db, server.dialect, server.broker, experiment="exp-a",
+                                        annotator_id=annotator_id)
+
+        first, _ = await lease(a_id)
+        assert first.id == q.query_id
+        await asyncio.sleep(0.85)  # A's lease (1 s) has 0.15 s left when A asks again
+        again = asyncio.create_task(lease(a_id))
+        await asyncio.sleep(0.35)  # past A's lease: the broker gives the query to B
+        (taken, _) = await lease(b_id)
+        assert taken.id == q.query_id
+        return await again, taken
+
+    late, taken = asyncio.run(race())
+    assert late is None, "A's lapsed lease is not written over B's, and nothing else waits"
+    with service.app.state.sessions() as session:
+        row = session.get(Query, q.query_id)
+        assert row.leased_to == b_id and utc(row.lease_expires_at) == taken.lease_expires_at
+    b = TestClient(service.app, base_url=BASE, cookies={ANNOTATOR_COOKIE: service.app.state.signer.annotator_cookie(b_id)})
+    assert b.post(f"/api/v1/queries/{q.query_id}/label", json={"choice": "left"}).status_code == 201
 
 
 def test_asking_again_does_not_extend_the_lease(service):

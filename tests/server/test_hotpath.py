@@ -25,6 +25,17 @@ def test_cache_keeps_images_for_a_while_and_within_its_bytes():
     assert off.get("q", "goal") is None
 
 
+def test_cache_drops_images_past_their_time_without_being_asked_for_them():
+    """Images nobody asks for again leave at the next put once their time is up, so the cache holds
+    what recent leases brought, not its bound's worth (crowd-abuse: RSS grew by 25% as the caches
+    filled over the first two minutes)."""
+    cache = ImageCache(max_bytes=1000, keep_seconds=0.2)
+    cache.put("q1", {"goal": b"g" * 100, "left": b"l" * 100})
+    time.sleep(0.25)
+    cache.put("q2", {"goal": b"G" * 10})
+    assert cache.size_bytes == 10 and cache.get("q2", "goal") == b"G" * 10
+
+
 def test_leased_images_are_served_from_memory_and_misses_from_redis():
     with service_context(lease_seconds=5.0) as service:
         first, second = service.seed(n=2)

@@ -79,3 +79,20 @@ def test_an_unreachable_broker_means_no_labels_not_a_crash(caplog):
     assert crowd.request(make_queries(2)) == []
     assert crowd.request(make_queries(2)) == []
     assert sum("unreachable" in r.message for r in caplog.records) == 1, "warns once"
+
+
+def test_unanswered_queries_are_remembered_up_to_a_bound(monkeypatch):
+    """A slow crowd does not grow the trainer's memory without end: the oldest unanswered query is
+    forgotten (and counted), a newer one's label still pairs with its states."""
+    import trainer.feedback
+
+    monkeypatch.setattr(trainer.feedback, "PENDING_KEPT", 3)
+    broker = InProcessBroker()
+    crowd = CrowdFeedback(broker, make_env("four_rooms"), experiment="exp", timeout_s=0.0)
+    queries = make_queries(5)
+    assert crowd.request(queries) == []
+    assert list(crowd.pending) == [q.query_id for q in queries[2:]]
+    assert crowd.summary()["queries_forgotten"] == 2
+    answer(broker, "exp", queries[4].query_id)
+    (label,) = crowd.request([])
+    np.testing.assert_array_equal(label.left_state, queries[4].left_state)
