@@ -21,6 +21,7 @@ everyone. The load generator runs in one or more processes of its own (``--proce
 from __future__ import annotations
 
 import asyncio
+import bisect
 import datetime as dt
 import gc
 import json
@@ -137,7 +138,7 @@ class Tally:
     spoofed_exempt_sessions: int = 0  # sessions started from the exempt address with a spoofed XFF
     spoofed_exempt_address_429: int = 0  # ... and any request of theirs refused as from an address
     outside_sessions: int = 0  # sessions started from OUTSIDE (spoofed XFF, a new address each time)
-    outside_counted: list[float] = field(default_factory=list)  # OUTSIDE requests past the per-IP limit (sent at)
+    outside_counted: list[tuple[float, float]] = field(default_factory=list)  # OUTSIDE requests past the per-IP limit (sent, answered)
     outside_limited: int = 0
     loop_lag_ms: list[float] = field(default_factory=list)
     cpu_seconds: float = 0.0
@@ -244,7 +245,7 @@ class _Person:
             if b"requests from this address" in answer and status == 429:
                 self.tally.outside_limited += 1
             elif kind != "bad host":  # refused at the Host check, before the per-IP count
-                self.tally.outside_counted.append(sent)
+                self.tally.outside_counted.append((sent, time.time()))
         elif by_address:
             self.tally.spoofed_exempt_address_429 += 1
         if kind not in ALLOWED and 200 <= status < 300:
@@ -787,13 +788,15 @@ def lapses(leases: list[LeaseRecord], end: float, target: float = REOFFER_TARGET
             "overlapping_examples": examples, "leased_after_answer": after_answer}
 
 
-def max_in_window(times: list[float], window: float) -> int:
-    """The most of ``times`` within any ``window`` seconds."""
-    times, most, start = sorted(times), 0, 0
-    for end, t in enumerate(times):
-        while t - times[start] > window:
-            start += 1
-        most = max(most, end - start + 1)
+def max_in_window(requests: list[tuple[float, float]], window: float) -> int:
+    """The most requests that certainly reached the server within some ``window`` seconds: each
+    arrived between its (sent, answered) times, so those sent at or after ``t`` and answered by
+    ``t + window`` all arrived within [t, t + window]."""
+    later: list[float] = []  # the answer times of the requests sent at or after t, sorted
+    most = 0
+    for t, answered in sorted(requests, reverse=True):
+        bisect.insort(later, answered)
+        most = max(most, bisect.bisect_right(later, t + window))
     return most
 
 
@@ -840,7 +843,7 @@ def abuse_record(tally: Tally, counts: dict, *, cpu: dict, memory: list, plans: 
             attacks.setdefault(kind, Counter())[str(status)] += n
     honest_refused = {str(s): n for (profile, kind, s), n in tally.statuses.items()
                       if profile == "honest" and kind in ("next", "label") and s in (409, 410, 429)}
-    window = 58.0  # a request sent within it reached the server within the limit's minute (latency < 2 s)
+    window = 60.0  # the limit's minute
     record = {
         "bench": KEY, "command": cmd, "date": dt.date.today().isoformat(), "machine": machine_description(),
         "workers": workers, "processes": len(plans), "cores": os.cpu_count(), "seconds": wall, "lease_seconds": lease_seconds,

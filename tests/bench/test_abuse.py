@@ -55,5 +55,8 @@ def test_a_lapsed_lease_counts_until_its_query_is_leased_again():
 
 
 def test_the_most_requests_in_any_window():
-    assert max_in_window([0.0, 1.0, 2.0, 50.0, 59.0, 61.0, 62.0], 58.0) == 4
+    sent = [0.0, 1.0, 2.0, 50.0, 59.0, 61.0, 62.0]
+    assert max_in_window([(t, t + 0.1) for t in sent], 58.0) == 4
+    # a request answered late may have arrived after the window: not counted in it
+    assert max_in_window([(0.0, 0.1), (1.0, 1.1), (50.0, 59.0)], 58.0) == 2
     assert max_in_window([], 58.0) == 0
