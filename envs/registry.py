@@ -167,9 +167,16 @@ def register_all() -> None:
 
 def make_env(name: str, *, layout: str | None = None, **kwargs) -> HuGEEnvLike:
     """Make an env by its CLI name (``four_rooms``, ``maze``, ``nav2d``, ...): the raw env, without
-    Gymnasium's wrappers, checked against the HuGE env contract (``envs.base``)."""
+    Gymnasium's wrappers, checked against the HuGE env contract (``envs.base``); or a user's task,
+    ``MODULE:ATTR`` or ``gym:ID`` (``envs.task``), with ``kwargs`` its constructor's arguments."""
     if name not in ENVS:
-        raise KeyError(f"unknown env {name!r}; expected one of: {', '.join(ENVS)}")
+        from envs.task import FORMS, is_outside, load_task
+
+        if is_outside(name):
+            if layout is not None:
+                raise LayoutError(f"--layout is only for env 'nav2d'; {name!r} has its own map")
+            return load_task(name, kwargs)
+        raise KeyError(f"unknown env {name!r}; expected {FORMS}: one of {', '.join(ENVS)}")
     if name == "nav2d":
         if layout is None:
             raise LayoutError("env 'nav2d' needs a map: pass --layout FILE (an ASCII map)")

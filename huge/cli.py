@@ -19,6 +19,7 @@ from rich.table import Table
 from rich.text import Text
 
 from envs import ENVS, LayoutError
+from envs.task import FORMS, TaskError, is_outside, parse_env_kwargs, signature
 from trainer.breadcrumbs import Mode
 from trainer.config import TrainConfig
 
@@ -37,9 +38,25 @@ console = Console()
 err_console = Console(stderr=True)
 
 
-# The choices of --env and --mode, from their one source; each member is named by its value
-# (EnvName.four_rooms == "four_rooms", ModeName.huge == "huge").
-EnvName = StrEnum("EnvName", [(name, name) for name in ENVS])  # type: ignore[misc]
+# The choices of --mode, from their one source; each member is named by its value
+# (ModeName.huge == "huge").
+def _env_name(value: str | None) -> str | None:
+    """--env: a shipped env's name, MODULE:ATTR or gym:ID (constructed, and checked, when used)."""
+    if value is not None and value not in ENVS and not is_outside(value):
+        fail(f"--env {value!r} is not {FORMS}: one of {', '.join(ENVS)}")
+    return value
+
+
+ENV_HELP = "Environment: a shipped one (huge envs), MODULE:ATTR (your env class or factory) or gym:ID."
+ENV_KWARGS_HELP = "Your task's constructor arguments, a JSON object (with MODULE:ATTR or gym:ID)."
+EnvKwargs = Annotated[str | None, typer.Option("--env-kwargs", help=ENV_KWARGS_HELP, show_default=False)]
+
+
+def _env_kwargs(text: str | None) -> dict:
+    try:
+        return parse_env_kwargs(text)
+    except TaskError as exc:
+        fail(str(exc))
 ModeName = StrEnum("ModeName", [(mode.value, mode.value) for mode in Mode])  # type: ignore[misc]
 
 
@@ -64,7 +81,9 @@ def _parse_overrides(pairs: list[str]) -> dict[str, object]:
 
 @app.command()
 def train(
-    env: Annotated[EnvName, typer.Option("--env", "-e", help="Environment.")] = EnvName(TrainConfig.env),
+    env: Annotated[str | None, typer.Option("--env", "-e", help=ENV_HELP + f" [default: {TrainConfig.env}]",
+                                            callback=_env_name, show_default=False)] = None,
+    env_kwargs: EnvKwargs = None,
     mode: Annotated[ModeName, typer.Option("--mode", "-m", help="Breadcrumb selection.")] = ModeName(TrainConfig.mode),
     feedback: Annotated[str, typer.Option(help="oracle, replay:FILE (labels JSONL) or crowd.")] = TrainConfig.feedback,
     seed: Annotated[int, typer.Option("--seed", "-s")] = TrainConfig.seed,
@@ -106,7 +125,6 @@ def train(
     from trainer.feedback import LabelFileError
     from trainer.loop import ConfigError, HuGE, checkpoint_config
 
-    out_dir = out or Path("runs") / f"{env}-{mode}-s{seed}"
     overrides: dict[str, object] = {}
     if config is not None:
         if not config.exists():
@@ -116,6 +134,12 @@ def train(
             fail(f"config file {config} must hold a mapping of TrainConfig fields, found {type(loaded).__name__}")
         overrides.update(loaded)
     overrides.update(_parse_overrides(set_ or []))
+    env = _env_name(env or str(overrides.pop("env", None) or TrainConfig.env))  # --env, else the config's
+    if env_kwargs is not None:
+        overrides["env_kwargs"] = _env_kwargs(env_kwargs)
+    elif not isinstance(overrides.get("env_kwargs", {}), dict):
+        fail(f"env_kwargs in the config must be a mapping of keyword arguments, found {overrides['env_kwargs']!r}")
+    out_dir = out or Path("runs") / f"{signature(env) if is_outside(env) else env}-{mode}-s{seed}"
     layout_text = None
     if layout is not None:
         if not layout.exists():
@@ -138,7 +162,7 @@ def train(
         run = HuGE(cfg, out_dir, server_token=server_token)
         if resume:
             run.load_checkpoint()
-    except (LayoutError, LabelFileError, ConfigError, KeyError, TypeError, ValueError) as exc:
+    except (LayoutError, LabelFileError, ConfigError, KeyError, TypeError, ValueError) as exc:  # TaskError too
         fail(str(exc.args[0]) if exc.args else str(exc))
 
     console.print(f"[bold]HuGE[/] {cfg.env} / mode [cyan]{cfg.mode}[/] / feedback {cfg.feedback if cfg.mode == 'huge' else '-'}"
@@ -208,7 +232,8 @@ def list_envs() -> None:
 
 @bench_app.command("nav")
 def bench_nav(
-    env: Annotated[EnvName, typer.Option("--env", "-e")] = EnvName.four_rooms,
+    env: Annotated[str, typer.Option("--env", "-e", help=ENV_HELP, callback=_env_name)] = "four_rooms",
+    env_kwargs: EnvKwargs = None,
     modes: Annotated[str, typer.Option(help="Comma-separated modes.")] = "huge,oracle,uniform,gcsl",
     seeds: Annotated[str, typer.Option(help="Seeds: '0-4' or '0,1,2'.")] = "0-4",
     max_env_steps: Annotated[int, typer.Option("--max-env-steps", "--steps", "-n", min=1)] = 40_000,
@@ -229,7 +254,7 @@ def bench_nav(
         mode_list = [ModeName(m.strip()).value for m in modes.split(",") if m.strip()]
     except ValueError as exc:
         fail(f"{exc}; modes are {', '.join(m.value for m in ModeName)}, seeds like '0-4' or '0,2'")
-    run_nav_bench(env=str(env), modes=mode_list, seeds=seed_list, max_env_steps=max_env_steps, noise=noise,
+    run_nav_bench(env=env, env_kwargs=_env_kwargs(env_kwargs), modes=mode_list, seeds=seed_list, max_env_steps=max_env_steps, noise=noise,
                   jobs=jobs, stop_on_success=stop_on_success, out=out, kept=kept, benchmarks_file=benchmarks_file,
                   overrides=_parse_overrides(set_ or []), console=console, reuse=reuse)
 
@@ -270,7 +295,8 @@ app.add_typer(queries_app, name="queries")
 @queries_app.command("seed")
 def queries_seed(
     experiment: Annotated[str, typer.Option(help="Experiment name (a URL-safe slug).")],
-    env: Annotated[EnvName, typer.Option("--env", "-e")] = EnvName.four_rooms,
+    env: Annotated[str, typer.Option("--env", "-e", help=ENV_HELP, callback=_env_name)] = "four_rooms",
+    env_kwargs: EnvKwargs = None,
     count: Annotated[int, typer.Option(min=1, max=100_000)] = 20,
     redis_url: Annotated[str, typer.Option(envvar="HUGE_REDIS_URL")] = "redis://127.0.0.1:6379/0",
     key_prefix: Annotated[str, typer.Option(envvar="HUGE_KEY_PREFIX")] = "huge",
@@ -285,7 +311,11 @@ def queries_seed(
     broker = RedisBroker(redis_url, prefix=key_prefix)
     if not broker.ping():
         fail(f"Redis is not reachable at {redis_url}; start it or pass --redis-url")
-    sent = seed_queries(broker, experiment=experiment, env_name=str(env), count=count, seed=seed)
+    try:
+        sent = seed_queries(broker, experiment=experiment, env_name=env, env_kwargs=_env_kwargs(env_kwargs),
+                            count=count, seed=seed)
+    except (TaskError, KeyError) as exc:
+        fail(str(exc.args[0]) if exc.args else str(exc))
     console.print(f"pushed {sent} queries to experiment {experiment!r} ({env}); queue depth "
                   f"{broker.queue_depth(experiment)}")
 
@@ -303,15 +333,21 @@ def up(
     label_timeout: Annotated[float, typer.Option(min=0.0)] = 30.0,
     out: Annotated[Path, typer.Option("--out", "-o")] = Path("runs/up"),
     exit_when_done: Annotated[bool, typer.Option(help="Stop the server when training ends.")] = False,
+    env: Annotated[str, typer.Option("--env", "-e", help=ENV_HELP, callback=_env_name)] = "four_rooms",
+    env_kwargs: EnvKwargs = None,
 ) -> None:
-    """The embedded demo in one process: server + trainer on FourRooms (SQLite, in-process broker)."""
+    """The embedded demo in one process: server + trainer (SQLite, in-process broker), on FourRooms
+    or --env."""
     from huge.embedded import start_embedded
 
     try:
         run = start_embedded(port=port, host=host, out=out, crowd=crowd, noise=noise, skip_prob=skip_prob,
-                             max_env_steps=max_env_steps, seed=seed, label_timeout_s=label_timeout, console=console)
+                             max_env_steps=max_env_steps, seed=seed, label_timeout_s=label_timeout, console=console,
+                             env=env, env_kwargs=_env_kwargs(env_kwargs))
     except OSError as exc:
         fail(f"cannot start the server on {host}:{port} ({exc.strerror or exc}); pick another --port")
+    except (TaskError, KeyError, LayoutError) as exc:
+        fail(str(exc.args[0]) if exc.args else str(exc))
     summary = _train_with_progress(run, quiet=False)
     _print_summary(summary, out / "run")
     if not exit_when_done:
@@ -328,8 +364,9 @@ def crowd(
     url: Annotated[str, typer.Option(help="The server, e.g. http://127.0.0.1:8000 (loopback only).")],
     experiment: Annotated[str, typer.Option(help="Experiment to label.")],
     annotators: Annotated[int, typer.Option(min=1, max=500)] = 20,
-    env: Annotated[EnvName, typer.Option("--env", "-e", help="Env whose shaped distance answers.")] =
-        EnvName.four_rooms,
+    env: Annotated[str, typer.Option("--env", "-e", help="Env whose shaped distance answers. " + ENV_HELP,
+                                     callback=_env_name)] = "four_rooms",
+    env_kwargs: EnvKwargs = None,
     admin_token: Annotated[str, typer.Option(envvar="HUGE_ADMIN_TOKEN", help="To read query states.")] = "",
     noise: Annotated[float, typer.Option(min=0.0)] = 0.3,
     skip_prob: Annotated[float, typer.Option(min=0.0, max=1.0)] = 0.1,
@@ -345,8 +382,12 @@ def crowd(
              "the admin query endpoint")
     from huge.crowd import run_crowd
 
-    stats = run_crowd(url=url, experiment=experiment, env_name=str(env), annotators=annotators, admin_token=admin_token,
-                      noise=noise, skip_prob=skip_prob, think_s=think_s, seconds=seconds, max_labels=max_labels)
+    try:
+        stats = run_crowd(url=url, experiment=experiment, env_name=env, env_kwargs=_env_kwargs(env_kwargs),
+                          annotators=annotators, admin_token=admin_token, noise=noise, skip_prob=skip_prob,
+                          think_s=think_s, seconds=seconds, max_labels=max_labels)
+    except (TaskError, KeyError) as exc:
+        fail(str(exc.args[0]) if exc.args else str(exc))
     console.print(f"{stats.labels} labels ({stats.skipped} 'I don't know'), {stats.empty_polls} empty polls, "
                   f"errors {stats.errors or 0}")
 
@@ -517,7 +558,7 @@ def bench_robots(
 
 @bench_app.command("rollouts")
 def bench_rollouts(
-    env: Annotated[EnvName, typer.Option("--env", "-e", help="Environment.")] = EnvName.kitchen,
+    env: Annotated[str, typer.Option("--env", "-e", help=ENV_HELP, callback=_env_name)] = "kitchen",
     workers: Annotated[str, typer.Option(help="Worker counts to compare, comma-separated (0: no workers).")] = "0,2",
     episodes: Annotated[int, typer.Option(min=1, max=10_000, help="Episodes per repeat (each kind).")] = 8,
     repeats: Annotated[int, typer.Option(min=1, max=20)] = 3,
@@ -527,7 +568,7 @@ def bench_rollouts(
     """Exploration and evaluation env steps/s without and with rollout worker processes; record in BENCHMARKS.md."""
     from huge.bench.rollouts import run_rollout_bench
 
-    if env == EnvName.nav2d:
+    if env == "nav2d":
         fail("bench rollouts needs an env with its own map; nav2d needs --layout")
     try:
         counts = [int(x) for x in workers.split(",") if x.strip()]

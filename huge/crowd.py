@@ -68,8 +68,9 @@ async def _person(index: int, *, url: str, experiment: str, env, admin_token: st
 
 
 def run_crowd(*, url: str, experiment: str, env_name: str, annotators: int, admin_token: str, noise: float,
-              skip_prob: float, think_s: float, seconds: float, max_labels: int) -> CrowdStats:
-    env = make_env(env_name)
+              skip_prob: float, think_s: float, seconds: float, max_labels: int,
+              env_kwargs: dict | None = None) -> CrowdStats:
+    env = make_env(env_name, **(env_kwargs or {}))
     stats = CrowdStats()
     budget = [max_labels]
     stop_at = time.monotonic() + seconds

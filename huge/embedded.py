@@ -15,6 +15,8 @@ from pathlib import Path
 import uvicorn
 
 from contract.broker import InProcessBroker
+from envs import make_env
+from envs.task import check_renders, signature
 from huge.crowd import run_crowd
 from server import db
 from server.app import create_app
@@ -24,8 +26,12 @@ from trainer.loop import HuGE
 
 
 def start_embedded(*, port: int, host: str, out: Path, crowd: int, noise: float, skip_prob: float,
-                   max_env_steps: int, seed: int, label_timeout_s: float, console):
-    """Start the server (and the crowd); return the trainer, ready to ``train()``."""
+                   max_env_steps: int, seed: int, label_timeout_s: float, console, env: str = "four_rooms",
+                   env_kwargs: dict | None = None):
+    """Start the server (and the crowd); return the trainer, ready to ``train()``. The task is made
+    (and checked: it must draw its states) before the server starts."""
+    env_kwargs = dict(env_kwargs or {})
+    check_renders(make_env(env, **env_kwargs), env)
     out.mkdir(parents=True, exist_ok=True)
     database_url = f"sqlite:///{(out / 'huge.db').resolve()}"
     db.upgrade(database_url)
@@ -44,20 +50,21 @@ def start_embedded(*, port: int, host: str, out: Path, crowd: int, noise: float,
         if not thread.is_alive() or time.monotonic() > deadline:
             raise OSError(f"the server could not listen on {host}:{port} (is the port in use?)")
         time.sleep(0.05)
-    experiment = "four-rooms"
+    experiment = signature(env)
     base = f"http://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{port}"
     console.print(f"[bold]labelling page:[/] {base}/e/{experiment}")
     console.print(f"[bold]admin dashboard:[/] {base}/admin   (admin token: {admin_token})")
 
     if crowd:
         threading.Thread(target=run_crowd, name="crowd", daemon=True, kwargs=dict(
-            url=base, experiment=experiment, env_name="four_rooms", annotators=crowd, admin_token=admin_token,
+            url=base, experiment=experiment, env_name=env, env_kwargs=env_kwargs, annotators=crowd,
+            admin_token=admin_token,
             noise=noise, skip_prob=skip_prob, think_s=0.5, seconds=24 * 3600, max_labels=10**9)).start()
         console.print(f"{crowd} simulated annotators are labelling (noise {noise}, 'I don't know' {skip_prob:.0%})")
     else:
         console.print("waiting for people to label: open the labelling page on a phone or a laptop")
 
-    cfg = TrainConfig.for_env("four_rooms", feedback="crowd", experiment=experiment, seed=seed,
+    cfg = TrainConfig.for_env(env, env_kwargs=env_kwargs, feedback="crowd", experiment=experiment, seed=seed,
                               max_env_steps=max_env_steps, stop_on_success=True, label_timeout_s=label_timeout_s,
                               plot_every=1)
     run = HuGE(cfg, out / "run", broker=broker)

@@ -40,7 +40,7 @@ class Experiment(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     name: Mapped[str] = mapped_column(String(64), unique=True)  # URL-safe slug
-    env: Mapped[str | None] = mapped_column(String(64))
+    env: Mapped[str | None] = mapped_column(String(255))  # a shipped env, MODULE:ATTR or gym:ID
     active: Mapped[bool] = mapped_column(default=True)
     created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), server_default=func.now())
 

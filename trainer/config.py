@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from envs.registry import ENVS
+from envs.task import FORMS, is_outside, task_defaults
 from trainer.breadcrumbs import Mode
 
 
@@ -14,7 +15,10 @@ from trainer.breadcrumbs import Mode
 class TrainConfig:
     # ---- what to run --------------------------------------------------------------------------
     env: str = "four_rooms"
-    """CLI name of the env (four_rooms, maze, nav2d)."""
+    """The env: a shipped one's CLI name (four_rooms, maze, nav2d, ...), or a user's task as
+    MODULE:ATTR or gym:ID (envs.task)."""
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Keyword arguments of a user's task's constructor (--env-kwargs)."""
     layout: str | None = None
     """ASCII map text for env nav2d."""
     mode: Mode = Mode.HUGE
@@ -134,14 +138,16 @@ class TrainConfig:
 
     @classmethod
     def for_env(cls, env: str, **overrides: Any) -> TrainConfig:
-        """Field defaults, then the env's defaults (envs.registry), then explicit overrides."""
-        if env not in ENVS:
-            raise KeyError(f"unknown env {env!r}; expected one of: {', '.join(ENVS)}")
+        """Field defaults, then the env's defaults (envs.registry; a user's task: envs.task.task_defaults),
+        then explicit overrides."""
+        if env not in ENVS and not is_outside(env):
+            raise KeyError(f"unknown env {env!r}; expected {FORMS}: one of {', '.join(ENVS)}")
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(overrides) - names)
         if unknown:
             raise KeyError(f"unknown config field(s): {', '.join(unknown)}")
-        values = {**ENVS[env].train_defaults, **{k: v for k, v in overrides.items() if v is not None}}
+        defaults = ENVS[env].train_defaults if env in ENVS else task_defaults(env)
+        values = {**defaults, **{k: v for k, v in overrides.items() if v is not None}}
         values["mode"] = Mode(values.get("mode", Mode.HUGE))
         return cls(env=env, **values)
 

@@ -24,6 +24,7 @@ from pydantic import ValidationError
 from contract.broker import RedisBroker
 from contract.wire import Choice, RecordedLabel
 from envs.base import HuGEEnvLike
+from envs.task import signature
 from trainer.config import TrainConfig
 from trainer.queries import publish
 from trainer.types import Label, Query
@@ -450,7 +451,7 @@ class CrowdFeedback(FeedbackSource):
 def make_crowd_feedback(cfg: TrainConfig, env: HuGEEnvLike, *, broker=None, server_token: str | None = None) -> CrowdFeedback:
     """The crowd source of a TrainConfig: its broker (Redis unless one is given), and the label
     backfill when ``cfg.server_url`` is set (token: argument, HUGE_TRAINER_TOKEN or HUGE_ADMIN_TOKEN)."""
-    experiment = cfg.experiment or f"{cfg.env.replace('_', '-')}-s{cfg.seed}"
+    experiment = cfg.experiment or f"{signature(cfg.env)}-s{cfg.seed}"
     backfill = None
     if cfg.server_url:
         token = server_token or os.environ.get("HUGE_TRAINER_TOKEN") or os.environ.get("HUGE_ADMIN_TOKEN")

@@ -22,6 +22,7 @@ import torch
 
 from envs import make_env
 from envs.nav2d import Nav2DEnv
+from envs.task import check_renders
 from trainer.breadcrumbs import BreadcrumbSampler, Mode
 from trainer.buffer import ReplayBuffer
 from trainer.config import TrainConfig
@@ -87,8 +88,10 @@ class HuGE:
         self.device = resolve_device(cfg.device)
         self.rng = np.random.default_rng(cfg.seed)
 
-        self.env = make_env(cfg.env, layout=cfg.layout)
+        self.env = make_env(cfg.env, layout=cfg.layout, **cfg.env_kwargs)
         env = self.env
+        if cfg.mode == Mode.HUGE and cfg.feedback == "crowd":
+            check_renders(env, cfg.env)  # before anything starts: people are shown its states
         self.horizon = int(cfg.horizon or env.max_episode_steps)
         space = env.observation_space
         s_low, s_high = space["observation"].low, space["observation"].high

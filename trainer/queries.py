@@ -13,6 +13,7 @@ from contract.wire import Choice, QueryCreate
 from envs import make_env
 from envs.actions import random_action
 from envs.base import HuGEEnvLike
+from envs.task import check_renders
 from trainer.types import Query
 
 
@@ -42,10 +43,12 @@ def publish(broker: Broker, env: HuGEEnvLike, query: Query, *, experiment: str) 
     broker.publish_query(wire, images)
 
 
-def seed_queries(broker: Broker, *, experiment: str, env_name: str, count: int, seed: int = 0) -> int:
+def seed_queries(broker: Broker, *, experiment: str, env_name: str, count: int, seed: int = 0,
+                 env_kwargs: dict | None = None) -> int:
     """COUNT queries from pairs of states visited by random rollouts of the real env (mixed with
     the env's scripted expert where it has one, so that manipulated objects move too)."""
-    env = make_env(env_name)
+    env = make_env(env_name, **(env_kwargs or {}))
+    check_renders(env, env_name)
     rng = np.random.default_rng(seed)
     broker.announce_experiment(experiment, env_name)
     states: list[np.ndarray] = []

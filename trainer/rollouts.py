@@ -187,7 +187,7 @@ def _worker_main(conn, cfg: TrainConfig) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the trainer's to handle; it closes us
     try:
         torch.set_num_threads(1)
-        env = make_env(cfg.env, layout=cfg.layout)
+        env = make_env(cfg.env, layout=cfg.layout, **cfg.env_kwargs)
         explorer = build_explorer(env, cfg)
         policy = build_policy(env, cfg, torch.device("cpu"), average_decay=0.0)
         conn.send(("ok", "ready"))

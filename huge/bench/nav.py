@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from envs.task import is_outside, signature
 from huge.bench.common import (
     keep_runs,
     machine_description,
@@ -27,25 +28,27 @@ from trainer.plots import plot_curves
 
 
 def table_name(env: str, noise: float) -> str:
-    return f"{env}-noise{noise:g}"
+    return f"{signature(env) if is_outside(env) else env}-noise{noise:g}"
 
 
 def expected_config(record: dict, mode: str, seed: int) -> TrainConfig:
     """The configuration ``huge train`` builds for one run of this bench's command."""
-    return TrainConfig.for_env(record["env"], mode=mode, feedback="oracle", seed=seed,
+    return TrainConfig.for_env(record["env"], env_kwargs=record.get("env_kwargs", {}), mode=mode, feedback="oracle", seed=seed,
                                max_env_steps=record["max_env_steps"], noise_std=record["noise"],
                                stop_on_success=record["stop_on_success"], **record["overrides"])
 
 
 def run_nav_bench(*, env: str, modes: list[str], seeds: list[int], max_env_steps: int, noise: float, jobs: int,
                   stop_on_success: bool, out: Path, kept: Path, benchmarks_file: Path, overrides: dict, console,
-                  reuse: bool = False) -> None:
+                  reuse: bool = False, env_kwargs: dict | None = None) -> None:
     table = table_name(env, noise)
-    command = ("huge bench nav " + f"--env {env} --modes {','.join(modes)} --seeds {','.join(map(str, seeds))} "
+    env_kwargs = dict(env_kwargs or {})
+    given = f" --env-kwargs '{json.dumps(env_kwargs)}'" if env_kwargs else ""
+    command = ("huge bench nav " + f"--env {env}{given} --modes {','.join(modes)} --seeds {','.join(map(str, seeds))} "
                f"--max-env-steps {max_env_steps} --noise {noise:g} --jobs {jobs}"
                + ("" if stop_on_success else " --no-stop-on-success")
                + "".join(f" --set {k}={json.dumps(v)}" for k, v in overrides.items()))
-    record = {"bench": "nav", "command": command, "env": env, "modes": modes, "seeds": seeds,
+    record = {"bench": "nav", "command": command, "env": env, "env_kwargs": env_kwargs, "modes": modes, "seeds": seeds,
               "max_env_steps": max_env_steps, "noise": noise, "stop_on_success": stop_on_success,
               "overrides": overrides, "jobs": jobs}
     runs = []
@@ -57,6 +60,8 @@ def run_nav_bench(*, env: str, modes: list[str], seeds: list[int], max_env_steps
                    "--stop-on-success" if stop_on_success else "--no-stop-on-success"]
             for key, value in overrides.items():
                 cmd += ["--set", f"{key}={json.dumps(value)}"]
+            if env_kwargs:
+                cmd += ["--env-kwargs", json.dumps(env_kwargs)]
             runs.append(TrainingRun(f"{mode} seed {seed}", run_dir, cmd, expected_config(record, mode, seed)))
     console.print(f"bench nav: {len(runs)} runs ({', '.join(modes)} x seeds {seeds}), {jobs} at a time, "
                   f"budget {max_env_steps:,} env steps")

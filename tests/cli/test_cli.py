@@ -56,7 +56,7 @@ def test_custom_layout_file(tmp_path):
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["--env", "moon"], "'moon' is not one of"),
+        (["--env", "moon"], "--env 'moon' is not a shipped name"),
         (["--mode", "random"], "'random' is not one of"),
         (["--env", "nav2d"], "needs a map: pass --layout FILE"),
         (["--env", "nav2d", "--layout", "/nonexistent/map.txt"], "layout file /nonexistent/map.txt does not exist"),
@@ -147,8 +147,8 @@ def test_db_upgrade_on_postgres_and_a_clear_error_when_unreachable():
     try:
         result = run("db", "upgrade", "--database-url", url)
         assert result.exit_code == 0, result.output
-        assert "revision 0001" in result.output
-        assert "0001" in run("db", "current", "--database-url", url).output
+        assert "revision 0002" in result.output
+        assert "0002" in run("db", "current", "--database-url", url).output
     finally:
         drop()
     bad = run("db", "upgrade", "--database-url", "postgresql+psycopg://nobody@127.0.0.1:1/x")

@@ -238,7 +238,7 @@ def test_readyz_is_503_until_the_database_is_migrated():
             assert never.status_code == 503
             body = never.json()
             assert body["status"] == "not ready" and body["sql"] and body["broker"]
-            assert body["schema"] == {"revision": None, "expected": "0001"}
+            assert body["schema"] == {"revision": None, "expected": "0002"}
             assert "never migrated" in body["detail"] and "huge db upgrade" in body["detail"]
 
             db.upgrade(url)
@@ -247,7 +247,7 @@ def test_readyz_is_503_until_the_database_is_migrated():
             assert ready.json() == {"status": "ready", "sql": True, "broker": True}
 
             db.downgrade(url, "base")  # the version table is there, and empty
-            assert http.get("/readyz").json()["schema"] == {"revision": None, "expected": "0001"}
+            assert http.get("/readyz").json()["schema"] == {"revision": None, "expected": "0002"}
     finally:
         delete_prefix(client, prefix)
         drop()

@@ -22,7 +22,7 @@ def database_url(request, tmp_path):
 
 def test_upgrade_creates_the_schema_and_downgrade_removes_it(database_url):
     db.upgrade(database_url)
-    assert db.current_revision(database_url) == "0001"
+    assert db.current_revision(database_url) == "0002"
     engine = db.make_engine(database_url)
     assert set(inspect(engine).get_table_names()) >= TABLES
     engine.dispose()
@@ -31,7 +31,7 @@ def test_upgrade_creates_the_schema_and_downgrade_removes_it(database_url):
     assert not TABLES & set(inspect(engine).get_table_names())
     engine.dispose()
     db.upgrade(database_url)  # and back up again
-    assert db.current_revision(database_url) == "0001"
+    assert db.current_revision(database_url) == "0002"
 
 
 def test_labels_are_unique_per_query_and_annotator(database_url):
@@ -52,4 +52,16 @@ def test_labels_are_unique_per_query_and_annotator(database_url):
     with engine.connect() as conn:
         assert conn.execute(text("SELECT count(*) FROM labels")).scalar_one() == 1
         assert conn.execute(text("SELECT created_at FROM labels")).scalar_one() is not None
+    engine.dispose()
+
+
+def test_an_experiment_keeps_a_long_task_name(database_url):
+    """A user's task by import path (issue 19) is longer than the shipped envs' names."""
+    db.upgrade(database_url)
+    engine = db.make_engine(database_url)
+    name = "labs.robots.tabletop.tasks:" + "PickTheRedBlockAndPlaceItOnTheShelf" * 4
+    with engine.begin() as conn:
+        conn.execute(text("INSERT INTO experiments (name, env, active) VALUES ('long', :env, :active)"),
+                     {"env": name[:255], "active": True})
+        assert conn.execute(text("SELECT env FROM experiments WHERE name = 'long'")).scalar() == name[:255]
     engine.dispose()
