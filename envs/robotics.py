@@ -196,7 +196,7 @@ class PointMazeTask(_RoboticsTask):
 
     def camera(self) -> dict[str, Any]:
         span = max(self.maze.map_width, self.maze.map_length) * self.scale
-        return {"distance": 1.2 * span, "elevation": -90.0, "azimuth": 90.0, "lookat": np.zeros(3)}
+        return {"distance": 0.9 * span, "elevation": -90.0, "azimuth": 90.0, "lookat": np.zeros(3)}
 
     def render_state(self, state: np.ndarray, goal: np.ndarray | None = None) -> np.ndarray:
         painter = self.painter()

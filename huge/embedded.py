@@ -51,6 +51,7 @@ def start_embedded(*, port: int, host: str, out: Path, crowd: int, noise: float,
             raise OSError(f"the server could not listen on {host}:{port} (is the port in use?)")
         time.sleep(0.05)
     experiment = signature(env)
+    broker.announce_experiment(experiment, env)  # the labelling page is open before the trainer's first query
     base = f"http://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{port}"
     console.print(f"[bold]labelling page:[/] {base}/e/{experiment}")
     console.print(f"[bold]admin dashboard:[/] {base}/admin   (admin token: {admin_token})")

@@ -34,6 +34,13 @@ async def landing(request: Request, server: ServerDep) -> Response:
 
 @router.get("/e/{experiment}", response_class=HTMLResponse, responses={404: {"description": "unknown experiment"}})
 async def labelling_page(experiment: Slug, request: Request, server: ServerDep) -> Response:
-    exp = await server.db.run(services.get_experiment, broker=server.broker, name=experiment)
+    """The labelling page; for an experiment no trainer has announced (yet), a page that says so
+    (404) and lists those running, for the person who followed the link."""
+    try:
+        exp = await server.db.run(services.get_experiment, broker=server.broker, name=experiment)
+    except services.NotFound:
+        experiments = await server.db.run(services.active_experiments, broker=server.broker)
+        return templates.TemplateResponse(request, "index.html", {"experiments": experiments, "missing": experiment},
+                                          status_code=404)
     return templates.TemplateResponse(request, "label.html", {
         "experiment": exp.name, "target": server.settings.labels_target, "demographic_fields": DEMOGRAPHIC_FIELDS})

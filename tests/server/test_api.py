@@ -419,7 +419,9 @@ def test_pages_render(service):
     assert landing.status_code == 303 and landing.headers["location"] == "/e/only-one"
     page = service.client.get("/e/only-one")
     assert page.status_code == 200 and "Which picture is" in page.text and "Prefer not to say" in page.text
-    assert service.client.get("/e/unknown-experiment").status_code == 404
+    missing = service.client.get("/e/unknown-experiment")  # a person's link before the trainer has started
+    assert missing.status_code == 404 and "text/html" in missing.headers["content-type"]
+    assert "is not open (yet)" in missing.text and 'href="/e/only-one"' in missing.text
     assert service.client.get("/static/label.js").status_code == 200
 
 
