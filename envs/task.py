@@ -125,7 +125,7 @@ def _from_import_path(name: str, kwargs: dict[str, Any]) -> gym.Env:
         raise TaskError(f"--env {name} is an env instance; name its class or a factory function instead, so "
                         "that each rollout worker can make its own")
     if not callable(target):
-        raise TaskError(f"--env {name} is a {type(target).__name__}, not an env class or a factory returning one")
+        raise TaskError(f"--env {name} is not an env class or a factory returning one (found {type(target).__name__})")
     try:
         env = target(**kwargs)
     except TypeError as exc:

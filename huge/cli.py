@@ -145,10 +145,15 @@ def train(
         if not layout.exists():
             fail(f"layout file {layout} does not exist")
         layout_text = layout.read_text()
-    overrides.update(mode=str(mode), feedback=feedback, seed=seed, max_env_steps=max_env_steps, max_minutes=max_minutes,
-                     stop_on_success=stop_on_success, layout=layout_text, noise_std=noise,
-                     mistake_prob=mistake_prob, skip_prob=skip_prob, experiment=experiment, redis_url=redis_url,
-                     server_url=server_url, label_timeout_s=label_timeout, rollout_workers=workers)
+    flags = dict(mode=str(mode), feedback=feedback, seed=seed, max_env_steps=max_env_steps, max_minutes=max_minutes,
+                 stop_on_success=stop_on_success, layout=layout_text, noise_std=noise,
+                 mistake_prob=mistake_prob, skip_prob=skip_prob, experiment=experiment, redis_url=redis_url,
+                 server_url=server_url, label_timeout_s=label_timeout, rollout_workers=workers)
+    for key, value in flags.items():
+        # a flag left at its default (None, or TrainConfig's own) leaves what --set or the config gave
+        if value is None or (key in overrides and value == getattr(TrainConfig, key, None)):
+            continue
+        overrides[key] = value
     try:
         if resume:
             saved = checkpoint_config(out_dir)

@@ -165,3 +165,19 @@ def test_serve_refuses_default_secrets(monkeypatch):
     get_settings.cache_clear()
     assert result.exit_code == 2
     assert "HUGE_SECRET_KEY is the default" in " ".join(result.output.split())
+
+
+def test_set_and_the_config_are_not_undone_by_flags_left_at_their_defaults(tmp_path):
+    """`--set max_minutes=...` (as `huge bench nav --set` passes it) used to be replaced by the
+    --max-minutes flag's None, and `--set noise_std=...` by --noise's 0.0: the run then ignored its
+    budget."""
+    out = tmp_path / "run"
+    result = run("train", "--env", "examples.reacher:ReacherEnv", "--max-env-steps", "1000000", "--out", out,
+                 "--quiet", "--set", "max_minutes=0.005", "--set", "noise_std=0.25", *TINY)
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["max_minutes"] == 0.005 and summary["config"]["noise_std"] == 0.25
+    assert summary["env_steps"] < 1_000_000
+    flagged = run("train", "--env", "examples.reacher:ReacherEnv", "--max-env-steps", "300", "--out", tmp_path / "b",
+                  "--quiet", "--set", "noise_std=0.25", "--noise", "0.5", *TINY)
+    assert json.loads((tmp_path / "b" / "summary.json").read_text())["config"]["noise_std"] == 0.5, "a flag given wins"
