@@ -233,6 +233,8 @@ def list_envs() -> None:
     for spec in ENVS.values():
         table.add_row(spec.name, spec.gym_id, spec.description)
     console.print(table)
+    console.print("Your own task: --env MODULE:ATTR (an env class or factory, with --env-kwargs JSON) or "
+                  "--env gym:ID (any Gymnasium id, Gymnasium-Robotics' included); see docs/own-task.md")
 
 
 @bench_app.command("nav")
