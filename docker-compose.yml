@@ -97,15 +97,19 @@ services:
       args:
         TORCH_INDEX_URL: ${TORCH_INDEX_URL:-}
     image: huge-crowd-trainer
-    command: ["huge", "train", "--env", "${HUGE_TRAIN_ENV:-four_rooms}", "--mode", "huge", "--feedback", "crowd",
+    # HUGE_TRAIN_ENV: a shipped env, gym:ID, or MODULE:ATTR of a module in ./tasks (mounted below)
+    command: ["huge", "train", "--env", "${HUGE_TRAIN_ENV:-four_rooms}",
+              "--env-kwargs", "${HUGE_TRAIN_ENV_KWARGS:-null}", "--mode", "huge", "--feedback", "crowd",
               "--experiment", "${HUGE_EXPERIMENT:-four-rooms}", "--redis-url", "redis://redis:6379/0",
               "--server-url", "http://server:8000", "--max-env-steps", "${HUGE_MAX_ENV_STEPS:-100000}",
               "--label-timeout", "${HUGE_LABEL_TIMEOUT:-30}", "--stop-on-success",
               "--out", "/runs/${HUGE_EXPERIMENT:-four-rooms}"]
     environment:
       HUGE_TRAINER_TOKEN: ${HUGE_TRAINER_TOKEN:?set HUGE_TRAINER_TOKEN in .env (see .env.example)}
+    working_dir: /tasks  # (so that --env MODULE:ATTR finds the modules in ./tasks)
     volumes:
       - runs:/runs
+      - ./tasks:/tasks:ro
     depends_on:
       server:
         condition: service_healthy
@@ -117,11 +121,15 @@ services:
     # shares the server's network namespace, so it reaches the server at 127.0.0.1 like a load test
     network_mode: "service:server"
     command: ["huge", "crowd", "--url", "http://127.0.0.1:8000", "--experiment", "${HUGE_EXPERIMENT:-four-rooms}",
-              "--env", "${HUGE_TRAIN_ENV:-four_rooms}", "--annotators", "${HUGE_CROWD_ANNOTATORS:-20}",
+              "--env", "${HUGE_TRAIN_ENV:-four_rooms}", "--env-kwargs", "${HUGE_TRAIN_ENV_KWARGS:-null}",
+              "--annotators", "${HUGE_CROWD_ANNOTATORS:-20}",
               "--noise", "${HUGE_CROWD_NOISE:-0.3}", "--skip-prob", "${HUGE_CROWD_SKIP_PROB:-0.1}",
               "--think-s", "1.0", "--seconds", "86400"]
     environment:
       HUGE_ADMIN_TOKEN: ${HUGE_ADMIN_TOKEN:?set HUGE_ADMIN_TOKEN in .env (see .env.example)}
+    working_dir: /tasks  # (its answers come from the task's goal distance: the same import path as the trainer's)
+    volumes:
+      - ./tasks:/tasks:ro
     depends_on:
       server:
         condition: service_healthy

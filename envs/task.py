@@ -41,8 +41,8 @@ def is_outside(name: str) -> bool:
 
 
 def parse_env_kwargs(text: str | None) -> dict[str, Any]:
-    """``--env-kwargs``: a JSON object."""
-    if not text:
+    """``--env-kwargs``: a JSON object (empty, or ``null``: no arguments)."""
+    if not text or text.strip() == "null":
         return {}
     try:
         value = json.loads(text)
