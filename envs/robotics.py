@@ -49,6 +49,11 @@ class _RoboticsTask(HuGEEnv):
     """What both adapters share: stepping the unwrapped env, a render-only copy made on first use."""
 
     def __init__(self, env: gym.Env):
+        if getattr(env, "spec", None) is None:
+            from envs.task import TaskError
+
+            raise TaskError(f"{type(env.unwrapped).__name__} was made without Gymnasium's registry: name it --env "
+                            "gym:ID (for example gym:FetchReach-v4), or give a factory that returns gym.make(ID)")
         self.spec_env = env
         self.env = env.unwrapped
         self.env_id = env.spec.id

@@ -151,6 +151,9 @@ def _goal_spaces(env: gym.Env, name: str) -> gym.spaces.Dict:
     action = env.action_space
     if not (isinstance(action, gym.spaces.Discrete) or (isinstance(action, gym.spaces.Box) and len(action.shape) == 1)):
         raise TaskError(f"--env {name}: the trainer needs a Discrete or a 1-d Box action space, found {action}")
+    if isinstance(action, gym.spaces.Box) and not (np.all(np.isfinite(action.low)) and np.all(np.isfinite(action.high))):
+        raise TaskError(f"--env {name}: a Box action space needs finite bounds (the policy squashes its actions into "
+                        f"them), found {action}")
     return space
 
 
@@ -225,7 +228,7 @@ class OutsideTask(HuGEEnv):
         self.env = env.unwrapped
         self.spec_env = env
         space = _goal_spaces(self.env, name)
-        self.carries_achieved = not hasattr(self.env, "achieved_goal")
+        self.carries_achieved = not self._has("achieved_goal")
         bounds = self._bounds(space)
         obs_space = bounds["observation"]
         if self.carries_achieved:
@@ -245,6 +248,14 @@ class OutsideTask(HuGEEnv):
         self.stuck_threshold = float(getattr(self.env, "stuck_threshold", None) or state_span / 1000)
         self.inert_state_dims = tuple(getattr(self.env, "inert_state_dims", ()))
         self._start: np.ndarray | None = None
+        if not self._has("goal_state") and obs_space.shape != space["desired_goal"].shape:
+            # the goal's picture shows the start (reset now, before training seeds the env)
+            self._start = self._obs(self.env.reset(seed=0)[0])["observation"]
+
+    def _has(self, method: str) -> bool:
+        """Whether the env has this contract method (an attribute of that name that is a value, as
+        ``self.achieved_goal = ...`` often is, does not count)."""
+        return callable(getattr(self.env, method, None))
 
     def _bounds(self, space: gym.spaces.Dict) -> dict[str, gym.spaces.Box]:
         infinite = any(not (np.all(np.isfinite(space[k].low)) and np.all(np.isfinite(space[k].high))) for k in GOAL_KEYS)
@@ -278,7 +289,7 @@ class OutsideTask(HuGEEnv):
         return state[..., :-self.goal_dim] if self.carries_achieved else state
 
     def render_state(self, state: np.ndarray, goal: np.ndarray | None = None) -> np.ndarray:
-        if not hasattr(self.env, "render_state"):
+        if not self._has("render_state"):
             raise TaskError(_no_pictures(self.name))
         return self.env.render_state(self._own(np.asarray(state)), goal)
 
@@ -289,56 +300,56 @@ class OutsideTask(HuGEEnv):
         return np.asarray(self.env.achieved_goal(states), np.float32)
 
     def goal_distance(self, state: np.ndarray, goal: np.ndarray) -> float:
-        if hasattr(self.env, "goal_distance"):
+        if self._has("goal_distance"):
             return float(self.env.goal_distance(self._own(np.asarray(state)), goal))
         return float(np.linalg.norm(self.achieved_goal(state) - goal))
 
     def goal_distances(self, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        if hasattr(self.env, "goal_distances"):
+        if self._has("goal_distances"):
             return np.asarray(self.env.goal_distances(self._own(np.asarray(states)), goal), np.float64)
-        if hasattr(self.env, "goal_distance"):
+        if self._has("goal_distance"):
             return super().goal_distances(states, goal)
         return np.linalg.norm(self.achieved_goal(np.atleast_2d(states)) - goal, axis=-1).astype(np.float64)
 
     def achieved_distance(self, achieved: np.ndarray, goal: np.ndarray) -> float:
-        if hasattr(self.env, "achieved_distance"):
+        if self._has("achieved_distance"):
             return float(self.env.achieved_distance(achieved, goal))
         return float(np.linalg.norm(np.asarray(achieved) - goal))
 
     def is_success(self, state: np.ndarray, goal: np.ndarray) -> bool:
-        if hasattr(self.env, "is_success"):
+        if self._has("is_success"):
             return bool(self.env.is_success(self._own(np.asarray(state)), goal))
-        if self._threshold is None and hasattr(self.env, "compute_reward"):
+        close = self.goal_distance(state, goal) < self.success_threshold
+        if self._threshold is None and self._has("compute_reward"):  # a sparse reward's success, or close
             achieved = self.achieved_goal(state)
-            return bool(self.env.compute_reward(achieved, goal, {}) >= self.env.compute_reward(goal, goal, {}))
-        return self.goal_distance(state, goal) < self.success_threshold
+            return close or bool(self.env.compute_reward(achieved, goal, {}) >= self.env.compute_reward(goal, goal, {}))
+        return close
 
     def goal_state(self, goal: np.ndarray) -> np.ndarray:
         """The env's ``goal_state``; else the goal itself where states are goals; else the state of
         a reset (the goal's picture is then the start, with the goal drawn)."""
-        if hasattr(self.env, "goal_state"):
+        if self._has("goal_state"):
             own = np.asarray(self.env.goal_state(goal), np.float32)
             return np.concatenate([own, np.asarray(goal, np.float32)]) if self.carries_achieved else own
         if self.observation_space["observation"].shape == np.shape(goal):
             return super().goal_state(goal)
-        if self._start is None:
-            self._start = self._obs(self.env.reset(seed=0)[0])["observation"]
+        assert self._start is not None  # (kept at construction)
         return self._start.copy()
 
     def reached(self, achieved: np.ndarray, target: np.ndarray, threshold: float) -> bool:
-        if hasattr(self.env, "reached"):
+        if self._has("reached"):
             return bool(self.env.reached(achieved, target, threshold))
         return super().reached(achieved, target, threshold)
 
     def expert_action(self, obs: dict[str, np.ndarray]) -> Any:
-        return self.env.expert_action(obs) if hasattr(self.env, "expert_action") else None
+        return self.env.expert_action(obs) if self._has("expert_action") else None
 
 
 def check_renders(env: HuGEEnvLike, name: str) -> None:
     """Crowd feedback shows people pictures: a task without ``render_state`` is refused before
     anything starts."""
     inner = env.env if isinstance(env, OutsideTask) else env
-    if not hasattr(inner, "render_state"):
+    if not callable(getattr(inner, "render_state", None)):
         raise TaskError(_no_pictures(name))
 
 

@@ -81,6 +81,7 @@ def _parse_overrides(pairs: list[str]) -> dict[str, object]:
 
 @app.command()
 def train(
+    ctx: typer.Context,
     env: Annotated[str | None, typer.Option("--env", "-e", help=ENV_HELP + f" [default: {TrainConfig.env}]",
                                             callback=_env_name, show_default=False)] = None,
     env_kwargs: EnvKwargs = None,
@@ -139,29 +140,39 @@ def train(
         overrides["env_kwargs"] = _env_kwargs(env_kwargs)
     elif not isinstance(overrides.get("env_kwargs", {}), dict):
         fail(f"env_kwargs in the config must be a mapping of keyword arguments, found {overrides['env_kwargs']!r}")
-    out_dir = out or Path("runs") / f"{signature(env) if is_outside(env) else env}-{mode}-s{seed}"
     layout_text = None
     if layout is not None:
         if not layout.exists():
             fail(f"layout file {layout} does not exist")
         layout_text = layout.read_text()
-    flags = dict(mode=str(mode), feedback=feedback, seed=seed, max_env_steps=max_env_steps, max_minutes=max_minutes,
-                 stop_on_success=stop_on_success, layout=layout_text, noise_std=noise,
-                 mistake_prob=mistake_prob, skip_prob=skip_prob, experiment=experiment, redis_url=redis_url,
-                 server_url=server_url, label_timeout_s=label_timeout, rollout_workers=workers)
-    for key, value in flags.items():
-        # a flag left at its default (None, or TrainConfig's own) leaves what --set or the config gave
-        if value is None or (key in overrides and value == getattr(TrainConfig, key, None)):
+    # TrainConfig field <- (the flag's parameter, its value); a flag left at its default leaves
+    # what --set or the config gave (and, with --resume, what the run was saved with)
+    flags = {"mode": ("mode", str(mode)), "feedback": ("feedback", feedback), "seed": ("seed", seed),
+             "max_env_steps": ("max_env_steps", max_env_steps), "max_minutes": ("max_minutes", max_minutes),
+             "stop_on_success": ("stop_on_success", stop_on_success), "layout": ("layout", layout_text),
+             "noise_std": ("noise", noise), "mistake_prob": ("mistake_prob", mistake_prob),
+             "skip_prob": ("skip_prob", skip_prob), "experiment": ("experiment", experiment),
+             "redis_url": ("redis_url", redis_url), "server_url": ("server_url", server_url),
+             "label_timeout_s": ("label_timeout", label_timeout), "rollout_workers": ("workers", workers)}
+
+    def given(param: str) -> bool:  # (by name: typer may bring its own copy of click's enum)
+        return getattr(ctx.get_parameter_source(param), "name", "DEFAULT") not in ("DEFAULT", "DEFAULT_MAP")
+
+    for key, (param, value) in flags.items():
+        if value is None or (key in overrides and not given(param)):
             continue
         overrides[key] = value
+    run_name = f"{signature(env) if is_outside(env) else env}-{overrides.get('mode', mode)}-s{overrides.get('seed', seed)}"
+    out_dir = out or Path("runs") / run_name
     try:
         if resume:
             saved = checkpoint_config(out_dir)
             if saved is None:
                 fail(f"--resume: no checkpoint in {out_dir}; run without --resume first")
-            cfg = TrainConfig.from_dict({**saved, "max_env_steps": max_env_steps, "max_minutes": max_minutes,
-                                        "stop_on_success": stop_on_success,
-                                        "rollout_workers": saved.get("rollout_workers", 0) if workers is None else workers})
+            # the budget flags change a resumed run when given (a larger --max-env-steps goes on)
+            extended = {key: value for key, (param, value) in flags.items()
+                        if key in ("max_env_steps", "max_minutes", "stop_on_success", "rollout_workers") and given(param)}
+            cfg = TrainConfig.from_dict({**saved, **extended})
         else:
             cfg = TrainConfig.for_env(str(env), **overrides)
         run = HuGE(cfg, out_dir, server_token=server_token)

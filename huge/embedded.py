@@ -31,7 +31,11 @@ def start_embedded(*, port: int, host: str, out: Path, crowd: int, noise: float,
     """Start the server (and the crowd); return the trainer, ready to ``train()``. The task is made
     (and checked: it must draw its states) before the server starts."""
     env_kwargs = dict(env_kwargs or {})
-    check_renders(make_env(env, **env_kwargs), env)
+    probe = make_env(env, **env_kwargs)
+    try:
+        check_renders(probe, env)
+    finally:
+        probe.close()
     out.mkdir(parents=True, exist_ok=True)
     database_url = f"sqlite:///{(out / 'huge.db').resolve()}"
     db.upgrade(database_url)

@@ -30,6 +30,7 @@ from sqlalchemy import (
     exists,
     func,
     insert,
+    literal_column,
     or_,
     select,
     text,
@@ -192,7 +193,10 @@ def _upsert_renewing_the_lease() -> Any:
         set_={"leased_to": stmt.excluded.leased_to, "lease_entry_id": stmt.excluded.lease_entry_id,
               "lease_expires_at": case((kept, _queries.c.lease_expires_at), else_=stmt.excluded.lease_expires_at)},
         # an answered query keeps its last lease; a lease the broker has given since wins over this one
-        where=and_(~exists().where(_labels.c.query_id == stmt.excluded.id), or_(kept, newer)),
+        # (the row being leased: `excluded.id` as text, which SQLAlchemy would otherwise turn into a
+        # second `queries` in the subquery's FROM, making the test "has any query a label")
+        where=and_(~exists(select(literal_column("1")).select_from(_labels)
+                           .where(_labels.c.query_id == literal_column("excluded.id"))), or_(kept, newer)),
     ).returning(_queries.c.lease_expires_at)
 
 

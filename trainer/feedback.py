@@ -328,9 +328,7 @@ class CrowdFeedback(FeedbackSource):
             for q in queries:
                 publish(self.broker, self.env, q, experiment=self.experiment)
                 self.pending[q.query_id] = q
-                if len(self.pending) > PENDING_KEPT:  # the oldest unanswered query is forgotten here
-                    del self.pending[next(iter(self.pending))]
-                    self.forgotten += 1
+                self._forget_beyond(PENDING_KEPT)
         except Exception as exc:  # noqa: BLE001 - whatever failed: count it, log it, train on
             what = f"publishing {len(queries)} queries to {broker}" if queries else f"announcing the experiment to {broker}"
             self.failures.failed("publish", what, exc, "is it unreachable? Training goes on without labels, and the "
@@ -401,6 +399,12 @@ class CrowdFeedback(FeedbackSource):
             self._latency(wire.created_at)
             labels.append(Label(query.query_id, query.left_state, query.right_state, query.goal, wire.choice))
 
+    def _forget_beyond(self, kept: int) -> None:
+        """The oldest unanswered queries are forgotten here once more than ``kept`` wait."""
+        while len(self.pending) > kept:
+            del self.pending[next(iter(self.pending))]
+            self.forgotten += 1
+
     def _heard(self) -> None:
         self._heard_at = time.monotonic()
 
@@ -433,6 +437,7 @@ class CrowdFeedback(FeedbackSource):
 
     def state_dict(self) -> dict:
         return {"seen": sorted(self.seen), "unmatched": self.unmatched, "backfilled": self.backfilled,
+                "forgotten": self.forgotten,
                 "backfill_after": self.backfill.after if self.backfill else None,
                 "channel_failures": dict(self.failures.counts),
                 "pending": {k: (q.left_state, q.right_state, q.goal) for k, q in self.pending.items()}}
@@ -446,6 +451,8 @@ class CrowdFeedback(FeedbackSource):
             saved = state.get("backfill_after")
             self.backfill.after = 0 if saved is None else saved  # never read before the checkpoint: read all
         self.pending = {k: Query(k, *v) for k, v in state["pending"].items()}
+        self.forgotten = state.get("forgotten", 0)
+        self._forget_beyond(PENDING_KEPT)
 
 
 def make_crowd_feedback(cfg: TrainConfig, env: HuGEEnvLike, *, broker=None, server_token: str | None = None) -> CrowdFeedback:

@@ -42,6 +42,16 @@ def test_resume_continues_a_run(tmp_path):
     result = run("train", "--max-env-steps", "700", "--out", out, "-q", "--resume")
     assert result.exit_code == 0, result.output
     assert json.loads((out / "summary.json").read_text())["env_steps"] >= 700
+    again = run("train", "--out", out, "-q", "--resume")  # no budget given: the saved one (700), not the default
+    assert again.exit_code == 0, again.output
+    assert json.loads((out / "summary.json").read_text())["config"]["max_env_steps"] == 700
+
+
+def test_the_run_folder_is_named_by_the_seed_and_mode_the_run_has(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    result = run("train", "--max-env-steps", "200", "-q", "--set", "seed=3", "--set", "mode=gcsl", *TINY)
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "runs" / "four_rooms-gcsl-s3" / "summary.json").exists()
 
 
 def test_custom_layout_file(tmp_path):
@@ -178,6 +188,6 @@ def test_set_and_the_config_are_not_undone_by_flags_left_at_their_defaults(tmp_p
     summary = json.loads((out / "summary.json").read_text())
     assert summary["max_minutes"] == 0.005 and summary["config"]["noise_std"] == 0.25
     assert summary["env_steps"] < 1_000_000
-    flagged = run("train", "--env", "examples.reacher:ReacherEnv", "--max-env-steps", "300", "--out", tmp_path / "b",
-                  "--quiet", "--set", "noise_std=0.25", "--noise", "0.5", *TINY)
+    run("train", "--env", "examples.reacher:ReacherEnv", "--max-env-steps", "300", "--out", tmp_path / "b",
+        "--quiet", "--set", "noise_std=0.25", "--noise", "0.5", *TINY)
     assert json.loads((tmp_path / "b" / "summary.json").read_text())["config"]["noise_std"] == 0.5, "a flag given wins"

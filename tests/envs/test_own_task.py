@@ -110,6 +110,11 @@ def bad_tasks(tmp_path, monkeypatch):
             observation_space = gym.spaces.Box(-1, 1, (2,))
             action_space = gym.spaces.Discrete(2)
 
+        class InfiniteActions(gym.Env):
+            observation_space = gym.spaces.Dict({k: gym.spaces.Box(-1, 1, (2,)) for k in
+                                                 ("observation", "achieved_goal", "desired_goal")})
+            action_space = gym.spaces.Box(-np.inf, np.inf, (2,))
+
         class NoPictures(gym.Env):  # a goal env without render_state
             observation_space = gym.spaces.Dict({k: gym.spaces.Box(-1, 1, (2,)) for k in
                                                  ("observation", "achieved_goal", "desired_goal")})
@@ -134,6 +139,8 @@ def bad_tasks(tmp_path, monkeypatch):
     ("badtasks:FlatEnv", [], "observations must be a Dict of observation, achieved_goal, desired_goal"),
     ("badtasks:NoPictures", ["--feedback", "crowd"], "oracle or replay:FILE, which need no pictures"),
     ("gym:NoSuchTask-v0", [], "is not in Gymnasium's registry"),
+    ("badtasks:InfiniteActions", [], "a Box action space needs finite bounds"),
+    ("gymnasium_robotics.envs.fetch.reach:MujocoFetchReachEnv", [], "was made without Gymnasium's registry"),
     ("examples.reacher:ReacherEnv", ["--env-kwargs", "[1, 2]"], "--env-kwargs must be a JSON object"),
     ("examples.reacher:ReacherEnv", ["--env-kwargs", '{"size": 3}'], "could not be constructed"),
     ("four rooms", [], "is not a shipped name"),

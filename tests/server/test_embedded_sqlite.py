@@ -65,3 +65,32 @@ def test_asking_again_before_answering_gives_the_same_query_and_lease_on_sqlite(
         assert again["lease_expires_at"] == first["lease_expires_at"]
         time.sleep(0.8)  # past the first call's lease, not past one the second call would have given
         assert client.post(f"/api/v1/queries/{q.query_id}/label", json={"choice": "left"}).status_code == 410
+
+
+def test_once_one_query_is_answered_others_are_still_leased_again_on_sqlite(tmp_path):
+    """The SQLite upsert's "answered?" test looked at every query, not the one leased: once any
+    query had a label, no lease could be renewed or taken again (an annotator asking again got
+    nothing, and a lapsed query was never leased again)."""
+    url = f"sqlite:///{tmp_path / 'embedded.db'}"
+    db.upgrade(url)
+    app = create_app(Settings(_env_file=None, env="development", database_url=url, lease_seconds=1.0,
+                              allowed_hosts=["testserver"]))
+    broker = app.state.broker
+    with TestClient(app, base_url=BASE) as a, TestClient(app, base_url=BASE) as b:
+        with app.state.sessions() as session:
+            services.ensure_experiment(session, name="exp-e", env="four_rooms")
+        for _ in range(2):
+            q = QueryCreate(query_id=str(uuid.uuid4()), experiment="exp-e", left_state=[0.1, 0.2],
+                            right_state=[0.3, 0.4], goal=[0.8, 0.7], oracle_choice=Choice.LEFT)
+            broker.publish_query(q, {"goal": b"\x89PNG-g", "left": b"\x89PNG-l", "right": b"\x89PNG-r"})
+        assert a.post("/api/v1/annotators").status_code == 201 and b.post("/api/v1/annotators").status_code == 201
+        first = a.get("/api/v1/experiments/exp-e/queries/next").json()
+        assert a.post(f"/api/v1/queries/{first['query_id']}/label", json={"choice": "left"}).status_code == 201
+        second = b.get("/api/v1/experiments/exp-e/queries/next")
+        assert second.status_code == 200
+        again = b.get("/api/v1/experiments/exp-e/queries/next")  # asked again: the same lease
+        assert again.status_code == 200 and again.json()["query_id"] == second.json()["query_id"]
+        time.sleep(1.2)  # b's lease lapses; a takes the query
+        taken = a.get("/api/v1/experiments/exp-e/queries/next")
+        assert taken.status_code == 200 and taken.json()["query_id"] == second.json()["query_id"]
+        assert a.post(f"/api/v1/queries/{taken.json()['query_id']}/label", json={"choice": "right"}).status_code == 201
