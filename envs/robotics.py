@@ -90,7 +90,8 @@ class _RoboticsTask(HuGEEnv):
 class PointMazeTask(_RoboticsTask):
     """PointMaze: a state is the observation (x, y, vx, vy), a goal (x, y). The distance is the
     shortest path through the maze's open cells (on a grid of ``MAZE_GRID`` per cell, 8-connected:
-    at most about 10% longer than the true one), the straight line when state and goal share a cell; success is
+    at most about 10% longer than the true one), the straight line where the segment to the goal
+    stays in open cells (then the distance agrees with the env's success rule); success is
     the env's own rule (within 0.45 of the goal)."""
 
     SUCCESS = 0.45  # PointMazeEnv's info["success"]
@@ -145,8 +146,15 @@ class PointMazeTask(_RoboticsTask):
         rows, cols = self._fine_cell(xy).T
         path = field[rows, cols] + np.linalg.norm(xy - self._fine_center(rows, cols), axis=1)
         straight = np.linalg.norm(xy - goal, axis=1)
-        same_cell = np.all(self._coarse_cell(xy) == self._coarse_cell(goal[None]), axis=1)
-        return np.where(same_cell | ~np.isfinite(path), straight, np.maximum(path, straight))
+        return np.where(self._in_sight(xy, goal) | ~np.isfinite(path), straight, np.maximum(path, straight))
+
+    def _in_sight(self, xy: np.ndarray, goal: np.ndarray, samples: int = 48) -> np.ndarray:
+        """Whether the straight segment from each point to the goal stays in open cells (checked at
+        ``samples`` points along it): there the distance is the straight line."""
+        t = np.linspace(0.0, 1.0, samples)[None, :, None]
+        points = (xy[:, None, :] * (1 - t) + goal[None, None, :] * t).reshape(-1, 2)
+        rows, cols = self._coarse_cell(points).T
+        return self._open[rows, cols].reshape(len(xy), samples).all(axis=1)
 
     # the distance grid: fine cells (row, col) from the maze's top-left, as the maze's own rowcol
     def _fine_cell(self, xy: np.ndarray) -> np.ndarray:

@@ -92,6 +92,10 @@ def test_pointmaze_distance_goes_round_the_wall():
     assert path > 2 * straight
     near = task.goal_distance(np.array([-0.8, 1.0, 0, 0], np.float32), top_left)
     assert near == pytest.approx(0.2, abs=1e-6), "the straight line within a cell"
+    across = task.goal_distance(np.array([-0.3, 1.2, 0, 0], np.float32), top_left)  # the next cell, in sight
+    assert across == pytest.approx(np.hypot(0.7, 0.2), abs=1e-5), "the straight line where nothing is in between"
+    states = np.array([[-1.0, -1.0, 0, 0], [-0.3, 1.2, 0, 0]], np.float32)
+    np.testing.assert_allclose(task.goal_distances(states, top_left), [path, across])
     assert task.is_success(np.array([-0.7, 1.0, 0, 0], np.float32), top_left)
 
 
