@@ -20,6 +20,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from envs.base import HuGEEnv
+from envs.wrapped import TaskError, WrappedGoalEnv
 
 IMAGE_SIZE = 256  # pixels, each side, of a query's picture
 MAZE_GRID = 8  # distance-grid cells per maze cell (the shortest path's resolution: 1/8 of a cell)
@@ -29,14 +30,11 @@ FETCH_CAMERA = {"distance": 1.0, "azimuth": 180.0, "elevation": -55.0, "lookat":
 def adapter_for(inner: gym.Env, env: gym.Env) -> HuGEEnv | None:
     """The adapter for a Gymnasium-Robotics env, or None for any other env."""
     module = type(inner).__module__
-    spec = getattr(env, "spec", None)
     if module.startswith("gymnasium_robotics.envs.maze.point_maze"):
         return PointMazeTask(env)
     if module.startswith("gymnasium_robotics.envs.fetch") and hasattr(inner, "model"):
         return FetchTask(env)
-    if module.startswith("gymnasium_robotics") and spec is not None:
-        return None  # another robotics env: the generic adapter (no pictures of stored states)
-    return None
+    return None  # any other env, other robotics ones included: the generic adapter
 
 
 def _close(ref) -> None:
@@ -45,13 +43,11 @@ def _close(ref) -> None:
         env.close()
 
 
-class _RoboticsTask(HuGEEnv):
+class _RoboticsTask(WrappedGoalEnv):
     """What both adapters share: stepping the unwrapped env, a render-only copy made on first use."""
 
     def __init__(self, env: gym.Env):
         if getattr(env, "spec", None) is None:
-            from envs.task import TaskError
-
             raise TaskError(f"{type(env.unwrapped).__name__} was made without Gymnasium's registry: name it --env "
                             "gym:ID (for example gym:FetchReach-v4), or give a factory that returns gym.make(ID)")
         self.spec_env = env
@@ -79,7 +75,7 @@ class _RoboticsTask(HuGEEnv):
         """Set the render-only copy up before its first picture (its camera, what it hides)."""
 
     def close(self) -> None:
-        self.env.close()
+        super().close()
         if self._painter is not None:
             self._painter.close()
 
@@ -112,19 +108,6 @@ class PointMazeTask(_RoboticsTask):
         self._fine_open = np.kron(self._open, np.ones((MAZE_GRID, MAZE_GRID), bool))
         self._graph = self._grid_graph()
         self._fields: dict[tuple[int, int], np.ndarray] = {}
-
-    # ---- Gymnasium ------------------------------------------------------------------------------
-    @staticmethod
-    def _obs(obs: dict[str, Any]) -> dict[str, np.ndarray]:
-        return {k: np.asarray(obs[k], np.float32) for k in ("observation", "achieved_goal", "desired_goal")}
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        obs, info = self.env.reset(seed=seed, options=options)
-        return self._obs(obs), info
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        return self._obs(obs), reward, terminated, truncated, info
 
     # ---- the contract ---------------------------------------------------------------------------
     def achieved_goal(self, states: np.ndarray) -> np.ndarray:
@@ -284,15 +267,10 @@ class FetchTask(_RoboticsTask):
                 "desired_goal": np.asarray(obs["desired_goal"], np.float32)}
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        obs, info = self.env.reset(seed=seed, options=options)
-        out = self._obs(obs)
+        out, info = super().reset(seed=seed, options=options)
         if self._reset_state is None:
             self._reset_state = out["observation"].copy()
         return out, info
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        return self._obs(obs), reward, terminated, truncated, info
 
     def achieved_goal(self, states: np.ndarray) -> np.ndarray:
         return np.asarray(states)[..., self._ag]

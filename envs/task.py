@@ -23,16 +23,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from envs.base import CONTRACT, HuGEEnv, HuGEEnvLike
+from envs.base import CONTRACT, HuGEEnvLike
+from envs.wrapped import GOAL_KEYS, TaskError, WrappedGoalEnv
 
 FORMS = "a shipped name (huge envs), MODULE:ATTR (an env class or factory) or gym:ID (a Gymnasium id)"
 _IMPORT_PATH = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_][\w.]*")
-GOAL_KEYS = ("observation", "achieved_goal", "desired_goal")
 PROBE_STEPS = 2000  # random steps that give a scale to inputs whose space has none
-
-
-class TaskError(ValueError):
-    """A task that cannot be used: one line that says what is wrong and what to do (CLI exit 2)."""
 
 
 def is_outside(name: str) -> bool:
@@ -207,7 +203,7 @@ def finite_space(space: gym.spaces.Box, probed: tuple[np.ndarray, np.ndarray]) -
     return gym.spaces.Box(low, high, dtype=np.float32)
 
 
-class OutsideTask(HuGEEnv):
+class OutsideTask(WrappedGoalEnv):
     """A user's Gymnasium goal env under the HuGE contract: the env's own members where it has them
     (``render_state``, ``goal_distance``, ``is_success``, ``success_threshold``, ...), defaults for
     the others:
@@ -264,24 +260,13 @@ class OutsideTask(HuGEEnv):
                 gym.spaces.Box(space[k].low.astype(np.float32), space[k].high.astype(np.float32), dtype=np.float32)
                 for k in GOAL_KEYS}
 
-    # ---- Gymnasium ------------------------------------------------------------------------------
+    # ---- Gymnasium (WrappedGoalEnv steps the env) ---------------------------------------------
     def _obs(self, obs: dict[str, Any]) -> dict[str, np.ndarray]:
         state = np.asarray(obs["observation"], np.float32)
         if self.carries_achieved:
             state = np.concatenate([state, np.asarray(obs["achieved_goal"], np.float32)])
         return {"observation": state, "achieved_goal": np.asarray(obs["achieved_goal"], np.float32),
                 "desired_goal": np.asarray(obs["desired_goal"], np.float32)}
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        obs, info = self.env.reset(seed=seed, options=options)
-        return self._obs(obs), info
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        return self._obs(obs), reward, terminated, truncated, info
-
-    def close(self) -> None:
-        self.env.close()
 
     # ---- the HuGE contract ----------------------------------------------------------------------
     def _own(self, state: np.ndarray) -> np.ndarray:

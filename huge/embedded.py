@@ -15,8 +15,7 @@ from pathlib import Path
 import uvicorn
 
 from contract.broker import InProcessBroker
-from envs import make_env
-from envs.task import check_renders, signature
+from envs.task import signature
 from huge.crowd import run_crowd
 from server import db
 from server.app import create_app
@@ -31,11 +30,6 @@ def start_embedded(*, port: int, host: str, out: Path, crowd: int, noise: float,
     """Start the server (and the crowd); return the trainer, ready to ``train()``. The task is made
     (and checked: it must draw its states) before the server starts."""
     env_kwargs = dict(env_kwargs or {})
-    probe = make_env(env, **env_kwargs)
-    try:
-        check_renders(probe, env)
-    finally:
-        probe.close()
     out.mkdir(parents=True, exist_ok=True)
     database_url = f"sqlite:///{(out / 'huge.db').resolve()}"
     db.upgrade(database_url)
@@ -44,6 +38,11 @@ def start_embedded(*, port: int, host: str, out: Path, crowd: int, noise: float,
                         admin_token=admin_token, secret_key=secrets.token_urlsafe(32), run_dir=str(out.resolve()),
                         rate_limit_per_ip=0, rate_limit_sessions_per_ip=0)  # --crowd N: N sessions from loopback
     broker = InProcessBroker(lease_seconds=settings.lease_seconds)
+    experiment = signature(env)
+    cfg = TrainConfig.for_env(env, env_kwargs=env_kwargs, feedback="crowd", experiment=experiment, seed=seed,
+                              max_env_steps=max_env_steps, stop_on_success=True, label_timeout_s=label_timeout_s,
+                              plot_every=1)
+    run = HuGE(cfg, out / "run", broker=broker)  # (makes the task, and refuses one that cannot draw its states)
     app = create_app(settings, broker=broker)
     # no proxy in front: X-Forwarded-For/-Proto are believed from no one (uvicorn's default trusts loopback)
     server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", proxy_headers=False))
@@ -54,7 +53,6 @@ def start_embedded(*, port: int, host: str, out: Path, crowd: int, noise: float,
         if not thread.is_alive() or time.monotonic() > deadline:
             raise OSError(f"the server could not listen on {host}:{port} (is the port in use?)")
         time.sleep(0.05)
-    experiment = signature(env)
     broker.announce_experiment(experiment, env)  # the labelling page is open before the trainer's first query
     base = f"http://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{port}"
     console.print(f"[bold]labelling page:[/] {base}/e/{experiment}")
@@ -68,9 +66,4 @@ def start_embedded(*, port: int, host: str, out: Path, crowd: int, noise: float,
         console.print(f"{crowd} simulated annotators are labelling (noise {noise}, 'I don't know' {skip_prob:.0%})")
     else:
         console.print("waiting for people to label: open the labelling page on a phone or a laptop")
-
-    cfg = TrainConfig.for_env(env, env_kwargs=env_kwargs, feedback="crowd", experiment=experiment, seed=seed,
-                              max_env_steps=max_env_steps, stop_on_success=True, label_timeout_s=label_timeout_s,
-                              plot_every=1)
-    run = HuGE(cfg, out / "run", broker=broker)
     return run

@@ -10,3 +10,11 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-f
 VIEWPORTS = {"phone": {"width": 360, "height": 740}, "desktop": {"width": 1280, "height": 800}}
 # wait_for_function takes functions ("() => ..."): Playwright evaluates a bare expression again on
 # every poll, which the pages' Content-Security-Policy (no 'unsafe-eval') refuses
+
+
+def answer_demographics(page) -> None:
+    """Fill the demographics form as the browser tests' participant does (Continue is theirs)."""
+    page.locator("#screen-demographics").wait_for(state="visible")
+    page.select_option("select[name=country]", "Spain")
+    page.select_option("select[name=gender]", "Prefer not to say")
+    page.select_option("select[name=age_group]", "25-34")

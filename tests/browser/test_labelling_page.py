@@ -8,7 +8,7 @@ import pytest
 from sqlalchemy import select, update
 
 from server.models import Annotator, Label
-from tests.browser.chromium import ARTIFACTS, VIEWPORTS
+from tests.browser.chromium import ARTIFACTS, VIEWPORTS, answer_demographics
 from trainer.queries import seed_queries
 
 
@@ -26,10 +26,7 @@ def test_an_annotator_labels_three_pairs_by_click_and_three_by_keyboard(service,
         page.get_by_role("button", name="I agree, start").wait_for()
         shot("1-consent")
         page.get_by_role("button", name="I agree, start").click()
-        page.locator("#screen-demographics").wait_for(state="visible")
-        page.select_option("select[name=country]", "Spain")
-        page.select_option("select[name=gender]", "Prefer not to say")
-        page.select_option("select[name=age_group]", "25-34")
+        answer_demographics(page)
         shot("2-demographics")
         page.get_by_role("button", name="Continue").click()
         page.locator("#screen-label").wait_for(state="visible")

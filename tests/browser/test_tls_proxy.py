@@ -24,7 +24,7 @@ from sqlalchemy import create_engine, text
 
 from contract.broker import RedisBroker
 from huge.bench.common import free_port, stop
-from tests.browser.chromium import ARTIFACTS, VIEWPORTS
+from tests.browser.chromium import ARTIFACTS, VIEWPORTS, answer_demographics
 from tests.utils.live_server import prepare_service
 from tests.utils.services import REDIS_URL, delete_prefix, redis_or_fail
 from trainer.queries import seed_queries
@@ -100,10 +100,7 @@ def test_a_study_behind_a_tls_proxy_stores_exactly_what_the_annotator_answered(t
         shot = lambda name: page.screenshot(path=str(ARTIFACTS / f"tls-{name}.png"), full_page=True)  # noqa: E731
         page.goto(f"{origin}/e/{EXPERIMENT}?PROLIFIC_PID=tls-participant-1")
         page.get_by_role("button", name="I agree, start").click()
-        page.locator("#screen-demographics").wait_for(state="visible")
-        page.select_option("select[name=country]", "Spain")
-        page.select_option("select[name=gender]", "Prefer not to say")
-        page.select_option("select[name=age_group]", "25-34")
+        answer_demographics(page)
         shot("1-demographics")
         page.get_by_role("button", name="Continue").click()
         page.locator("#screen-label").wait_for(state="visible")
