@@ -4,6 +4,9 @@
 #   docker compose --profile crowd up   # plus 20 simulated annotators
 #   docker compose --profile tls up     # a public study: Caddy with automatic HTTPS for HUGE_DOMAIN
 #                                       # in front (see the README's "Run a study"; .env.example)
+#   docker compose --profile distributed up --scale ray-worker=4
+#                                       # a Ray cluster (a head and 4 worker nodes) that the trainer's
+#                                       # rollout workers run on: set HUGE_TRAIN_WORKERS in .env
 x-server-env: &server-env
   HUGE_ENV: production
   HUGE_DATABASE_URL: postgresql+psycopg://huge:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD in .env (see .env.example)}@postgres:5432/huge
@@ -103,9 +106,14 @@ services:
               "--experiment", "${HUGE_EXPERIMENT:-four-rooms}", "--redis-url", "redis://redis:6379/0",
               "--server-url", "http://server:8000", "--max-env-steps", "${HUGE_MAX_ENV_STEPS:-100000}",
               "--label-timeout", "${HUGE_LABEL_TIMEOUT:-30}", "--stop-on-success",
+              "--workers", "${HUGE_TRAIN_WORKERS:-0}",
               "--out", "/runs/${HUGE_EXPERIMENT:-four-rooms}"]
     environment:
       HUGE_TRAINER_TOKEN: ${HUGE_TRAINER_TOKEN:?set HUGE_TRAINER_TOKEN in .env (see .env.example)}
+      # with HUGE_TRAIN_WORKERS > 0 the rollout workers join this Ray cluster (the distributed
+      # profile's head; the trainer waits up to HUGE_RAY_WAIT_S for it); empty: a local Ray
+      RAY_ADDRESS: ${HUGE_RAY_ADDRESS:-}
+      HUGE_RAY_WAIT_S: ${HUGE_RAY_WAIT_S:-120}
     working_dir: /tasks  # (so that --env MODULE:ATTR finds the modules in ./tasks)
     volumes:
       - runs:/runs
@@ -133,6 +141,38 @@ services:
     depends_on:
       server:
         condition: service_healthy
+
+  # the distributed profile: a Ray head and worker nodes that scale (--scale ray-worker=N), each
+  # running the trainer's image, so every node has the project, torch and the envs; the trainer
+  # joins with HUGE_RAY_ADDRESS=ray-head:6380 and HUGE_TRAIN_WORKERS=N in .env
+  ray-head:
+    profiles: ["distributed"]
+    image: huge-crowd-trainer
+    # no CPUs on the head for workers (--num-cpus 0): they go to the worker nodes
+    command: ["ray", "start", "--head", "--port", "6380", "--num-cpus", "${HUGE_RAY_HEAD_CPUS:-0}",
+              "--include-dashboard", "false", "--disable-usage-stats", "--block"]
+    environment: &ray-env
+      RAY_worker_niceness: "0"  # Ray's default (nice 15) starves workers beside any other busy process
+      OMP_NUM_THREADS: "1"
+    working_dir: /tasks  # a user's task module, as the trainer finds it
+    volumes:
+      - ./tasks:/tasks:ro
+    shm_size: "2gb"  # Ray's object store lives in /dev/shm
+    restart: unless-stopped
+
+  ray-worker:
+    profiles: ["distributed"]
+    image: huge-crowd-trainer
+    command: ["ray", "start", "--address", "ray-head:6380", "--num-cpus", "${HUGE_RAY_WORKER_CPUS:-2}",
+              "--disable-usage-stats", "--block"]
+    environment: *ray-env
+    working_dir: /tasks
+    volumes:
+      - ./tasks:/tasks:ro
+    shm_size: "2gb"
+    depends_on:
+      - ray-head
+    restart: unless-stopped
 
   proxy:  # optional: docker compose --profile tls up (HUGE_DOMAIN, HUGE_PUBLIC_ORIGIN, HUGE_COOKIE_SECURE in .env)
     profiles: ["tls"]

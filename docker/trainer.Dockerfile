@@ -14,6 +14,6 @@ COPY server server
 COPY trainer trainer
 COPY webui webui
 COPY migrations migrations
-RUN pip install -e ".[trainer]" && useradd --create-home huge && mkdir /runs && chown huge /runs
+RUN pip install -e ".[trainer,distributed]" && useradd --create-home huge && mkdir /runs && chown huge /runs
 USER huge
 CMD ["huge", "train", "--help"]

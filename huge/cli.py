@@ -113,8 +113,11 @@ def train(
     label_timeout: Annotated[float, typer.Option(min=0.0, help="crowd: max wait per label batch (s).")] =
         TrainConfig.label_timeout_s,
     workers: Annotated[int | None, typer.Option("--workers", min=0, show_default=False,
-                                                help="Rollout worker processes, each with its own env "
-                                                     "(default 0: episodes run in this process).")] = None,
+                                                help="RolloutWorker actors on Ray, each with its own env "
+                                                     "(default 0: episodes run in this process, no Ray).")] = None,
+    ray_address: Annotated[str | None, typer.Option("--ray-address", show_default=False,
+                                                    help="With --workers: the Ray cluster to join, HOST:PORT "
+                                                         "(default: RAY_ADDRESS, else a local Ray).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Train a goal-conditioned policy with HuGE (or a baseline mode) and write DIR/summary.json."""
@@ -123,8 +126,10 @@ def train(
     except ImportError:
         fail("huge train needs the trainer's packages (torch, matplotlib, tensorboard), which this install "
              "lacks: pip install 'torch==2.13.0' and then pip install -e '.[trainer]' (see the README)")
+    from trainer.cluster import ClusterError
     from trainer.feedback import LabelFileError
     from trainer.loop import ConfigError, HuGE, checkpoint_config
+    from trainer.rollouts import WorkerError, WorkerLost
 
     overrides: dict[str, object] = {}
     if config is not None:
@@ -153,7 +158,8 @@ def train(
              "noise_std": ("noise", noise), "mistake_prob": ("mistake_prob", mistake_prob),
              "skip_prob": ("skip_prob", skip_prob), "experiment": ("experiment", experiment),
              "redis_url": ("redis_url", redis_url), "server_url": ("server_url", server_url),
-             "label_timeout_s": ("label_timeout", label_timeout), "rollout_workers": ("workers", workers)}
+             "label_timeout_s": ("label_timeout", label_timeout), "rollout_workers": ("workers", workers),
+             "ray_address": ("ray_address", ray_address)}
 
     def given(param: str) -> bool:  # (by name: typer may bring its own copy of click's enum)
         return getattr(ctx.get_parameter_source(param), "name", "DEFAULT") not in ("DEFAULT", "DEFAULT_MAP")
@@ -171,19 +177,25 @@ def train(
                 fail(f"--resume: no checkpoint in {out_dir}; run without --resume first")
             # the budget flags change a resumed run when given (a larger --max-env-steps goes on)
             extended = {key: value for key, (param, value) in flags.items()
-                        if key in ("max_env_steps", "max_minutes", "stop_on_success", "rollout_workers") and given(param)}
+                        if key in ("max_env_steps", "max_minutes", "stop_on_success", "rollout_workers", "ray_address")
+                        and given(param)}
             cfg = TrainConfig.from_dict({**saved, **extended})
         else:
             cfg = TrainConfig.for_env(str(env), **overrides)
         run = HuGE(cfg, out_dir, server_token=server_token)
         if resume:
             run.load_checkpoint()
-    except (LayoutError, LabelFileError, ConfigError, KeyError, TypeError, ValueError) as exc:  # TaskError too
+    except (LayoutError, LabelFileError, ConfigError, ClusterError, KeyError, TypeError, ValueError) as exc:  # TaskError too
         fail(str(exc.args[0]) if exc.args else str(exc))
 
     console.print(f"[bold]HuGE[/] {cfg.env} / mode [cyan]{cfg.mode}[/] / feedback {cfg.feedback if cfg.mode == 'huge' else '-'}"
                   f" / seed {cfg.seed} -> {out_dir}")
-    summary = _train_with_progress(run, quiet)
+    try:
+        summary = _train_with_progress(run, quiet)
+    except ClusterError as exc:  # Ray missing, the cluster unreachable or too small: nothing ran
+        fail(str(exc))
+    except (WorkerLost, WorkerError) as exc:
+        fail(f"{exc} (run folder: {out_dir})", code=1)
     _print_summary(summary, out_dir)
 
 
@@ -263,6 +275,9 @@ def bench_nav(
     kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept (summary.json, metrics.csv).")] = Path("docs/benchmarks/runs"),
     set_: Annotated[list[str] | None, typer.Option("--set", help="TrainConfig override KEY=VALUE for every run.")] = None,
     reuse: Annotated[bool, typer.Option(help="Rebuild the table from runs already in --out (no training).")] = False,
+    ray_address: Annotated[str | None, typer.Option("--ray-address", show_default=False,
+                                                    help="Run each seed as a Ray task (one CPU) on the cluster at "
+                                                         "HOST:PORT; --jobs caps how many run at once.")] = None,
 ) -> None:
     """Run modes x seeds side by side; write the paper-style table to BENCHMARKS.md and a PNG of the curves."""
     from huge.bench.nav import run_nav_bench
@@ -272,9 +287,15 @@ def bench_nav(
         mode_list = [ModeName(m.strip()).value for m in modes.split(",") if m.strip()]
     except ValueError as exc:
         fail(f"{exc}; modes are {', '.join(m.value for m in ModeName)}, seeds like '0-4' or '0,2'")
-    run_nav_bench(env=env, env_kwargs=_env_kwargs(env_kwargs), modes=mode_list, seeds=seed_list, max_env_steps=max_env_steps, noise=noise,
-                  jobs=jobs, stop_on_success=stop_on_success, out=out, kept=kept, benchmarks_file=benchmarks_file,
-                  overrides=_parse_overrides(set_ or []), console=console, reuse=reuse)
+    from trainer.cluster import ClusterError
+
+    try:
+        run_nav_bench(env=env, env_kwargs=_env_kwargs(env_kwargs), modes=mode_list, seeds=seed_list,
+                      max_env_steps=max_env_steps, noise=noise, jobs=jobs, stop_on_success=stop_on_success, out=out,
+                      kept=kept, benchmarks_file=benchmarks_file, overrides=_parse_overrides(set_ or []),
+                      console=console, reuse=reuse, ray_address=ray_address)
+    except ClusterError as exc:
+        fail(str(exc))
 
 
 @app.command()
@@ -554,10 +575,14 @@ def bench_robots(
     workers: Annotated[int, typer.Option(min=0, max=64, help="Rollout worker processes per run.")] = 0,
     benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
     kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept (summary.json, metrics.csv).")] = Path("docs/benchmarks/runs"),
+    ray_address: Annotated[str | None, typer.Option("--ray-address", show_default=False,
+                                                    help="Run each seed as a Ray task (one CPU) on the cluster at "
+                                                         "HOST:PORT; --jobs caps how many run at once.")] = None,
 ) -> None:
     """HuGE (oracle labels) on the robot tasks within a wall-clock budget, beside the paper's table."""
     from huge.bench.common import KeptRunMismatch
     from huge.bench.robots import PAPER_BUDGET, run_robot_bench
+    from trainer.cluster import ClusterError
 
     names = [e.strip() for e in envs.split(",") if e.strip()]
     unknown = [n for n in names if n not in PAPER_BUDGET]
@@ -569,8 +594,9 @@ def bench_robots(
         fail(str(exc))
     try:
         run_robot_bench(envs=names, seeds=seed_list, max_minutes=max_minutes, jobs=jobs, out=out, kept=kept,
-                        benchmarks_file=benchmarks_file, console=console, reuse=reuse, workers=workers)
-    except KeptRunMismatch as exc:
+                        benchmarks_file=benchmarks_file, console=console, reuse=reuse, workers=workers,
+                        ray_address=ray_address)
+    except (KeptRunMismatch, ClusterError) as exc:
         fail(str(exc))
 
 

@@ -31,6 +31,6 @@ fi
 .venv/bin/python -m pip install --quiet --upgrade pip
 # torch first and pinned: the CPU wheel of 2.13.0 lies on disk; anything else pulls a CUDA build.
 .venv/bin/python -m pip install --quiet "torch==2.13.0"
-.venv/bin/python -m pip install --quiet -e ".[trainer,dev]"
+.venv/bin/python -m pip install --quiet -e ".[trainer,distributed,dev]"
 touch "$stamp"
 echo "setup done: .venv ready (activate with 'source .venv/bin/activate')"

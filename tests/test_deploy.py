@@ -24,7 +24,8 @@ def compose() -> dict:
 
 def test_compose_declares_the_services_with_healthchecks(compose):
     services = compose["services"]
-    assert set(services) == {"postgres", "redis", "migrate", "server", "trainer", "crowd", "proxy"}
+    assert set(services) == {"postgres", "redis", "migrate", "server", "trainer", "crowd", "proxy", "ray-head",
+                             "ray-worker"}
     for name in ("postgres", "redis", "server"):
         assert services[name]["healthcheck"]["test"], name
     assert "pg_isready" in " ".join(services["postgres"]["healthcheck"]["test"])
@@ -68,7 +69,7 @@ def test_torch_is_installed_only_in_the_trainer_image():
     server = (ROOT / "docker" / "server.Dockerfile").read_text()
     trainer = (ROOT / "docker" / "trainer.Dockerfile").read_text()
     assert "torch" not in server.replace("No torch here", "") and "[trainer]" not in server
-    assert "torch==2.13.0" in trainer and ".[trainer]" in trainer
+    assert "torch==2.13.0" in trainer and ".[trainer," in trainer
 
 
 def test_the_server_side_runs_without_torch(tmp_path):
@@ -117,3 +118,29 @@ def test_the_tls_profile_puts_caddy_in_front_with_the_shipped_caddyfile(compose,
                           env={"PATH": "/usr/bin:/bin", "HUGE_DOMAIN": "crowd.example.org", "HOME": str(tmp_path),
                                "XDG_DATA_HOME": str(tmp_path), "XDG_CONFIG_HOME": str(tmp_path)})
     assert done.returncode == 0 and "Valid configuration" in done.stdout + done.stderr, done.stderr[-2000:]
+
+
+def test_the_distributed_profile_is_a_ray_head_and_scalable_workers_the_trainer_joins(compose, tmp_path):
+    """`docker compose --profile distributed up --scale ray-worker=4`: a head and worker nodes from
+    the trainer's image (no fixed name or host port on the workers, so they scale), Ray's workers at
+    normal priority; the trainer's --workers and RAY_ADDRESS come from .env."""
+    s = compose["services"]
+    head, worker, trainer = s["ray-head"], s["ray-worker"], s["trainer"]
+    assert head["profiles"] == worker["profiles"] == ["distributed"]
+    assert head["image"] == worker["image"] == trainer["image"] == "huge-crowd-trainer"
+    assert head["command"][:3] == ["ray", "start", "--head"] and "--block" in head["command"]
+    port = head["command"][head["command"].index("--port") + 1]
+    assert worker["command"][worker["command"].index("--address") + 1] == f"ray-head:{port}"
+    assert "container_name" not in worker and "ports" not in worker
+    assert head["environment"]["RAY_worker_niceness"] == worker["environment"]["RAY_worker_niceness"] == "0"
+    assert trainer["command"][trainer["command"].index("--workers") + 1] == "0"  # .env.example: no Ray
+    assert "RAY_ADDRESS" in trainer["environment"]
+    env = tmp_path / "distributed.env"
+    env.write_text((ROOT / ".env.example").read_text() + "\nHUGE_RAY_ADDRESS=ray-head:6380\nHUGE_TRAIN_WORKERS=8\n")
+    done = subprocess.run(["docker-compose", "-f", "docker-compose.yml", "--env-file", str(env), "--profile",
+                           "distributed", "config"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    trainer = yaml.safe_load(done.stdout)["services"]["trainer"]
+    assert trainer["command"][trainer["command"].index("--workers") + 1] == "8"
+    assert trainer["environment"]["RAY_ADDRESS"] == f"ray-head:{port}"
+    assert "distributed" in (ROOT / "docker" / "trainer.Dockerfile").read_text()

@@ -132,8 +132,11 @@ class TrainConfig:
     device: str = "auto"
     threads: int = 1
     rollout_workers: int = 0
-    """Worker processes that run the episodes (each with its own env), one round of this many
-    exploration episodes at a time; 0 runs them in the trainer's process (trainer/rollouts.py)."""
+    """RolloutWorker actors on Ray that run the episodes (each with its own env), one round of this
+    many exploration episodes at a time; 0 runs them in the trainer's process (trainer/rollouts.py)."""
+    ray_address: str | None = None
+    """With rollout workers: the Ray cluster to join (HOST:PORT); None: RAY_ADDRESS, else a local
+    Ray sized to the machine. Where the run goes, not what it learns (no bench compares it)."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     @classmethod

@@ -377,6 +377,7 @@ class HuGE:
             "success_threshold": self.env.success_threshold, "max_env_steps": cfg.max_env_steps,
             "max_minutes": cfg.max_minutes,
             "device": str(self.device),
+            "rollouts": self.rollouts.stats(),
             "config": cfg.to_dict(),
         }
         (self.out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

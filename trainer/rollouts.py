@@ -1,31 +1,38 @@
-"""Where the episodes run: in the trainer's own env, or in rollout worker processes.
+"""Where the episodes run: in the trainer's own env, or in ``RolloutWorker`` actors on Ray.
 
 ``LocalRollouts`` runs exploration and evaluation episodes one after another in the trainer's env
-(the default, ``rollout_workers = 0``). ``WorkerRollouts`` runs them in ``rollout_workers``
-processes, each with its own env, policy copy and explorer built from the same config: a round of
-exploration episodes runs side by side with the policy's current weights, and an evaluation's
-episodes are spread over the workers. Both give the trainer the same interface; the HuGE loop
-asks for a round of ``size`` episodes and learns from them when they are back.
+(the default, ``rollout_workers = 0``). ``RayRollouts`` runs them in ``rollout_workers`` Ray actors
+of the class ``RolloutWorker`` (``ray::RolloutWorker`` in ``ps``), on this machine or across a
+cluster, each with its own env, policy copy and explorer built from the run's config: a round of
+exploration episodes runs side by side with the policy's current weights (put in the object store
+once per round), and an evaluation's episodes are spread over the workers. Both give the trainer
+the same interface; the HuGE loop asks for a round of ``size`` episodes and learns from them when
+they are back.
+
+A worker that dies (killed, out of memory, its node lost) is replaced by a new actor, which runs
+the lost episode again from the same job (its reset seed and random stream), so the run's
+trajectories, env steps and labels are what they would have been; one that cannot be brought back
+ends the run with ``WorkerLost``.
 
 Workers pay off where env steps are slow (the kitchen: 86 steps/s, 70% of an hour in rollouts and
-evaluation) on a machine with cores to spare; the policy and goal-selector updates stay in the
-trainer process.
+evaluation) with cores to spare; the policy and goal-selector updates stay in the trainer process.
 """
 
 from __future__ import annotations
 
 import contextlib
-import multiprocessing as mp
-import multiprocessing.connection
-import signal
-import traceback
+import dataclasses
+import os
+import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
 
 from envs import make_env
 from envs.base import HuGEEnvLike
+from trainer.cluster import Cluster, ClusterError, connect, ray_module
 from trainer.config import TrainConfig
 from trainer.evaluate import EvalEpisode, EvalResult, evaluate, evaluate_episode, summarize
 from trainer.explorer import Explorer
@@ -77,147 +84,263 @@ class LocalRollouts:
     def evaluate(self, policy, *, episodes: int, horizon: int, seed: int, reach_threshold: float) -> EvalResult:
         return evaluate(self.env, policy, episodes=episodes, horizon=horizon, seed=seed, reach_threshold=reach_threshold)
 
+    def stats(self) -> dict[str, Any]:
+        return {"backend": "local", "workers": 0, "nodes": 1, "worker_restarts": 0}
+
     def close(self) -> None:
         pass
 
 
+@dataclass(frozen=True)
+class ExploreJob:
+    """One exploration episode: everything a worker needs to run it, and to run it again the same."""
+
+    seed: int
+    use_policy: bool
+    breadcrumb: np.ndarray
+    policy_budget: int
+    rng_seed: int
+
+
+@dataclass(frozen=True)
+class EvalJob:
+    """One greedy evaluation episode toward the task's goal."""
+
+    seed: int
+    horizon: int
+    reach_threshold: float
+
+
+class RolloutWorker:
+    """One rollout worker: its own env, explorer and acting copy of the policy, built from the run's
+    config. ``RayRollouts`` runs it as a Ray actor; it is a plain object, so it also runs here."""
+
+    def __init__(self, cfg: TrainConfig):
+        torch.set_num_threads(1)
+        self.env = make_env(cfg.env, layout=cfg.layout, **cfg.env_kwargs)
+        self.explorer = build_explorer(self.env, cfg)
+        self.policy = build_policy(self.env, cfg, torch.device("cpu"), average_decay=0.0)
+        self.version: int | None = None  # which round's weights the policy copy holds
+
+    def where(self) -> dict[str, Any]:
+        """The node this worker runs on and its process id."""
+        return {"node": ray_module().get_runtime_context().get_node_id(), "pid": os.getpid()}
+
+    def run(self, job: ExploreJob | EvalJob, version: int, weights: dict | None) -> tuple[Any, float]:
+        """Run one episode with round ``version``'s weights (loaded once per round); returns the
+        trajectory or the evaluation episode and the seconds it took here."""
+        started = time.perf_counter()
+        if weights is not None and version != self.version:
+            self.policy.load_acting_weights({k: torch.tensor(v) for k, v in weights.items()})
+            self.version = version
+        if isinstance(job, ExploreJob):
+            obs, _ = self.env.reset(seed=job.seed)
+            result = self.explorer.rollout(obs, self.policy if job.use_policy else None, job.breadcrumb,
+                                           policy_budget=job.policy_budget, rng=np.random.default_rng(job.rng_seed))
+        else:
+            result = evaluate_episode(self.env, self.policy, seed=job.seed, horizon=job.horizon,
+                                      reach_threshold=job.reach_threshold)
+        return result, time.perf_counter() - started
+
+    def close(self) -> None:
+        self.env.close()
+
+
 class WorkerError(RuntimeError):
-    """A rollout worker failed; the message carries its traceback."""
+    """A rollout worker raised an error (its env or its episode failed); the message carries its traceback."""
 
 
-class WorkerRollouts:
-    """``count`` worker processes (spawned, one torch thread each); a round is one episode per worker.
+class WorkerLost(RuntimeError):
+    """A rollout worker died and could not be brought back."""
+
+
+@dataclass
+class _Slot:
+    """One of the ``size`` worker places: its actor, and how often it was replaced."""
+
+    actor: Any
+    node: str
+    restarts: int = 0
+
+
+class RayRollouts:
+    """``count`` RolloutWorker actors on Ray (one CPU each); a round is one episode per worker.
 
     Each exploration episode gets its own random stream, drawn from the trainer's generator, so a
-    run is reproducible for a given seed and worker count (not across worker counts)."""
+    run is reproducible for a given seed and worker count (not across worker counts), whichever
+    actor runs which episode and however often one is replaced."""
 
-    def __init__(self, cfg: TrainConfig, count: int):
+    def __init__(self, cfg: TrainConfig, count: int, *, address: str | None = None, max_restarts: int = 3,
+                 start_timeout_s: float = 300.0):
         if count < 1:
-            raise ValueError(f"rollout_workers must be >= 1 for worker processes, got {count}")
-        self.cfg, self.size = cfg, count
-        self._conns: list = []
-        self._procs: list = []
+            raise ValueError(f"rollout_workers must be >= 1 for rollout worker actors, got {count}")
+        ray_module()  # fail now, not at the first round, when Ray is missing
+        self.cfg, self.size, self.address = cfg, count, address
+        self.max_restarts, self.start_timeout_s = max_restarts, start_timeout_s
+        self.cluster: Cluster | None = None
+        self._slots: list[_Slot] = []
+        self._nodes: set[str] = set()
+        self._restarts = 0
+        self._version = 0
+        # per kind of call (explore, evaluate): what a round costs, for the scaling model (BENCHMARKS.md)
+        self.timings = {kind: {"rounds": 0, "episodes": 0, "put_s": 0.0, "round_s": 0.0, "episode_s": 0.0,
+                               "slowest_episode_s": 0.0, "weights_bytes": 0, "result_bytes": 0}
+                        for kind in ("explore", "evaluate")}
 
+    # ---- start-up --------------------------------------------------------------------------------
     def _start(self) -> None:
         """Started on first use (and again after close): building HuGE for a look at a checkpoint
-        starts no processes."""
-        ctx = mp.get_context("spawn")  # no fork after torch / MuJoCo / PyBullet are initialised
-        cfg, count = self.cfg, self.size
-        for i in range(count):
-            ours, theirs = ctx.Pipe()
-            proc = ctx.Process(target=_worker_main, args=(theirs, cfg), name=f"huge-rollout-{i}", daemon=True)
-            proc.start()
-            theirs.close()
-            self._conns.append(ours)
-            self._procs.append(proc)
-        for conn in self._conns:
-            self._receive(conn)  # "ready": the env and the policy copy are built
+        starts no Ray."""
+        self.cluster = connect(self.address, local_cpus=max(os.cpu_count() or 1, self.size))
+        cpus = self.cluster.cpus()
+        if cpus < self.size:
+            raise ClusterError(f"--workers {self.size} needs {self.size} CPUs (one per RolloutWorker), but the Ray "
+                               f"cluster{'' if self.cluster.started else ' at ' + str(self.cluster.address)} has "
+                               f"{cpus:g}: add nodes ('ray start --address HEAD:PORT') or ask for fewer workers")
+        actors = [self._new_actor() for _ in range(self.size)]
+        places = self._wait_ready(actors)
+        self._slots = [_Slot(actor, place["node"]) for actor, place in zip(actors, places, strict=True)]
+        self._nodes.update(slot.node for slot in self._slots)
 
+    def _new_actor(self):
+        ray = ray_module()
+        return ray.remote(num_cpus=1, max_restarts=0)(RolloutWorker).remote(self.cfg)
+
+    def _wait_ready(self, actors: list) -> list[dict]:
+        ray = ray_module()
+        refs = [actor.where.remote() for actor in actors]
+        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=self.start_timeout_s)
+        if len(ready) < len(refs):
+            raise WorkerLost(f"only {len(ready)} of {len(refs)} rollout workers started within "
+                             f"{self.start_timeout_s:.0f} s: the cluster has no free CPU for them")
+        try:
+            return ray.get(refs)
+        except ray.exceptions.RayActorError as exc:
+            raise WorkerError(f"a rollout worker could not start:\n{exc}") from None
+
+    # ---- rounds ----------------------------------------------------------------------------------
     def explore(self, starts: list[Start], policy, breadcrumbs: list[np.ndarray], *, policy_budget: int,
                 rng: np.random.Generator) -> list[Trajectory]:
-        jobs = [("explore", start.seed, policy is not None, np.asarray(crumb), policy_budget,
-                 int(rng.integers(2**63))) for start, crumb in zip(starts, breadcrumbs, strict=True)]
-        return self._run(jobs, None if policy is None else policy.acting_weights(greedy=False))
+        jobs = [ExploreJob(start.seed, policy is not None, np.asarray(crumb), policy_budget, int(rng.integers(2**63)))
+                for start, crumb in zip(starts, breadcrumbs, strict=True)]
+        return self._run("explore", jobs, None if policy is None else policy.acting_weights(greedy=False))
 
     def evaluate(self, policy, *, episodes: int, horizon: int, seed: int, reach_threshold: float) -> EvalResult:
-        jobs = [("evaluate", seed + i, horizon, reach_threshold) for i in range(episodes)]
-        results: list[EvalEpisode] = self._run(jobs, policy.acting_weights(greedy=True))
+        jobs = [EvalJob(seed + i, horizon, reach_threshold) for i in range(episodes)]
+        results: list[EvalEpisode] = self._run("evaluate", jobs, policy.acting_weights(greedy=True))
         return summarize(results)
 
-    def _run(self, jobs: list[tuple], weights: dict | None) -> list:
+    def _run(self, kind: str, jobs: list, weights: dict | None) -> list:
         """Jobs in order over the workers, at most one in flight per worker; results in job order.
-        Each worker that gets a job first gets the policy's weights (once per call). On any failure
-        the workers are closed (a later call starts fresh ones, with no stale replies in the pipes)."""
+        The weights go into the object store once per call; a worker loads them with its first job.
+        On an error the workers are closed (a later call starts fresh ones)."""
         try:
-            if not self._conns:
+            if not self._slots:
                 self._start()
-            return self._dispatch(jobs, weights)
+            return self._dispatch(kind, jobs, weights)
         except BaseException:
             self.close()
             raise
 
-    def _dispatch(self, jobs: list[tuple], weights: dict | None) -> list:
+    def _dispatch(self, kind: str, jobs: list, weights: dict | None) -> list:
+        ray = ray_module()
+        started = time.perf_counter()
+        self._version += 1
+        arrays = None if weights is None else {k: v.numpy() for k, v in weights.items()}
+        ref = None if arrays is None else ray.put(arrays)
+        put_s = time.perf_counter() - started
         results: list = [None] * len(jobs)
-        busy: dict[int, int] = {}  # worker -> job index
+        in_flight: dict[Any, tuple[int, int]] = {}  # result ref -> (slot, job index)
         pending = iter(range(len(jobs)))
-        for w in range(min(self.size, len(jobs))):
-            busy[w] = next(pending)
-            if weights is not None:
-                self._conns[w].send(("weights", weights))
-            self._conns[w].send(jobs[busy[w]])
-        while busy:
-            for conn in mp.connection.wait([self._conns[w] for w in busy]):
-                w = self._conns.index(conn)
-                results[busy.pop(w)] = self._receive(conn)
-                nxt = next(pending, None)
-                if nxt is not None:
-                    busy[w] = nxt
-                    conn.send(jobs[nxt])
+
+        def submit(slot: int, index: int) -> None:
+            call = self._slots[slot].actor.run.remote(jobs[index], self._version, ref)
+            in_flight[call] = (slot, index)
+
+        for slot in range(min(self.size, len(jobs))):
+            submit(slot, next(pending))
+        slowest = 0.0
+        while in_flight:
+            done, _ = ray.wait(list(in_flight), num_returns=1)
+            slot, index = in_flight.pop(done[0])
+            try:
+                results[index], seconds = ray.get(done[0])
+            except ray.exceptions.RayActorError as exc:  # the worker died: a new one runs the same job
+                self._replace(slot, exc)
+                submit(slot, index)
+                continue
+            except ray.exceptions.RayTaskError as exc:  # the episode raised: it would again
+                raise WorkerError(f"a rollout worker failed:\n{exc}") from None
+            self.timings[kind]["episode_s"] += seconds
+            slowest = max(slowest, seconds)
+            nxt = next(pending, None)
+            if nxt is not None:
+                submit(slot, nxt)
+        t = self.timings[kind]
+        t["rounds"] += 1
+        t["episodes"] += len(jobs)
+        t["put_s"] += put_s
+        t["round_s"] += time.perf_counter() - started
+        t["slowest_episode_s"] += slowest
+        t["weights_bytes"] += 0 if arrays is None else sum(v.nbytes for v in arrays.values())
+        t["result_bytes"] += sum(_nbytes(r) for r in results)
         return results
 
-    def _receive(self, conn):
-        try:
-            status, payload = conn.recv()
-        except EOFError:
-            raise WorkerError("a rollout worker exited unexpectedly (out of memory, or killed?)") from None
-        if status == "error":
-            raise WorkerError(f"a rollout worker failed:\n{payload}")
-        return payload
+    def _replace(self, slot: int, exc: Exception) -> None:
+        """A new actor in place of a dead one, anywhere on the cluster; WorkerLost after max_restarts."""
+        place = self._slots[slot]
+        if getattr(exc, "actor_init_failed", False):
+            raise WorkerError(f"a rollout worker could not start:\n{exc}")
+        if place.restarts >= self.max_restarts:
+            raise WorkerLost(f"rollout worker {slot} died {place.restarts + 1} times and was not brought back "
+                             f"(the last time: {str(exc).splitlines()[0]}); the run's last checkpoint stands: "
+                             "continue it with --resume once the cluster is healthy")
+        with contextlib.suppress(Exception):
+            ray_module().kill(place.actor, no_restart=True)
+        actor = self._new_actor()
+        node = self._wait_ready([actor])[0]["node"]
+        self._slots[slot] = _Slot(actor, node, place.restarts + 1)
+        self._nodes.add(node)
+        self._restarts += 1
+
+    # ---- the run's record ------------------------------------------------------------------------
+    def stats(self) -> dict[str, Any]:
+        """summary.json's ``rollouts``: where the episodes ran, and what a round cost per kind of call
+        (means per round: the weights' put, the whole round, its slowest episode, the rest as
+        overhead, i.e. shipping and waiting, and the bytes each way)."""
+        def per_round(t: dict) -> dict:
+            n = max(t["rounds"], 1)
+            return {"rounds": t["rounds"], "episodes": t["episodes"], "put_s": round(t["put_s"] / n, 6),
+                    "round_s": round(t["round_s"] / n, 6), "slowest_episode_s": round(t["slowest_episode_s"] / n, 6),
+                    "mean_episode_s": round(t["episode_s"] / max(t["episodes"], 1), 6),
+                    "overhead_s": round((t["round_s"] - t["slowest_episode_s"]) / n, 6),
+                    "weights_bytes": round(t["weights_bytes"] / n), "result_bytes": round(t["result_bytes"] / n)}
+
+        return {"backend": "ray", "workers": self.size, "nodes": len(self._nodes), "worker_restarts": self._restarts,
+                "address": self.address or os.environ.get("RAY_ADDRESS") or "local",
+                "per_round": {kind: per_round(t) for kind, t in self.timings.items()}}
 
     def close(self) -> None:
-        for conn in self._conns:
-            with contextlib.suppress(BrokenPipeError, OSError):
-                conn.send(("close",))
-        for proc in self._procs:
-            proc.join(timeout=10)
-            if proc.is_alive():
-                proc.kill()
-        self._conns, self._procs = [], []
+        ray = ray_module()
+        for place in self._slots:
+            with contextlib.suppress(Exception):
+                ray.kill(place.actor, no_restart=True)
+        self._slots = []
+        if self.cluster is not None:
+            self.cluster.close()
+            self.cluster = None
 
 
-def make_rollouts(cfg: TrainConfig, env: HuGEEnvLike, explorer: Explorer) -> LocalRollouts | WorkerRollouts:
+def _nbytes(result) -> int:
+    """The arrays' bytes in a trajectory or an evaluation episode (what a worker sends back)."""
+    values = [getattr(result, f.name) for f in dataclasses.fields(result)]
+    return sum(v.nbytes for v in values if isinstance(v, np.ndarray))
+
+
+def make_rollouts(cfg: TrainConfig, env: HuGEEnvLike, explorer: Explorer) -> LocalRollouts | RayRollouts:
     if cfg.rollout_workers < 0:
-        raise ValueError(f"rollout_workers must be 0 (episodes in this process) or a number of worker "
-                         f"processes, got {cfg.rollout_workers}")
-    return WorkerRollouts(cfg, cfg.rollout_workers) if cfg.rollout_workers > 0 else LocalRollouts(env, explorer)
-
-
-def _worker_main(conn, cfg: TrainConfig) -> None:
-    """A worker's life: build the env, explorer and an acting policy copy, then serve jobs."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the trainer's to handle; it closes us
-    try:
-        torch.set_num_threads(1)
-        env = make_env(cfg.env, layout=cfg.layout, **cfg.env_kwargs)
-        explorer = build_explorer(env, cfg)
-        policy = build_policy(env, cfg, torch.device("cpu"), average_decay=0.0)
-        conn.send(("ok", "ready"))
-    except Exception:  # noqa: BLE001 - reported to the trainer, which raises it
-        conn.send(("error", traceback.format_exc()))
-        return
-    while True:
-        try:
-            job = conn.recv()
-        except EOFError:  # the trainer is gone
-            return
-        if job[0] == "close":
-            env.close()
-            return
-        if job[0] == "weights":  # no reply: the job that follows uses them
-            policy.load_acting_weights(job[1])
-            continue
-        try:
-            conn.send(("ok", _serve(job, env, explorer, policy)))
-        except Exception:  # noqa: BLE001
-            conn.send(("error", traceback.format_exc()))
-
-
-def _serve(job: tuple, env: HuGEEnvLike, explorer: Explorer, policy):
-    if job[0] == "explore":
-        _, seed, use_policy, breadcrumb, policy_budget, rng_seed = job
-        obs, _ = env.reset(seed=seed)
-        return explorer.rollout(obs, policy if use_policy else None, breadcrumb,
-                                policy_budget=policy_budget, rng=np.random.default_rng(rng_seed))
-    if job[0] == "evaluate":
-        _, seed, horizon, reach_threshold = job
-        return evaluate_episode(env, policy, seed=seed, horizon=horizon, reach_threshold=reach_threshold)
-    raise ValueError(f"unknown rollout job {job[0]!r}")
+        raise ValueError(f"rollout_workers must be 0 (episodes in this process) or a number of rollout "
+                         f"worker actors, got {cfg.rollout_workers}")
+    if cfg.rollout_workers == 0:
+        return LocalRollouts(env, explorer)
+    return RayRollouts(cfg, cfg.rollout_workers, address=cfg.ray_address)

@@ -40,7 +40,7 @@ def expected_config(record: dict, mode: str, seed: int) -> TrainConfig:
 
 def run_nav_bench(*, env: str, modes: list[str], seeds: list[int], max_env_steps: int, noise: float, jobs: int,
                   stop_on_success: bool, out: Path, kept: Path, benchmarks_file: Path, overrides: dict, console,
-                  reuse: bool = False, env_kwargs: dict | None = None) -> None:
+                  reuse: bool = False, env_kwargs: dict | None = None, ray_address: str | None = None) -> None:
     table = table_name(env, noise)
     env_kwargs = dict(env_kwargs or {})
     given = f" --env-kwargs '{json.dumps(env_kwargs)}'" if env_kwargs else ""
@@ -65,7 +65,7 @@ def run_nav_bench(*, env: str, modes: list[str], seeds: list[int], max_env_steps
             runs.append(TrainingRun(f"{mode} seed {seed}", run_dir, cmd, expected_config(record, mode, seed)))
     console.print(f"bench nav: {len(runs)} runs ({', '.join(modes)} x seeds {seeds}), {jobs} at a time, "
                   f"budget {max_env_steps:,} env steps")
-    summaries, elapsed = train_all(runs, jobs=jobs, reuse=reuse, console=console)
+    summaries, elapsed = train_all(runs, jobs=jobs, reuse=reuse, console=console, ray_address=ray_address)
     done = {run.run_dir.name: run.run_dir for run, s in zip(runs, summaries, strict=True) if s}
     keep_runs(kept / table, done, {**record, "date": dt.date.today().isoformat(), "machine": machine_description(),
                                    "elapsed_s": round(elapsed)})

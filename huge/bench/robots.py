@@ -38,7 +38,8 @@ def expected_config(env: str, seed: int, *, max_minutes: float, workers: int) ->
 
 
 def run_robot_bench(*, envs: list[str], seeds: list[int], max_minutes: float, jobs: int, out: Path, kept: Path,
-                    benchmarks_file: Path, console, reuse: bool = False, workers: int = 0) -> None:
+                    benchmarks_file: Path, console, reuse: bool = False, workers: int = 0,
+                    ray_address: str | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     runs = []
     for env in envs:
@@ -51,7 +52,7 @@ def run_robot_bench(*, envs: list[str], seeds: list[int], max_minutes: float, jo
                                     expected_config(env, seed, max_minutes=max_minutes, workers=workers)))
     console.print(f"bench robots: {len(runs)} runs ({', '.join(envs)} x seeds {seeds}), {jobs} at a time, "
                   f"{max_minutes:g} min each at most")
-    summaries, elapsed = train_all(runs, jobs=jobs, reuse=reuse, console=console)
+    summaries, elapsed = train_all(runs, jobs=jobs, reuse=reuse, console=console, ray_address=ray_address)
     for env in envs:
         done = {run.run_dir.name.removeprefix(f"{env}-"): run.run_dir for run, s in zip(runs, summaries, strict=True)
                 if s and run.run_dir.name.startswith(f"{env}-s")}

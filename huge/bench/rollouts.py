@@ -13,7 +13,7 @@ import torch
 from envs import make_env
 from huge.bench.common import machine_description, update_section
 from trainer.config import TrainConfig
-from trainer.rollouts import LocalRollouts, Start, WorkerRollouts, build_explorer, build_policy
+from trainer.rollouts import LocalRollouts, RayRollouts, Start, build_explorer, build_policy
 
 
 def measure(env_name: str, workers: int, *, episodes: int, repeats: int) -> dict:
@@ -23,7 +23,7 @@ def measure(env_name: str, workers: int, *, episodes: int, repeats: int) -> dict
     horizon = int(cfg.horizon or env.max_episode_steps)
     policy = build_policy(env, cfg, torch.device("cpu"))
     t0 = time.perf_counter()
-    rollouts = WorkerRollouts(cfg, workers) if workers else LocalRollouts(env, build_explorer(env, cfg))
+    rollouts = RayRollouts(cfg, workers) if workers else LocalRollouts(env, build_explorer(env, cfg))
     rng = np.random.default_rng(0)
     explore_rates, eval_rates = [], []
     try:

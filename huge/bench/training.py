@@ -1,10 +1,12 @@
-"""What the training benches (nav, robots) share: their runs as subprocesses, ``jobs`` at a time,
-and the check that a kept or reused run was trained under the configuration the bench's command
-gives."""
+"""What the training benches (nav, robots) share: their runs as subprocesses, ``jobs`` at a time
+(here, or with ``--ray-address`` as Ray tasks of one CPU each anywhere on a cluster), and the check
+that a kept or reused run was trained under the configuration the bench's command gives."""
 
 from __future__ import annotations
 
 import json
+import sys
+import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -12,13 +14,15 @@ from pathlib import Path
 
 from huge.bench.common import KeptRunMismatch, number, run_one
 from trainer.config import TrainConfig
-from trainer.loop import checkpoint_config
+from trainer.loop import CHECKPOINT, checkpoint_config
+
+WHERE_NOT_WHAT = ("ray_address",)  # fields that say where a run went, not what it learned
 
 
 def config_differences(saved: dict, expected: TrainConfig) -> list[str]:
     """Fields where a run's saved configuration differs from ``expected``, as "name: saved (bench: expected)".
     A field the run does not record (it predates the field) counts as its default."""
-    want = json.loads(json.dumps(expected.to_dict()))
+    want = {k: v for k, v in json.loads(json.dumps(expected.to_dict())).items() if k not in WHERE_NOT_WHAT}
     defaults = json.loads(json.dumps(TrainConfig(env=expected.env).to_dict()))
     have = json.loads(json.dumps(saved, default=str))
     return [f"{name}: {have.get(name, defaults[name])!r} (bench: {value!r})" for name, value in want.items()
@@ -49,22 +53,66 @@ class TrainingRun:
     expected: TrainConfig
 
 
-def train_all(runs: list[TrainingRun], *, jobs: int, reuse: bool, console) -> tuple[list[dict | None], float]:
+def train_remotely(cmd: list[str]) -> dict:
+    """One training command on whichever Ray node runs this task: in a folder of its own there, with
+    that node's Python; the run's files (all but the checkpoint) and its log come back as bytes,
+    since the nodes need not share a disk."""
+    import ray
+
+    with tempfile.TemporaryDirectory(prefix="huge-bench-") as tmp:
+        run_dir = Path(tmp) / "run"
+        cmd = [sys.executable, *cmd[1:]]
+        cmd[cmd.index("--out") + 1] = str(run_dir)
+        if "--workers" in cmd and "--ray-address" not in cmd:  # its rollout workers join this cluster too
+            cmd += ["--ray-address", ray.get_runtime_context().gcs_address]
+        run_dir.mkdir()
+        code = run_one(cmd, Path(tmp) / "train.log")
+        files = {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file() and p.name != CHECKPOINT}
+        files["train.log"] = (Path(tmp) / "train.log").read_bytes()
+        return {"code": code, "files": files, "node": ray.get_runtime_context().get_node_id()}
+
+
+def _launch_remotely(run: TrainingRun, remote) -> int:
+    """Run one bench run as a Ray task and write what it made into its folder here."""
+    import ray
+
+    result = ray.get(remote.remote(run.cmd))
+    for name, data in result["files"].items():
+        (run.run_dir / name).write_bytes(data)
+    return result["code"]
+
+
+def train_all(runs: list[TrainingRun], *, jobs: int, reuse: bool, console,
+              ray_address: str | None = None) -> tuple[list[dict | None], float]:
     """Run the commands ``jobs`` at a time, or with ``reuse`` take each finished run's summary
-    (after checking every one's configuration, before anything runs). Returns the summaries in
-    order (None for a failed run) and the bench's seconds (with ``reuse``: the runs' own, per job)."""
+    (after checking every one's configuration, before anything runs). With ``ray_address`` each
+    run is a Ray task of one CPU on that cluster (``jobs`` still caps how many are out at once).
+    Returns the summaries in order (None for a failed run) and the bench's seconds (with
+    ``reuse``: the runs' own, per job)."""
     if reuse:  # a table is built from one configuration or not at all
         for run in runs:
             path = run.run_dir / "summary.json"
             if path.exists():
                 saved = json.loads(path.read_text()).get("config") or checkpoint_config(run.run_dir)
                 check_config(run.run_dir, saved, run.expected)
+    cluster, remote = None, None
+    if ray_address is not None and not reuse:
+        from trainer.cluster import connect, ray_module
+
+        cluster = connect(ray_address)
+        remote = ray_module().remote(num_cpus=1, max_retries=0)(train_remotely)
+        console.print(f"  on the Ray cluster at {ray_address}: {cluster.nodes()} nodes, {cluster.cpus():g} CPUs")
     started = time.perf_counter()
 
     def launch(run: TrainingRun) -> dict | None:
         run.run_dir.mkdir(parents=True, exist_ok=True)
         path = run.run_dir / "summary.json"
-        code = 0 if reuse and path.exists() else run_one(run.cmd, run.run_dir / "train.log")
+        if reuse and path.exists():
+            code = 0
+        elif remote is not None:
+            code = _launch_remotely(run, remote)
+        else:
+            code = run_one(run.cmd, run.run_dir / "train.log")
         if code != 0 or not path.exists():
             console.print(f"[red]{run.label} failed (exit {code}); see {run.run_dir / 'train.log'}[/]")
             return None
@@ -74,8 +122,12 @@ def train_all(runs: list[TrainingRun], *, jobs: int, reuse: bool, console) -> tu
                       f"{number(s['env_steps_to_success'])}), {s['labels_used']} labels, {s['wall_seconds']:.0f} s")
         return s
 
-    with ThreadPoolExecutor(max_workers=jobs) as pool:
-        summaries = list(pool.map(launch, runs))
+    try:
+        with ThreadPoolExecutor(max_workers=jobs) as pool:
+            summaries = list(pool.map(launch, runs))
+    finally:
+        if cluster is not None:
+            cluster.close()
     elapsed = time.perf_counter() - started
     if reuse:  # the table was rebuilt from earlier runs: their own wall-clock figures stand, not this one's
         elapsed = sum(s["wall_seconds"] for s in summaries if s) / max(jobs, 1)
