@@ -62,7 +62,8 @@ ModeName = StrEnum("ModeName", [(mode.value, mode.value) for mode in Mode])  # t
 
 def fail(message: str, code: int = 2) -> NoReturn:
     """A user error: one clear line on stderr, a non-zero exit, no traceback."""
-    err_console.print(f"[bold red]error:[/] {message}", highlight=False)
+    # as text, not markup: a message quoting "pip install -e '.[distributed]'" keeps its brackets
+    err_console.print(Text.assemble(("error:", "bold red"), " ", message))
     raise typer.Exit(code)
 
 
@@ -458,16 +459,14 @@ def db_current(database_url: DatabaseUrl = "sqlite:///huge.db") -> None:
 
 
 def _run_db(action, database_url: str) -> None:
-    from rich import markup
-
     from server import db
 
     try:
         action(db)
     except Exception as exc:  # noqa: BLE001 - one line with the password masked: a traceback would show it
         said = (str(exc).splitlines() or [""])[0] or type(exc).__name__
-        fail(f"cannot migrate {markup.escape(_without_password(database_url, database_url))}: "
-             f"{markup.escape(_without_password(said, database_url))}")
+        fail(f"cannot migrate {_without_password(database_url, database_url)}: "
+             f"{_without_password(said, database_url)}")
 
 
 def _without_password(text: str, database_url: str) -> str:
@@ -572,7 +571,7 @@ def bench_robots(
     jobs: Annotated[int, typer.Option(min=1, max=16, help="Runs side by side.")] = 2,
     out: Annotated[Path, typer.Option()] = Path("runs/bench-robots"),
     reuse: Annotated[bool, typer.Option(help="Rebuild the table from finished runs in --out.")] = False,
-    workers: Annotated[int, typer.Option(min=0, max=64, help="Rollout worker processes per run.")] = 0,
+    workers: Annotated[int, typer.Option(min=0, max=64, help="RolloutWorker actors (on Ray) per run.")] = 0,
     benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
     kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept (summary.json, metrics.csv).")] = Path("docs/benchmarks/runs"),
     ray_address: Annotated[str | None, typer.Option("--ray-address", show_default=False,
@@ -603,25 +602,33 @@ def bench_robots(
 @bench_app.command("rollouts")
 def bench_rollouts(
     env: Annotated[str, typer.Option("--env", "-e", help=ENV_HELP, callback=_env_name)] = "kitchen",
-    workers: Annotated[str, typer.Option(help="Worker counts to compare, comma-separated (0: no workers).")] = "0,2",
+    workers: Annotated[str, typer.Option(help="Worker counts to compare, comma-separated (0: no workers).")] = "0,1,2",
     episodes: Annotated[int, typer.Option(min=1, max=10_000, help="Episodes per repeat (each kind).")] = 8,
     repeats: Annotated[int, typer.Option(min=1, max=20)] = 3,
-    benchmarks_file: Annotated[Path, typer.Option(help="A diagnostic, not a headline: recorded in the journal.")] = (
-        Path("docs/benchmarks/journal.md")),
+    ray_address: Annotated[str | None, typer.Option("--ray-address", show_default=False,
+                                                    help="The Ray cluster the workers run on (default: a local Ray).")] = None,
+    benchmarks_file: Annotated[Path, typer.Option(help="Markdown file to record the table in.")] = Path("BENCHMARKS.md"),
+    kept: Annotated[Path, typer.Option("--keep", help="Where the run's record is kept (ENV.json).")] = Path(
+        "docs/benchmarks/runs/rollouts"),
 ) -> None:
-    """Exploration and evaluation env steps/s without and with rollout worker processes; record in BENCHMARKS.md."""
+    """Exploration and evaluation env steps/s without and with RolloutWorker actors, a round's costs, the
+    learner's time per episode and a scaling model; recorded in BENCHMARKS.md."""
     from huge.bench.rollouts import run_rollout_bench
+    from trainer.cluster import ClusterError
 
     if env == "nav2d":
         fail("bench rollouts needs an env with its own map; nav2d needs --layout")
     try:
         counts = [int(x) for x in workers.split(",") if x.strip()]
     except ValueError:
-        fail(f"--workers expects counts like 0,2,4, got {workers!r}")
+        fail(f"--workers expects counts like 0,1,2, got {workers!r}")
     if not counts or any(n < 0 or n > 64 for n in counts):
         fail("each --workers count must be between 0 and 64")
-    run_rollout_bench(env=str(env), workers=counts, episodes=episodes, repeats=repeats,
-                      benchmarks_file=benchmarks_file, console=console)
+    try:
+        run_rollout_bench(env=str(env), workers=counts, episodes=episodes, repeats=repeats,
+                          benchmarks_file=benchmarks_file, console=console, kept=kept, ray_address=ray_address)
+    except ClusterError as exc:
+        fail(str(exc))
 
 
 @bench_app.command("envs")

@@ -111,7 +111,7 @@ class HuGE:
         self.sampler = BreadcrumbSampler(cfg.mode, temperature=cfg.temperature,
                                          true_goal_prob=cfg.true_goal_prob, achieved_goal=env.achieved_goal)
         self.explorer = build_explorer(env, cfg)
-        self.rollouts = make_rollouts(cfg, env, self.explorer)  # this process, or worker processes
+        self.rollouts = make_rollouts(cfg, env, self.explorer)  # this process, or RolloutWorker actors on Ray
         self._broker = broker
         self._server_token = server_token
         self.feedback = self._make_feedback() if cfg.mode == Mode.HUGE else None

@@ -1,9 +1,17 @@
 """``huge bench rollouts``: exploration and evaluation env steps/s in the trainer's process and with
-rollout worker processes, on one env, with an untrained policy (no learning: the rollouts alone)."""
+RolloutWorker actors on Ray, on one env, with an untrained policy (no learning: the rollouts
+alone); what a round costs beyond its episodes (the weights' put, shipping trajectories back,
+waiting); the learner's update time per episode; and from those, a scaling model of a cluster.
+
+The run is kept as JSON under docs/benchmarks/runs/rollouts/, and its section of the page is built
+from that record alone (``rollout_section``)."""
 
 from __future__ import annotations
 
+import datetime as dt
+import json
 import statistics
+import tempfile
 import time
 from pathlib import Path
 
@@ -13,22 +21,31 @@ import torch
 from envs import make_env
 from huge.bench.common import machine_description, update_section
 from trainer.config import TrainConfig
+from trainer.loop import HuGE
 from trainer.rollouts import LocalRollouts, RayRollouts, Start, build_explorer, build_policy
 
+# the paper's Kitchen budget: "10M steps" counted as max_path_length per episode (the reference's
+# huge/algo/huge.py), about 50,000 episodes
+PAPER_KITCHEN_EPISODES = 50_000
+MODEL_WORKERS = (8, 32, 128)
 
-def measure(env_name: str, workers: int, *, episodes: int, repeats: int) -> dict:
+
+def measure(env_name: str, workers: int, *, episodes: int, repeats: int, ray_address: str | None = None) -> dict:
     torch.set_num_threads(1)
     cfg = TrainConfig.for_env(env_name, rollout_workers=workers)
     env = make_env(env_name)
     horizon = int(cfg.horizon or env.max_episode_steps)
     policy = build_policy(env, cfg, torch.device("cpu"))
     t0 = time.perf_counter()
-    rollouts = RayRollouts(cfg, workers) if workers else LocalRollouts(env, build_explorer(env, cfg))
+    rollouts = (RayRollouts(cfg, workers, address=ray_address) if workers
+                else LocalRollouts(env, build_explorer(env, cfg)))
     rng = np.random.default_rng(0)
-    explore_rates, eval_rates = [], []
+    explore_rates, eval_rates, lengths = [], [], []
     try:
         rollouts.evaluate(policy, episodes=rollouts.size, horizon=2, seed=0, reach_threshold=0.0)  # start-up
         startup = time.perf_counter() - t0
+        if workers:  # the start-up round is not a round of episodes
+            rollouts.timings["evaluate"] = {k: type(v)() for k, v in rollouts.timings["evaluate"].items()}
         for r in range(repeats):
             steps, done, t = 0, 0, time.perf_counter()
             while done < episodes:
@@ -39,43 +56,169 @@ def measure(env_name: str, workers: int, *, episodes: int, repeats: int) -> dict
                 trajectories = rollouts.explore(starts, policy, crumbs, policy_budget=max(horizon - cfg.explore_steps, 1),
                                                 rng=rng)
                 steps += sum(tr.length for tr in trajectories)
+                lengths += [tr.length for tr in trajectories]
                 done += n
             explore_rates.append(steps / (time.perf_counter() - t))
             t = time.perf_counter()
             result = rollouts.evaluate(policy, episodes=episodes, horizon=horizon, seed=50_000 + 1000 * r,
                                        reach_threshold=env.success_threshold)
             eval_rates.append(result.env_steps / (time.perf_counter() - t))
+        per_round = rollouts.stats().get("per_round")
     finally:
         rollouts.close()
         env.close()
     return {"env": env_name, "workers": workers, "explore": statistics.median(explore_rates),
-            "eval": statistics.median(eval_rates), "startup_s": startup}
+            "eval": statistics.median(eval_rates), "startup_s": startup, "mean_length": float(np.mean(lengths)),
+            "per_round": per_round}
+
+
+def measure_learner(env_name: str, *, updates: int = 200) -> dict:
+    """The learner's work per exploration episode, in this process: policy_updates_per_episode GCSL
+    updates, and a goal-selector update (with its batch of synthetic labels) every label_every
+    episodes, on a buffer of random-action episodes."""
+    torch.set_num_threads(1)
+    cfg = TrainConfig.for_env(env_name, max_env_steps=10**9)
+    with tempfile.TemporaryDirectory() as tmp:
+        run = HuGE(cfg, Path(tmp))
+        rng = np.random.default_rng(0)
+        for seed in range(max(cfg.random_episodes, 10)):
+            obs, _ = run.env.reset(seed=seed)
+            run.buffer.add(run.explorer.rollout(obs, None, obs["desired_goal"], policy_budget=1, rng=rng))
+        run.goal = obs["desired_goal"]
+        t = time.perf_counter()
+        for _ in range(updates):
+            run.policy.update(run.buffer.sample(cfg.policy_batch, rng))
+        update_s = (time.perf_counter() - t) / updates
+        selector = []
+        for _ in range(5):
+            labels = run.feedback.request(run._make_queries())
+            t = time.perf_counter()
+            run._ingest(labels)
+            selector.append(time.perf_counter() - t)
+        run.metrics.close()
+    return {"policy_update_s": update_s, "policy_updates_per_episode": cfg.policy_updates_per_episode,
+            "selector_update_s": statistics.median(selector), "label_every": cfg.label_every,
+            "eval_every": cfg.eval_every, "eval_episodes": cfg.eval_episodes,
+            "per_episode_s": cfg.policy_updates_per_episode * update_s + statistics.median(selector) / cfg.label_every}
+
+
+def scaling_model(record: dict) -> dict:
+    """Episodes per second and the paper's Kitchen budget's wall-clock for W workers, from the
+    measured costs: a round of W episodes takes the slowest episode's time, plus the round's
+    overhead (a + b W, fitted to the measured rounds), plus W episodes' learner work (serial, in
+    the trainer); evaluation adds eval_episodes greedy episodes every eval_every episodes, spread
+    over the workers."""
+    rows = {r["workers"]: r for r in record["rows"]}
+    learner = record["learner"]
+    ray_rows = sorted(w for w in rows if w > 0)
+    one = rows[ray_rows[0]]["per_round"]["explore"]
+    episode_s = one["mean_episode_s"]  # one episode's own time on a worker
+    slow = max((rows[w]["per_round"]["explore"]["slowest_episode_s"] / max(rows[w]["per_round"]["explore"]["mean_episode_s"], 1e-9)
+                for w in ray_rows), default=1.0)  # the slowest of a round against the mean
+    if len(ray_rows) >= 2:
+        w1, w2 = ray_rows[0], ray_rows[-1]
+        o1, o2 = rows[w1]["per_round"]["explore"]["overhead_s"], rows[w2]["per_round"]["explore"]["overhead_s"]
+        b = max((o2 - o1) / (w2 - w1), 0.0)
+        a = max(o1 - b * w1, 0.0)
+    else:
+        a, b = one["overhead_s"], 0.0
+    eval_episode_s = rows[ray_rows[0]]["per_round"]["evaluate"]["mean_episode_s"]
+    learn = learner["per_episode_s"]
+    local_rate = rows[0]["explore"] / rows[0]["mean_length"] if 0 in rows else None  # episodes/s, no learning
+    local_episode_s = 1.0 / local_rate if local_rate else episode_s
+    evals_per_episode = learner["eval_episodes"] / learner["eval_every"]
+
+    def seconds_per_episode(w: int) -> float:
+        if w == 0:
+            return local_episode_s + learn + evals_per_episode * local_episode_s
+        round_s = slow * episode_s + a + b * w + w * learn
+        return round_s / w + evals_per_episode * eval_episode_s / min(w, learner["eval_episodes"])
+
+    base = seconds_per_episode(0)
+    predicted = [{"workers": w, "episodes_per_s": 1.0 / seconds_per_episode(w), "speedup": base / seconds_per_episode(w),
+                  "paper_budget_h": PAPER_KITCHEN_EPISODES * seconds_per_episode(w) / 3600}
+                 for w in (0, *ray_rows, *MODEL_WORKERS)]
+    # the learner's share of a round (W x learn) passes the rest (slowest episode + overhead) at
+    bound = (slow * episode_s + a) / (learn - b) if learn > b else None
+    return {"episode_s": episode_s, "slowest_factor": slow, "overhead_a_s": a, "overhead_b_s": b, "learn_s": learn,
+            "eval_episode_s": eval_episode_s, "learner_bound_workers": bound,
+            "max_episodes_per_s": 1.0 / (learn + b), "predicted": predicted}
 
 
 def run_rollout_bench(*, env: str, workers: list[int], episodes: int, repeats: int, benchmarks_file: Path,
-                      console) -> list[dict]:
-
+                      console, kept: Path | None = None, ray_address: str | None = None) -> dict:
     rows = []
     for w in workers:
-        rows.append(measure(env, w, episodes=episodes, repeats=repeats))
+        rows.append(measure(env, w, episodes=episodes, repeats=repeats, ray_address=ray_address))
         r = rows[-1]
+        extra = ""
+        if r["per_round"]:
+            e = r["per_round"]["explore"]
+            extra = (f"; per round: put {1e3 * e['put_s']:.2f} ms, overhead {1e3 * e['overhead_s']:.1f} ms, "
+                     f"weights {e['weights_bytes'] / 1e3:.0f} kB, trajectories back {e['result_bytes'] / 1e3:.0f} kB")
         console.print(f"  {env}, {w} workers: exploration {r['explore']:,.0f} env steps/s, evaluation "
-                      f"{r['eval']:,.0f} env steps/s (start-up {r['startup_s']:.1f} s)")
-    base = rows[0]
-    lines = [
-        f"### rollouts: {env}, episodes in the trainer's process and in rollout workers",
-        "",
-        f"`huge bench rollouts --env {env} --workers {','.join(map(str, workers))} --episodes {episodes} "
-        f"--repeats {repeats}` ({time.strftime('%Y-%m-%d')}, {machine_description()}; medians over {repeats} "
-        f"repeats of {episodes} exploration episodes and {episodes} greedy evaluation episodes with an untrained "
-        "policy; 0 workers = the trainer's own env; ratios against the first row)",
-        "",
-        "| workers | exploration env steps/s | ratio | evaluation env steps/s | ratio | worker start-up s |",
-        "|---|---|---|---|---|---|",
-        *[f"| {r['workers']} | {r['explore']:,.1f} | {r['explore'] / base['explore']:.2f} | {r['eval']:,.1f} | "
-          f"{r['eval'] / base['eval']:.2f} | {r['startup_s']:.1f} |" for r in rows],
-    ]
-    section = "\n".join(lines) + "\n"
+                      f"{r['eval']:,.0f} env steps/s (start-up {r['startup_s']:.1f} s){extra}")
+    learner = measure_learner(env)
+    console.print(f"  learner: {1e3 * learner['policy_update_s']:.1f} ms per policy update, "
+                  f"{learner['per_episode_s']:.2f} s per episode")
+    command = (f"huge bench rollouts --env {env} --workers {','.join(map(str, workers))} --episodes {episodes} "
+               f"--repeats {repeats}" + (f" --ray-address {ray_address}" if ray_address else ""))
+    record = {"bench": "rollouts", "command": command, "env": env, "date": dt.date.today().isoformat(),
+              "machine": machine_description(), "episodes": episodes, "repeats": repeats, "rows": rows,
+              "learner": learner}
+    if kept is not None:
+        kept.mkdir(parents=True, exist_ok=True)
+        (kept / f"{env}.json").write_text(json.dumps(record, indent=2) + "\n")
+    section = rollout_section(record)
     update_section(benchmarks_file, f"rollouts:{env}", section)
     console.print(section)
-    return rows
+    return record
+
+
+def rollout_section(record: dict) -> str:
+    rows, env = record["rows"], record["env"]
+    base = rows[0]
+    lines = [
+        f"### rollouts: {env}, episodes in the trainer's process and in RolloutWorker actors on Ray",
+        "",
+        f"`{record['command']}` ({record['date']}, {record['machine']}; medians over {record['repeats']} repeats of "
+        f"{record['episodes']} exploration episodes and {record['episodes']} greedy evaluation episodes with an "
+        "untrained policy; 0 workers = the trainer's own env; ratios against the first row; per round: means over "
+        "the exploration rounds, overhead = a round's time less its slowest episode)",
+        "",
+        "| workers | exploration env steps/s | ratio | evaluation env steps/s | ratio | start-up s "
+        "| weights put ms | overhead per round ms | weights kB | trajectories back kB |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        e = (r.get("per_round") or {}).get("explore")
+        cost = (f"{1e3 * e['put_s']:.2f} | {1e3 * e['overhead_s']:.1f} | {e['weights_bytes'] / 1e3:.0f} | "
+                f"{e['result_bytes'] / 1e3:.0f}") if e else "- | - | - | -"
+        lines.append(f"| {r['workers']} | {r['explore']:,.1f} | {r['explore'] / base['explore']:.2f} | {r['eval']:,.1f} | "
+                     f"{r['eval'] / base['eval']:.2f} | {r['startup_s']:.1f} | {cost} |")
+    if any(r["workers"] > 0 for r in rows):
+        m = scaling_model(record)
+        ln = record["learner"]
+        lines += [
+            "",
+            f"Learner (this process, 1 thread): {1e3 * ln['policy_update_s']:.1f} ms per policy update x "
+            f"{ln['policy_updates_per_episode']} per episode, plus a goal-selector update of "
+            f"{ln['selector_update_s']:.2f} s every {ln['label_every']} episodes: **{m['learn_s']:.2f} s per episode**. "
+            f"One episode on a worker: {m['episode_s']:.2f} s (mean {rows[-1]['mean_length']:.0f} steps; the slowest "
+            f"of a round {m['slowest_factor']:.2f}x the mean); a round's overhead {1e3 * m['overhead_a_s']:.0f} ms + "
+            f"{1e3 * m['overhead_b_s']:.1f} ms per worker.",
+            "",
+            f"Scaling model (predicted, not measured beyond {max(r['workers'] for r in rows)} workers): a round of W "
+            "episodes takes the slowest episode, the overhead, and W episodes of learner work, which runs serially in "
+            f"the trainer. The paper's Kitchen budget is taken as {PAPER_KITCHEN_EPISODES:,} episodes.",
+            "",
+            "| workers | episodes/s | speed-up | paper's Kitchen budget, hours |",
+            "|---|---|---|---|",
+            *[f"| {p['workers']} | {p['episodes_per_s']:.2f} | {p['speedup']:.1f} | {p['paper_budget_h']:,.1f} |"
+              for p in m["predicted"]],
+            "",
+            f"The learner's share of a round equals the rest at about W = {m['learner_bound_workers']:.1f} workers; "
+            f"beyond that episodes/s approach 1 / (learner s per episode) = {m['max_episodes_per_s']:.2f} whatever "
+            "the cluster's size.",
+        ]
+    return "\n".join(lines) + "\n"

@@ -88,8 +88,9 @@ def test_workers_without_ray_say_what_to_install(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # as if the [distributed] extra were not installed
     result = run("train", "--env", "four_rooms", "--workers", "2", "--max-env-steps", "100", "--out", tmp_path / "r",
                  "--quiet", *TINY)
+    said = " ".join(result.output.split())
     assert result.exit_code == 2
-    assert "pip install -e '.[distributed]'" in result.output and "--workers 0" in result.output
+    assert "pip install -e '.[distributed]'" in said and "--workers 0" in said
     assert not (tmp_path / "r" / "summary.json").exists()
 
 
@@ -98,6 +99,6 @@ def test_a_cluster_that_cannot_be_reached_is_one_clear_line(tmp_path, monkeypatc
     result = run("train", "--env", "four_rooms", "--workers", "1", "--ray-address", "127.0.0.1:9", "--max-env-steps",
                  "100", "--out", tmp_path / "r", "--quiet", *TINY)
     assert result.exit_code == 2
-    assert "could not join the Ray cluster at '127.0.0.1:9' within 2 s" in result.output
+    assert "could not join the Ray cluster at '127.0.0.1:9' within 2 s" in " ".join(result.output.split())
     result = run("train", "--workers", "1", "--ray-address", "head-without-port", "--out", tmp_path / "r", *TINY)
-    assert result.exit_code == 2 and "--ray-address expects HOST:PORT" in result.output
+    assert result.exit_code == 2 and "--ray-address expects HOST:PORT" in " ".join(result.output.split())
