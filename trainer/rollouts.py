@@ -156,11 +156,11 @@ class WorkerLost(RuntimeError):
 
 @dataclass
 class _Slot:
-    """One of the ``size`` worker places: its actor, and how often it was replaced."""
+    """One of the ``size`` worker places: its actor, and how often in a row its actor died."""
 
     actor: Any
     node: str
-    restarts: int = 0
+    deaths: int = 0
 
 
 class RayRollouts:
@@ -271,6 +271,7 @@ class RayRollouts:
                 continue
             except ray.exceptions.RayTaskError as exc:  # the episode raised: it would again
                 raise WorkerError(f"a rollout worker failed:\n{exc}") from None
+            self._slots[slot].deaths = 0  # an episode came back: the place works again
             self.timings[kind]["episode_s"] += seconds
             slowest = max(slowest, seconds)
             nxt = next(pending, None)
@@ -287,19 +288,20 @@ class RayRollouts:
         return results
 
     def _replace(self, slot: int, exc: Exception) -> None:
-        """A new actor in place of a dead one, anywhere on the cluster; WorkerLost after max_restarts."""
+        """A new actor in place of a dead one, anywhere on the cluster; WorkerLost when one place's
+        actors died more than max_restarts times in a row (without an episode back in between)."""
         place = self._slots[slot]
         if getattr(exc, "actor_init_failed", False):
             raise WorkerError(f"a rollout worker could not start:\n{exc}")
-        if place.restarts >= self.max_restarts:
-            raise WorkerLost(f"rollout worker {slot} died {place.restarts + 1} times and was not brought back "
+        if place.deaths >= self.max_restarts:
+            raise WorkerLost(f"rollout worker {slot} died {place.deaths + 1} times in a row and was not brought back "
                              f"(the last time: {str(exc).splitlines()[0]}); the run's last checkpoint stands: "
                              "continue it with --resume once the cluster is healthy")
         with contextlib.suppress(Exception):
             ray_module().kill(place.actor, no_restart=True)
         actor = self._new_actor()
         node = self._wait_ready([actor])[0]["node"]
-        self._slots[slot] = _Slot(actor, node, place.restarts + 1)
+        self._slots[slot] = _Slot(actor, node, place.deaths + 1)
         self._nodes.add(node)
         self._restarts += 1
 

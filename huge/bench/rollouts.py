@@ -131,13 +131,13 @@ def scaling_model(record: dict) -> dict:
     def seconds_per_episode(w: int) -> float:
         if w == 0:
             return local_episode_s + learn + evals_per_episode * local_episode_s
-        round_s = slow * episode_s + a + b * w + w * learn
+        round_s = (slow if w > 1 else 1.0) * episode_s + a + b * w + w * learn
         return round_s / w + evals_per_episode * eval_episode_s / min(w, learner["eval_episodes"])
 
     base = seconds_per_episode(0)
     predicted = [{"workers": w, "episodes_per_s": 1.0 / seconds_per_episode(w), "speedup": base / seconds_per_episode(w),
                   "paper_budget_h": PAPER_KITCHEN_EPISODES * seconds_per_episode(w) / 3600}
-                 for w in (0, *ray_rows, *MODEL_WORKERS)]
+                 for w in sorted({0, *ray_rows, *MODEL_WORKERS})]
     # the learner's share of a round (W x learn) passes the rest (slowest episode + overhead) at
     bound = (slow * episode_s + a) / (learn - b) if learn > b else None
     return {"episode_s": episode_s, "slowest_factor": slow, "overhead_a_s": a, "overhead_b_s": b, "learn_s": learn,
@@ -175,50 +175,71 @@ def run_rollout_bench(*, env: str, workers: list[int], episodes: int, repeats: i
     return record
 
 
+def bound_text(model: dict) -> str:
+    w = model["learner_bound_workers"]
+    if w is None:
+        return "**The learner never bounds it** (the overhead per worker outgrows it)"
+    if w < 1:
+        return (f"**The learner bounds it from the first worker** (its share of a round passes the episodes' and "
+                f"the overhead's at W = {w:.1f})")
+    return f"**The learner bounds it from about W = {w:.0f}** (its share of a round passes the episodes' and the overhead's)"
+
+
+def rollout_table(folder: Path, env: str) -> str:
+    """The page's section for one env's rollout bench, from its kept record alone."""
+    path = folder / f"{env}.json"
+    if not path.exists():
+        return f"### rollouts: {env}\n\nNo kept run in `{path}`.\n"
+    return rollout_section(json.loads(path.read_text()))
+
+
 def rollout_section(record: dict) -> str:
+    """One table: the measured rows (0 workers = the trainer's own env), then the model's rows for
+    larger clusters, with the costs the model is built from in the text under it."""
     rows, env = record["rows"], record["env"]
     base = rows[0]
+    model = scaling_model(record) if any(r["workers"] > 0 for r in rows) and rows[0]["workers"] == 0 else None
+    predicted = {p["workers"]: p for p in model["predicted"]} if model else {}
     lines = [
         f"### rollouts: {env}, episodes in the trainer's process and in RolloutWorker actors on Ray",
         "",
         f"`{record['command']}` ({record['date']}, {record['machine']}; medians over {record['repeats']} repeats of "
-        f"{record['episodes']} exploration episodes and {record['episodes']} greedy evaluation episodes with an "
-        "untrained policy; 0 workers = the trainer's own env; ratios against the first row; per round: means over "
-        "the exploration rounds, overhead = a round's time less its slowest episode)",
+        f"{record['episodes']} exploration and {record['episodes']} greedy evaluation episodes, untrained policy, no "
+        "learning; ratios against 0 workers; a round's overhead is its time less its slowest episode: the weights' "
+        "put, shipping, waiting). The last column is the model's (below), learning included.",
         "",
-        "| workers | exploration env steps/s | ratio | evaluation env steps/s | ratio | start-up s "
-        "| weights put ms | overhead per round ms | weights kB | trajectories back kB |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| workers | exploration env steps/s (ratio) | evaluation env steps/s (ratio) | start-up s "
+        "| overhead per round ms (weights put) | weights / trajectories per round kB | learning run: episodes/s "
+        f"(speed-up), hours per {PAPER_KITCHEN_EPISODES:,} episodes |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         e = (r.get("per_round") or {}).get("explore")
-        cost = (f"{1e3 * e['put_s']:.2f} | {1e3 * e['overhead_s']:.1f} | {e['weights_bytes'] / 1e3:.0f} | "
-                f"{e['result_bytes'] / 1e3:.0f}") if e else "- | - | - | -"
-        lines.append(f"| {r['workers']} | {r['explore']:,.1f} | {r['explore'] / base['explore']:.2f} | {r['eval']:,.1f} | "
-                     f"{r['eval'] / base['eval']:.2f} | {r['startup_s']:.1f} | {cost} |")
-    if any(r["workers"] > 0 for r in rows):
-        m = scaling_model(record)
+        cost = (f"{1e3 * e['overhead_s']:.1f} ({1e3 * e['put_s']:.2f}) | {e['weights_bytes'] / 1e3:.0f} / "
+                f"{e['result_bytes'] / 1e3:.0f}") if e else "- | -"
+        p = predicted.get(r["workers"])
+        run = f"{p['episodes_per_s']:.3f} ({p['speedup']:.1f}x), {p['paper_budget_h']:,.0f}" if p else "-"
+        lines.append(f"| {r['workers']} | {r['explore']:,.1f} ({r['explore'] / base['explore']:.2f}) | {r['eval']:,.1f} "
+                     f"({r['eval'] / base['eval']:.2f}) | {r['startup_s']:.1f} | {cost} | {run} |")
+    if model:
+        for w in MODEL_WORKERS:
+            p = predicted[w]
+            lines.append(f"| {w} (model) | - | - | - | - | - | {p['episodes_per_s']:.3f} ({p['speedup']:.1f}x), "
+                         f"{p['paper_budget_h']:,.0f} |")
         ln = record["learner"]
         lines += [
             "",
-            f"Learner (this process, 1 thread): {1e3 * ln['policy_update_s']:.1f} ms per policy update x "
-            f"{ln['policy_updates_per_episode']} per episode, plus a goal-selector update of "
-            f"{ln['selector_update_s']:.2f} s every {ln['label_every']} episodes: **{m['learn_s']:.2f} s per episode**. "
-            f"One episode on a worker: {m['episode_s']:.2f} s (mean {rows[-1]['mean_length']:.0f} steps; the slowest "
-            f"of a round {m['slowest_factor']:.2f}x the mean); a round's overhead {1e3 * m['overhead_a_s']:.0f} ms + "
-            f"{1e3 * m['overhead_b_s']:.1f} ms per worker.",
-            "",
-            f"Scaling model (predicted, not measured beyond {max(r['workers'] for r in rows)} workers): a round of W "
-            "episodes takes the slowest episode, the overhead, and W episodes of learner work, which runs serially in "
-            f"the trainer. The paper's Kitchen budget is taken as {PAPER_KITCHEN_EPISODES:,} episodes.",
-            "",
-            "| workers | episodes/s | speed-up | paper's Kitchen budget, hours |",
-            "|---|---|---|---|",
-            *[f"| {p['workers']} | {p['episodes_per_s']:.2f} | {p['speedup']:.1f} | {p['paper_budget_h']:,.1f} |"
-              for p in m["predicted"]],
-            "",
-            f"The learner's share of a round equals the rest at about W = {m['learner_bound_workers']:.1f} workers; "
-            f"beyond that episodes/s approach 1 / (learner s per episode) = {m['max_episodes_per_s']:.2f} whatever "
-            "the cluster's size.",
+            f"The model: a round of W episodes takes its slowest episode ({model['episode_s']:.2f} s on a worker, x "
+            f"{model['slowest_factor']:.2f} for the slowest of a round), the overhead ({1e3 * model['overhead_a_s']:.0f} ms "
+            f"+ {1e3 * model['overhead_b_s']:.1f} ms per worker, fitted to the measured rounds) and W episodes of "
+            f"learning in the trainer, one after another: {1e3 * ln['policy_update_s']:.1f} ms per policy update x "
+            f"{ln['policy_updates_per_episode']}, plus a {ln['selector_update_s']:.2f} s goal-selector update every "
+            f"{ln['label_every']} episodes, **{model['learn_s']:.2f} s per episode**; evaluation adds "
+            f"{ln['eval_episodes']} episodes every {ln['eval_every']}, spread over the workers. "
+            f"{PAPER_KITCHEN_EPISODES:,} episodes is the paper's Kitchen budget (10M steps as it counts them). "
+            f"{bound_text(model)}: beyond, episodes/s "
+            f"approach {model['max_episodes_per_s']:.2f} whatever the cluster's size. A faster learner moves the bound: its updates on a GPU (`--set device=cuda`; "
+            "not measured, this machine has none), or fewer updates of larger batches (untried). On a cluster: README, "
+            f"\"On a Ray cluster\" (`huge train --env {env} --workers 32 --ray-address HEAD:6380 --set device=cuda`).",
         ]
     return "\n".join(lines) + "\n"

@@ -143,7 +143,7 @@ def test_train_with_rollout_workers_and_the_rollout_bench(tmp_path):
     assert result.exit_code == 0, result.output
     text = bench_file.read_text()
     assert "huge bench rollouts --env four_rooms --workers 0,1" in text and "| 1 | " in text
-    assert "Scaling model" in text and "| 128 | " in text  # the model's rows, from the measured costs
+    assert "The model:" in text and "| 128 (model) | " in text  # the model's rows, from the measured costs
     record = json.loads((tmp_path / "kept" / "four_rooms.json").read_text())
     assert record["rows"][1]["per_round"]["explore"]["rounds"] == 2 and record["learner"]["policy_update_s"] > 0
 

@@ -101,7 +101,7 @@ def test_a_worker_that_keeps_dying_ends_the_round_with_a_clear_message(ray_clust
     try:
         workers.evaluate(policy, episodes=1, horizon=5, seed=0, reach_threshold=0.1)  # started
         os.kill(ray_module().get(workers._slots[0].actor.where.remote())["pid"], signal.SIGKILL)
-        with pytest.raises(WorkerLost, match="died 1 times and was not brought back.*--resume"):
+        with pytest.raises(WorkerLost, match="died 1 times in a row and was not brought back.*--resume"):
             workers.evaluate(policy, episodes=1, horizon=5, seed=0, reach_threshold=0.1)
     finally:
         workers.close()
