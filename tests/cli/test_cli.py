@@ -128,10 +128,10 @@ def test_bench_nav_writes_a_table(tmp_path):
     assert bench_file.read_text().count("### nav: four_rooms") == 1
 
 
-def test_train_with_rollout_workers_and_the_rollout_bench(tmp_path):
+def test_train_with_rollout_workers_and_the_rollout_bench(tmp_path, ray_cluster):
     out = tmp_path / "run"
     result = run("train", "--env", "four_rooms", "--max-env-steps", "300", "--workers", "2", "--out", out, "--quiet",
-                 *TINY)
+                 "--ray-address", ray_cluster, *TINY)
     assert result.exit_code == 0, result.output
     summary = json.loads((out / "summary.json").read_text())
     assert summary["env_steps"] >= 300 and summary["episodes"] % 2 == 0
@@ -139,7 +139,7 @@ def test_train_with_rollout_workers_and_the_rollout_bench(tmp_path):
 
     bench_file = tmp_path / "BENCH.md"
     result = run("bench", "rollouts", "--env", "four_rooms", "--workers", "0,1", "--episodes", "2", "--repeats", "1",
-                 "--benchmarks-file", bench_file, "--keep", tmp_path / "kept")
+                 "--benchmarks-file", bench_file, "--keep", tmp_path / "kept", "--ray-address", ray_cluster)
     assert result.exit_code == 0, result.output
     text = bench_file.read_text()
     assert "huge bench rollouts --env four_rooms --workers 0,1" in text and "| 1 | " in text

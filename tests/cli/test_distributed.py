@@ -30,17 +30,10 @@ def finish(proc: subprocess.Popen, out) -> dict:
     return json.loads((out / "summary.json").read_text())
 
 
-def test_four_rooms_with_two_workers_on_two_nodes_solves(tmp_path, ray_cluster):
-    summary = finish(train(tmp_path / "run", ray_cluster), tmp_path / "run")
-    assert summary["solved"], summary
-    rollouts = summary["rollouts"]
-    assert (rollouts["backend"], rollouts["workers"], rollouts["nodes"], rollouts["worker_restarts"]) == ("ray", 2, 2, 0)
-    assert summary["episodes"] % 2 == 0
-    explore = rollouts["per_round"]["explore"]
-    assert explore["rounds"] == summary["episodes"] // 2 and explore["weights_bytes"] > 0
-
-
-def test_a_worker_killed_mid_run_is_replaced_and_the_run_still_solves(tmp_path, ray_cluster):
+def test_four_rooms_with_two_workers_on_two_nodes_solves_though_a_worker_is_killed_mid_run(tmp_path, ray_cluster):
+    """One run shows both: two workers, one per node, solve FourRooms, and a worker SIGKILLed after
+    the second evaluation is replaced without the run losing or doubling an episode. (One run, not
+    two: each takes minutes of the suite's 2 cores.)"""
     out = tmp_path / "run"
     before = set(rollout_worker_pids())
     proc = train(out, ray_cluster)
@@ -63,7 +56,12 @@ def test_a_worker_killed_mid_run_is_replaced_and_the_run_still_solves(tmp_path, 
     watcher.join()
     assert killed, "the run ended before a worker could be killed"
     assert summary["solved"], summary
-    assert summary["rollouts"]["worker_restarts"] >= 1
+    rollouts = summary["rollouts"]
+    assert (rollouts["backend"], rollouts["workers"], rollouts["nodes"]) == ("ray", 2, 2)
+    assert rollouts["worker_restarts"] >= 1
+    assert summary["episodes"] % 2 == 0
+    explore = rollouts["per_round"]["explore"]
+    assert explore["rounds"] == summary["episodes"] // 2 and explore["weights_bytes"] > 0
     # every env step counted is a step of a stored trajectory: the lost episode was run again, once
     buffer = torch.load(out / "checkpoint.pt", weights_only=False)["buffer"]
     assert buffer["added"] == buffer["size"] == summary["episodes"]
