@@ -24,7 +24,7 @@ def test_the_page_is_what_its_kept_runs_give_byte_for_byte():
 
 def test_the_page_is_short_and_every_table_it_shows_has_kept_runs():
     text = PAGE.read_text()
-    assert len(text.splitlines()) <= 300  # ten areas; the stories behind the figures go in the journal
+    assert len(text.splitlines()) <= 250
     assert "No kept runs in" not in text and "No kept record in" not in text
 
 
