@@ -84,6 +84,9 @@ class LocalRollouts:
     def evaluate(self, policy, *, episodes: int, horizon: int, seed: int, reach_threshold: float) -> EvalResult:
         return evaluate(self.env, policy, episodes=episodes, horizon=horizon, seed=seed, reach_threshold=reach_threshold)
 
+    def start(self) -> None:
+        pass
+
     def stats(self) -> dict[str, Any]:
         return {"backend": "local", "workers": 0, "nodes": 1, "worker_restarts": 0}
 
@@ -179,6 +182,7 @@ class RayRollouts:
         self.max_restarts, self.start_timeout_s = max_restarts, start_timeout_s
         self.cluster: Cluster | None = None
         self._slots: list[_Slot] = []
+        self._actor_class: Any = None
         self._nodes: set[str] = set()
         self._restarts = 0
         self._version = 0
@@ -188,23 +192,23 @@ class RayRollouts:
                         for kind in ("explore", "evaluate")}
 
     # ---- start-up --------------------------------------------------------------------------------
-    def _start(self) -> None:
-        """Started on first use (and again after close): building HuGE for a look at a checkpoint
-        starts no Ray."""
+    def start(self) -> None:
+        """Join (or start) Ray and start the workers. Done on first use (and again after close), so
+        building HuGE for a look at a checkpoint starts no Ray."""
         self.cluster = connect(self.address, local_cpus=max(os.cpu_count() or 1, self.size))
         cpus = self.cluster.cpus()
         if cpus < self.size:
             raise ClusterError(f"--workers {self.size} needs {self.size} CPUs (one per RolloutWorker), but the Ray "
                                f"cluster{'' if self.cluster.started else ' at ' + str(self.cluster.address)} has "
                                f"{cpus:g}: add nodes ('ray start --address HEAD:PORT') or ask for fewer workers")
+        self._actor_class = ray_module().remote(num_cpus=1, max_restarts=0)(RolloutWorker)  # exported once
         actors = [self._new_actor() for _ in range(self.size)]
         places = self._wait_ready(actors)
         self._slots = [_Slot(actor, place["node"]) for actor, place in zip(actors, places, strict=True)]
         self._nodes.update(slot.node for slot in self._slots)
 
     def _new_actor(self):
-        ray = ray_module()
-        return ray.remote(num_cpus=1, max_restarts=0)(RolloutWorker).remote(self.cfg)
+        return self._actor_class.remote(self.cfg)
 
     def _wait_ready(self, actors: list) -> list[dict]:
         ray = ray_module()
@@ -236,7 +240,7 @@ class RayRollouts:
         On an error the workers are closed (a later call starts fresh ones)."""
         try:
             if not self._slots:
-                self._start()
+                self.start()
             return self._dispatch(kind, jobs, weights)
         except BaseException:
             self.close()
@@ -290,9 +294,7 @@ class RayRollouts:
     def _replace(self, slot: int, exc: Exception) -> None:
         """A new actor in place of a dead one, anywhere on the cluster; WorkerLost when one place's
         actors died more than max_restarts times in a row (without an episode back in between)."""
-        place = self._slots[slot]
-        if getattr(exc, "actor_init_failed", False):
-            raise WorkerError(f"a rollout worker could not start:\n{exc}")
+        place = self._slots[slot]  # (an actor whose __init__ fails is caught by _wait_ready)
         if place.deaths >= self.max_restarts:
             raise WorkerLost(f"rollout worker {slot} died {place.deaths + 1} times in a row and was not brought back "
                              f"(the last time: {str(exc).splitlines()[0]}); the run's last checkpoint stands: "

@@ -42,10 +42,8 @@ def measure(env_name: str, workers: int, *, episodes: int, repeats: int, ray_add
     rng = np.random.default_rng(0)
     explore_rates, eval_rates, lengths = [], [], []
     try:
-        rollouts.evaluate(policy, episodes=rollouts.size, horizon=2, seed=0, reach_threshold=0.0)  # start-up
+        rollouts.start()
         startup = time.perf_counter() - t0
-        if workers:  # the start-up round is not a round of episodes
-            rollouts.timings["evaluate"] = {k: type(v)() for k, v in rollouts.timings["evaluate"].items()}
         for r in range(repeats):
             steps, done, t = 0, 0, time.perf_counter()
             while done < episodes:

@@ -69,7 +69,7 @@ def train_remotely(cmd: list[str]) -> dict:
         code = run_one(cmd, Path(tmp) / "train.log")
         files = {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file() and p.name != CHECKPOINT}
         files["train.log"] = (Path(tmp) / "train.log").read_bytes()
-        return {"code": code, "files": files, "node": ray.get_runtime_context().get_node_id()}
+        return {"code": code, "files": files}
 
 
 def _launch_remotely(run: TrainingRun, remote) -> int:
