@@ -113,6 +113,7 @@ services:
       # with HUGE_TRAIN_WORKERS > 0 the rollout workers join this Ray cluster (the distributed
       # profile's head; the trainer waits up to HUGE_RAY_WAIT_S for it); empty: a local Ray
       RAY_ADDRESS: ${HUGE_RAY_ADDRESS:-}
+      RAY_AUTH_TOKEN: ${HUGE_RAY_AUTH_TOKEN:-}  # the distributed profile's cluster token (empty: a local Ray)
       HUGE_RAY_WAIT_S: ${HUGE_RAY_WAIT_S:-120}
     working_dir: /tasks  # (so that --env MODULE:ATTR finds the modules in ./tasks)
     volumes:
@@ -154,6 +155,9 @@ services:
     environment: &ray-env
       RAY_worker_niceness: "0"  # Ray's default (nice 15) starves workers beside any other busy process
       OMP_NUM_THREADS: "1"
+      # the cluster's authentication token (Ray refuses to start a head without one: set
+      # HUGE_RAY_AUTH_TOKEN in .env, e.g. openssl rand -hex 32); the trainer gets the same one
+      RAY_AUTH_TOKEN: ${HUGE_RAY_AUTH_TOKEN:-}
     working_dir: /tasks  # a user's task module, as the trainer finds it
     volumes:
       - ./tasks:/tasks:ro

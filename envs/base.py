@@ -36,6 +36,10 @@ class HuGEEnv(gym.Env, ABC):
     - ``inert_state_dims`` (tuple of state indices; default ``()``): dimensions that only record
       something no step depends on (the block tasks' cup x, y: where the last action pointed). A
       transition that changes nothing else counts as standing still and is never trained on.
+    - ``reported_distance_offset`` (float; default 0): what the paper's own distance adds to
+      ``goal_distance`` where ours is shifted so that the goal sits at 0 (the pusher's reach floor).
+      Evaluation reports ``goal_distance + reported_distance_offset`` beside the paper's figures.
+      Optional for envs that do not derive from this class (read with a default of 0).
 
     Methods: ``render_state``, ``achieved_goal``, ``goal_distance``, ``achieved_distance`` and
     ``is_success`` are required; ``goal_distances``, ``goal_state``, ``reached`` and
@@ -46,6 +50,7 @@ class HuGEEnv(gym.Env, ABC):
     success_threshold: float
     stuck_threshold: float
     inert_state_dims: tuple[int, ...] = ()
+    reported_distance_offset: float = 0.0
 
     @abstractmethod
     def render_state(self, state: np.ndarray, goal: np.ndarray | None = None) -> np.ndarray:

@@ -41,6 +41,7 @@ FINGER_RADIUS, PUCK_RADIUS = 0.02, 0.03
 ACTIONS = np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1], [1, 1], [1, -1], [-1, 1], [-1, -1]], dtype=np.float64)
 START_FINGER = np.array([-0.32, -0.15])
 START_PUCK = np.array([-0.22, -0.05])
+REACH_FLOOR = 0.05  # the paper's reach term is max(|puck - finger|, 0.05)
 GOAL = np.array([0.22, 0.0])
 # the scripted expert's stops for the puck: up beside wall 1, over its end, down the corridor, under wall 2
 VIA_UP, VIA_OVER, VIA_DOWN, VIA_UNDER = (np.array(p) for p in ([-0.21, 0.12], [0.0, 0.12], [0.0, -0.12], [0.23, -0.12]))
@@ -171,6 +172,7 @@ def scripted_action(state: np.ndarray, goal: np.ndarray) -> int:
 
 class PusherWallsEnv(HuGEEnv):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    reported_distance_offset = REACH_FLOOR  # the paper's distance keeps the reach term's floor
 
     def __init__(self, *, max_episode_steps: int = 150, step_size: float = 0.02, image_size: int = 192,
                  start_noise: float = 0.01, goal_noise: float = 0.01, render_mode: str | None = None):
@@ -248,7 +250,8 @@ class PusherWallsEnv(HuGEEnv):
     def goal_distances(self, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
         states = np.atleast_2d(np.asarray(states, dtype=np.float64))
         # the paper's max(|puck - finger|, 0.05), less the 0.05, so that the goal itself is at 0
-        reach = np.maximum(np.linalg.norm(states[:, 2:4] - states[:, 0:2], axis=1), 0.05) - 0.05
+        # (reported_distance_offset adds it back beside the paper's figures)
+        reach = np.maximum(np.linalg.norm(states[:, 2:4] - states[:, 0:2], axis=1), REACH_FLOOR) - REACH_FLOOR
         return reach + route_length(states[:, 2:4], puck_target(goal))
 
     def goal_distance(self, state: np.ndarray, goal: np.ndarray) -> float:

@@ -101,20 +101,25 @@ ENVS: dict[str, EnvSpec] = {
     "kitchen": EnvSpec(
         name="kitchen",
         gym_id="huge/Kitchen-v0",
-        description="MuJoCo (FrankaKitchen-v1): a Franka opens the slide cabinet, the microwave, the hinge cabinet",
+        description="MuJoCo, the paper's kitchen: a Franka opens the slide cabinet, the microwave, the hinge cabinet",
         train_defaults={
-            # the reference settings for the kitchen: 20 random steps, a frontier from 40 (+5 every
-            # 10 episodes), a goal-selector update every 5 episodes (as by default)
+            # the reference's kitchenSeq settings: horizon 200 (the env's), 20 random steps, a frontier
+            # from 40 (+5 every 10 episodes), sticky random actions 0.2, labels from the last 50 steps of
+            # the last 50 trajectories, breadcrumbs from the last 10 trajectories
             "explore_steps": 20,
             "frontier_start": 40,
             "frontier_rate": 5,
             "frontier_every": 10,
-            "label_last_steps": 20,
+            "sticky_prob": 0.2,
+            "label_last_steps": 50,
             "label_last_trajectories": 50,
+            "candidate_trajectories": 10,
             "policy_updates_per_episode": 100,
-            # every 60 episodes: at 20, the 5 greedy 280-step episodes took a third of a 1-hour run
-            "eval_every": 60,
-            "eval_episodes": 5,
+            # the start is fixed and the greedy policy deterministic, so every evaluation episode is
+            # the same one: one per evaluation, every 50 episodes (the reference's eval_freq)
+            "eval_every": 50,
+            "eval_episodes": 1,
+            "final_eval_episodes": 1,
             "checkpoint_every": 20,
         },
     ),

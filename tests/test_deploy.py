@@ -136,11 +136,15 @@ def test_the_distributed_profile_is_a_ray_head_and_scalable_workers_the_trainer_
     assert trainer["command"][trainer["command"].index("--workers") + 1] == "0"  # .env.example: no Ray
     assert "RAY_ADDRESS" in trainer["environment"]
     env = tmp_path / "distributed.env"
-    env.write_text((ROOT / ".env.example").read_text() + "\nHUGE_RAY_ADDRESS=ray-head:6380\nHUGE_TRAIN_WORKERS=8\n")
+    env.write_text((ROOT / ".env.example").read_text()
+                   + "\nHUGE_RAY_ADDRESS=ray-head:6380\nHUGE_TRAIN_WORKERS=8\nHUGE_RAY_AUTH_TOKEN=" + "ab" * 32 + "\n")
     done = subprocess.run(["docker-compose", "-f", "docker-compose.yml", "--env-file", str(env), "--profile",
                            "distributed", "config"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     trainer = yaml.safe_load(done.stdout)["services"]["trainer"]
     assert trainer["command"][trainer["command"].index("--workers") + 1] == "8"
     assert trainer["environment"]["RAY_ADDRESS"] == f"ray-head:{port}"
+    services = yaml.safe_load(done.stdout)["services"]
+    # one token for the cluster's nodes and the trainer (Ray starts no head without one)
+    assert {services[n]["environment"]["RAY_AUTH_TOKEN"] for n in ("ray-head", "ray-worker", "trainer")} == {"ab" * 32}
     assert "distributed" in (ROOT / "docker" / "trainer.Dockerfile").read_text()

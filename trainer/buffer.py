@@ -36,12 +36,14 @@ class ReplayBuffer:
         self.size = 0
         self.next = 0
         self.added = 0
+        self.steps_taken = 0  # env steps of every trajectory offered, trimmed stuck steps included
         # LEXA-like density: visits per cell of a grid over the achieved-goal space
         self.visit_bin = visit_bin
         self.visits: dict[tuple[int, ...], int] = {}
 
     def add(self, trajectory: Trajectory) -> None:
         length = trajectory.length
+        self.steps_taken += trajectory.steps_taken
         if length == 0:
             return
         i = self.next
@@ -106,6 +108,7 @@ class ReplayBuffer:
             "states": self.states[:n].copy(), "goals": self.goals[:n].copy(),
             "actions": self.actions[:n].copy(), "lengths": self.lengths[:n].copy(),
             "size": self.size, "next": self.next, "added": self.added, "visits": dict(self.visits),
+            "steps_taken": self.steps_taken,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -116,3 +119,4 @@ class ReplayBuffer:
         self.lengths[:n] = state["lengths"]
         self.size, self.next, self.added = n, state["next"], state["added"]
         self.visits = dict(state["visits"])
+        self.steps_taken = int(state.get("steps_taken", self.lengths[:n].sum()))  # older checkpoints: stored steps

@@ -42,6 +42,9 @@ class TrainConfig:
     """Budget of real environment steps for exploration (evaluation steps are not counted)."""
     max_minutes: float | None = None
     """Optional wall-clock budget: stop (and finish normally) once training has run this long."""
+    max_paper_env_steps: int | None = None
+    """Optional budget as the reference code counts env steps: its horizon (max_path_length) per
+    exploration episode, whatever the episode's real length (summary.json's paper_env_steps)."""
     stop_on_success: bool = False
     """Stop once evaluation success stays >= success_rate_target for success_patience evaluations."""
     success_rate_target: float = 0.9

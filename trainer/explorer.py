@@ -44,6 +44,7 @@ class Explorer:
         states = [obs["observation"]]
         actions: list = []
         reached = stuck = False
+        trimmed = 0
         if policy is not None:
             while len(actions) < policy_budget:
                 actions.append(policy.act(states[-1], breadcrumb, rng))
@@ -55,6 +56,7 @@ class Explorer:
                 if is_stuck(states, self.stuck_window, self.stuck_threshold):
                     # drop the redundant stuck steps; keep the true current state as the last one
                     stuck = True
+                    trimmed = self.stuck_window
                     del actions[-self.stuck_window :]
                     del states[-self.stuck_window :]
                     states[-1] = obs["observation"]
@@ -76,4 +78,5 @@ class Explorer:
             policy_steps=policy_steps,
             reached_breadcrumb=reached,
             stuck=stuck,
+            env_steps=len(actions) + trimmed,
         )

@@ -26,7 +26,7 @@ from envs.task import check_renders
 from trainer.breadcrumbs import BreadcrumbSampler, Mode
 from trainer.buffer import ReplayBuffer
 from trainer.config import TrainConfig
-from trainer.evaluate import EvalResult
+from trainer.evaluate import EvalResult, protocol_figures
 from trainer.feedback import FeedbackSource, OracleFeedback, ReplayFeedback, make_crowd_feedback
 from trainer.goal_selector import GoalSelector
 from trainer.metrics import MetricsLogger
@@ -120,6 +120,7 @@ class HuGE:
         self.breadcrumbs: list[np.ndarray] = []
         self.goal: np.ndarray | None = None  # the task's goal of the newest episode (queries, heat map)
         self.last_eval: EvalResult | None = None
+        self.stopped_by: str | None = None  # what ended the run: a budget's name, or "success"
         self._recent: dict[str, list[float]] = {"policy_loss": [], "reached": [], "stuck": [], "crumb_dist": []}
         self._selector_metrics: dict[str, float] = {}
         self.metrics = MetricsLogger(self.out_dir)
@@ -154,7 +155,7 @@ class HuGE:
         Each pass of the loop is one round of episodes: one, or one per rollout worker."""
         cfg, env, rng, c = self.cfg, self.env, self.rng, self.counters
         started = time.perf_counter() - c.wall_seconds
-        while c.env_steps < cfg.max_env_steps and not self._out_of_time(started) and not self._should_stop():
+        while self._stop_reason(started) is None:
             # ---- Algorithm 1, line 4: sample the task's goal g ~ p(g) --------------------------------
             with self._timed("rollout"):
                 seeds = [int(rng.integers(2**31)) for _ in range(self.rollouts.size)]
@@ -176,7 +177,7 @@ class HuGE:
                     policy_budget=self._policy_budget(), rng=rng)
                 for trajectory, goal in zip(trajectories, goals, strict=True):
                     self.buffer.add(trajectory)  # relabelled in hindsight when sampled
-                    c.env_steps += trajectory.length
+                    c.env_steps += trajectory.steps_taken  # every env.step, trimmed ones too
                     c.episode += 1
                     self._track_exploration(trajectory, goal)
             episodes = len(trajectories)
@@ -206,6 +207,7 @@ class HuGE:
                 on_progress(self._progress())
 
         c.wall_seconds = time.perf_counter() - started
+        self.stopped_by = self._stop_reason(started, confirm=False)
         self.save_checkpoint()
         return self.finish()
 
@@ -294,6 +296,7 @@ class HuGE:
             "time/env_steps": c.env_steps, "time/episodes": c.episode, "time/wall_seconds": round(c.wall_seconds, 3),
             "eval/success_rate": result.success_rate, "eval/final_distance": result.final_distance,
             "eval/final_distance_median": result.final_distance_median,
+            "eval/reported_distance": result.reported_distance,
             "labels/used": c.labels_used, "labels/answered": self.goal_selector.num_labels,
             "labels/skipped": self.goal_selector.skipped,
             "goal_selector/accuracy": self._selector_metrics.get("accuracy"),
@@ -313,8 +316,20 @@ class HuGE:
         return (result.success_rate >= self.cfg.success_rate_target
                 and result.final_distance <= self.env.success_threshold)
 
-    def _out_of_time(self, started: float) -> bool:
-        return self.cfg.max_minutes is not None and time.perf_counter() - started >= 60 * self.cfg.max_minutes
+    def _stop_reason(self, started: float, *, confirm: bool = True) -> str | None:
+        """Which budget is spent (or "success", with stop_on_success), or None to go on. ``confirm``
+        runs stop_on_success's confirmation when its streak is long enough."""
+        cfg, c = self.cfg, self.counters
+        if c.env_steps >= cfg.max_env_steps:
+            return "max_env_steps"
+        if cfg.max_paper_env_steps is not None and c.episode * self.horizon >= cfg.max_paper_env_steps:
+            return "max_paper_env_steps"
+        if cfg.max_minutes is not None and time.perf_counter() - started >= 60 * cfg.max_minutes:
+            return "max_minutes"
+        if self.stopped_by == "success" or (confirm and self._should_stop()):
+            self.stopped_by = "success"
+            return "success"
+        return None
 
     def _should_stop(self) -> bool:
         """With stop_on_success: after a streak of passing evaluations, confirm on 2x final_eval_episodes
@@ -359,13 +374,20 @@ class HuGE:
         cfg, c = self.cfg, self.counters
         final = self.rollouts.evaluate(self.policy, episodes=cfg.final_eval_episodes, horizon=self.horizon,
                                        seed=20_000_003 * (cfg.seed + 1), reach_threshold=self.env.success_threshold)
+        c.eval_env_steps += final.env_steps
         summary = {
             "env": cfg.env, "mode": str(cfg.mode), "seed": cfg.seed, "feedback": cfg.feedback if self.feedback else None,
             "noise_std": cfg.noise_std if cfg.feedback == "oracle" else None,  # a crowd's noise is its own
-            "success_rate": final.success_rate, "final_distance": final.final_distance,
-            "final_distance_median": final.final_distance_median,
+            # the final distance in the paper's units (the env's goal_distance + reported_distance_offset);
+            # "solved" judges the shaped one, whose goal is at 0
+            "success_rate": final.success_rate, "final_distance": final.reported_distance,
+            "final_distance_median": final.reported_distance_median,
+            "shaped_final_distance": final.final_distance, "reported_distance_offset": final.reported_offset,
             "solved": self._solved(final),
+            **protocol_figures(self.history, episodes_each=cfg.eval_episodes, target=cfg.success_rate_target),
             "env_steps": c.env_steps, "episodes": c.episode, "eval_env_steps": c.eval_env_steps,
+            # the reference's count: max_path_length per episode whatever its real length
+            "paper_env_steps": c.episode * self.horizon, "stopped_by": self.stopped_by,
             "env_steps_to_success": c.env_steps_to_success, "labels_to_success": c.labels_to_success,
             "seconds_to_success": c.seconds_to_success,
             "labels_used": c.labels_used, "labels_answered": self.goal_selector.num_labels,

@@ -7,7 +7,7 @@ from pathlib import Path
 
 EVAL_COLUMNS = [
     "time/env_steps", "time/episodes", "time/wall_seconds",
-    "eval/success_rate", "eval/final_distance", "eval/final_distance_median",
+    "eval/success_rate", "eval/final_distance", "eval/final_distance_median", "eval/reported_distance",
     "labels/used", "labels/answered", "labels/skipped",
     "goal_selector/accuracy", "losses/goal_selector", "losses/policy",
     "explore/reached_breadcrumb", "explore/stuck", "explore/breadcrumb_distance",

@@ -34,7 +34,14 @@ from envs import make_env
 from envs.base import HuGEEnvLike
 from trainer.cluster import Cluster, ClusterError, connect, ray_module
 from trainer.config import TrainConfig
-from trainer.evaluate import EvalEpisode, EvalResult, evaluate, evaluate_episode, summarize
+from trainer.evaluate import (
+    EvalEpisode,
+    EvalResult,
+    evaluate,
+    evaluate_episode,
+    reported_offset,
+    summarize,
+)
 from trainer.explorer import Explorer
 from trainer.policy import make_policy
 from trainer.types import Trajectory
@@ -173,12 +180,14 @@ class RayRollouts:
     run is reproducible for a given seed and worker count (not across worker counts), whichever
     actor runs which episode and however often one is replaced."""
 
-    def __init__(self, cfg: TrainConfig, count: int, *, address: str | None = None, max_restarts: int = 3,
+    def __init__(self, cfg: TrainConfig, count: int, *, address: str | None = None, reported_offset: float = 0.0,
+                 max_restarts: int = 3,
                  start_timeout_s: float = 300.0):
         if count < 1:
             raise ValueError(f"rollout_workers must be >= 1 for rollout worker actors, got {count}")
         ray_module()  # fail now, not at the first round, when Ray is missing
         self.cfg, self.size, self.address = cfg, count, address
+        self.reported_offset = reported_offset
         self.max_restarts, self.start_timeout_s = max_restarts, start_timeout_s
         self.cluster: Cluster | None = None
         self._slots: list[_Slot] = []
@@ -232,7 +241,7 @@ class RayRollouts:
     def evaluate(self, policy, *, episodes: int, horizon: int, seed: int, reach_threshold: float) -> EvalResult:
         jobs = [EvalJob(seed + i, horizon, reach_threshold) for i in range(episodes)]
         results: list[EvalEpisode] = self._run("evaluate", jobs, policy.acting_weights(greedy=True))
-        return summarize(results)
+        return summarize(results, reported_offset=self.reported_offset)
 
     def _run(self, kind: str, jobs: list, weights: dict | None) -> list:
         """Jobs in order over the workers, at most one in flight per worker; results in job order.
@@ -347,4 +356,4 @@ def make_rollouts(cfg: TrainConfig, env: HuGEEnvLike, explorer: Explorer) -> Loc
                          f"worker actors, got {cfg.rollout_workers}")
     if cfg.rollout_workers == 0:
         return LocalRollouts(env, explorer)
-    return RayRollouts(cfg, cfg.rollout_workers, address=cfg.ray_address)
+    return RayRollouts(cfg, cfg.rollout_workers, address=cfg.ray_address, reported_offset=reported_offset(env))

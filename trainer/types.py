@@ -20,10 +20,18 @@ class Trajectory:
     policy_steps: int  # steps taken by the policy before random exploration
     reached_breadcrumb: bool
     stuck: bool
+    env_steps: int | None = None
+    """Every ``env.step`` the episode made, the steps trimmed when it got stuck included (None: as
+    many as it stores)."""
 
     @property
     def length(self) -> int:
+        """The steps stored (trimmed stuck steps are not)."""
         return int(len(self.actions))
+
+    @property
+    def steps_taken(self) -> int:
+        return self.length if self.env_steps is None else int(self.env_steps)
 
 
 @dataclass(frozen=True)

@@ -68,8 +68,8 @@ def envs_table(folder: Path) -> str:
         f"`{record['command']}` ({record['date']}; {record['machine']}; one process, medians over "
         f"{record['repeats']} repeats). Steps take random actions (no rendering); images are `render_state` of "
         "stored states (MuJoCo: offscreen EGL, shadows and multisampling off; PyBullet: ER_TINY_RENDERER on the "
-        "CPU). A block-task step is a whole pick or place (a place runs 0.25 s of physics); a kitchen step is one "
-        "IK solve and 0.48 s of physics (a 0.08 s robot step and the servo settling)."
+        "CPU). A block-task step is a whole pick or place (a place runs 0.25 s of physics); a kitchen step is 16 "
+        "physics steps (0.032 s) with the hand's mocap led along the action, as in the reference."
         + (f" {record['note']}." if record.get("note") else ""),
         "",
         "| env | env steps/s | images/s | image size |",

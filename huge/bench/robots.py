@@ -25,16 +25,23 @@ from trainer.config import TrainConfig
 from trainer.metrics import read_metrics
 from trainer.plots import plot_curves
 
-# final distance to goal of HuGE in the paper (mean over 4 seeds) and its env-step budget per task
+# final distance to goal of HuGE in the paper (mean over 4 seeds) and its budget per task, in env
+# steps as the reference counts them (max_path_length per episode: summary.json's paper_env_steps)
 PAPER_HUGE = {"pusher": 0.11, "kitchen": 0.67, "block_stacking": 0.0, "bandu": 0.36}
 PAPER_BUDGET = {"pusher": 1_000_000, "kitchen": 10_000_000, "block_stacking": 2_500_000, "bandu": 2_500_000}
-TARGET = {"pusher": 0.11, "block_stacking": 0.05}  # issue 5: within the wall-clock budget, per seed
+TARGET = {"pusher": (0.11, 4), "kitchen": (0.67, 3), "block_stacking": (0.05, 4), "bandu": (0.36, 4)}
+"""Issue 22: (the mean final distance over the seeds, at most; the fewest seeds that count)."""
+PROTOCOL = 2
+"""The robot table's protocol (BENCHMARKS.md): the paper's units, a fixed budget (the paper's, as
+the reference counts steps, or the wall-clock cap, whichever ends first), no early stop, the final
+distance as the mean over the last 5 evaluations. Kept runs of another protocol wait for a rerun."""
 
 
 def expected_config(env: str, seed: int, *, max_minutes: float, workers: int) -> TrainConfig:
     """The configuration ``huge train`` builds for one run of this bench's command."""
     return TrainConfig.for_env(env, mode="huge", feedback="oracle", seed=seed, max_env_steps=PAPER_BUDGET[env],
-                               max_minutes=max_minutes, stop_on_success=True, rollout_workers=workers)
+                               max_paper_env_steps=PAPER_BUDGET[env], max_minutes=max_minutes, stop_on_success=False,
+                               rollout_workers=workers)
 
 
 def run_robot_bench(*, envs: list[str], seeds: list[int], max_minutes: float, jobs: int, out: Path, kept: Path,
@@ -47,7 +54,8 @@ def run_robot_bench(*, envs: list[str], seeds: list[int], max_minutes: float, jo
             run_dir = out / f"{env}-s{seed}"
             cmd = [sys.executable, "-m", "huge.cli", "train", "--env", env, "--mode", "huge", "--feedback", "oracle",
                    "--seed", str(seed), "--max-env-steps", str(PAPER_BUDGET[env]), "--max-minutes", str(max_minutes),
-                   "--stop-on-success", "--out", str(run_dir), "--quiet", *(["--workers", str(workers)] if workers else [])]
+                   "--set", f"max_paper_env_steps={PAPER_BUDGET[env]}", "--no-stop-on-success", "--out", str(run_dir),
+                   "--quiet", *(["--workers", str(workers)] if workers else [])]
             runs.append(TrainingRun(f"{env} seed {seed}", run_dir, cmd,
                                     expected_config(env, seed, max_minutes=max_minutes, workers=workers)))
     console.print(f"bench robots: {len(runs)} runs ({', '.join(envs)} x seeds {seeds}), {jobs} at a time, "
@@ -62,6 +70,7 @@ def run_robot_bench(*, envs: list[str], seeds: list[int], max_minutes: float, jo
                    f"--max-minutes {max_minutes:g} --jobs {jobs}" + (f" --workers {workers}" if workers else ""))
         keep_runs(kept / env, done, {"bench": "robots", "command": command, "env": env, "seeds": seeds,
                                      "max_minutes": max_minutes, "workers": workers, "jobs": jobs,
+                                     "protocol": PROTOCOL,
                                      "date": dt.date.today().isoformat(), "machine": machine_description(),
                                      "elapsed_s": round(elapsed)})
         draw(kept / env, kept.parent / f"{env}-curves.png")
@@ -87,35 +96,42 @@ def _cell(values, fmt="{:,.0f}"):
     return " / ".join("-" if v is None else fmt.format(v) for v in values)
 
 
-HEADER = ["| task | paper HuGE final distance (budget) | ours: final distance, mean +- std (per seed) "
-          "| seeds solved | env steps, median (per seed to success) | labels, median | wall-clock min, median "
-          "| target |",
-          "|---|---|---|---|---|---|---|---|"]
+HEADER = ["| task | paper HuGE (budget, paper env steps) | ours: final distance, mean of the last 5 evaluations "
+          "(per seed) | evaluations passing after the first pass (per seed) | env steps, real / paper, median "
+          "| labels, median | wall-clock min, median | ended by | target |",
+          "|---|---|---|---|---|---|---|---|---|"]
 
 
 def robot_row(env: str, runs: list[dict]) -> str:
-    """One task's row: the paper beside our seeds (a seed never successful keeps its place as "-")."""
+    """One task's row: the paper beside our seeds, each seed's figures under the protocol."""
+    paper = f"{PAPER_HUGE[env]:g} ({PAPER_BUDGET[env]:,})"
     if not runs:
-        return (f"| {env} | {PAPER_HUGE[env]:g} ({PAPER_BUDGET[env]:,}) | no kept runs yet | - | - | - | - "
-                "| waits for its runs |")
-    dist = np.array([r["final_distance"] for r in runs])
-    target = TARGET.get(env)
-    verdict = "record how far 1 h gets" if target is None else (
-        f"<= {target:g}: " + ("met" if all(d <= target for d in dist) else "missed"))
-    return (f"| {env} | {PAPER_HUGE[env]:g} ({PAPER_BUDGET[env]:,}) | {dist.mean():.3f} +- {dist.std():.3f} "
-            f"({_cell(list(dist), '{:.3f}')}) | {sum(bool(r['solved']) for r in runs)}/{len(runs)} "
-            f"| {number(median(r['env_steps'] for r in runs))} ({_cell([r['env_steps_to_success'] for r in runs])}) "
+        return f"| {env} | {paper} | no runs under this protocol yet | - | - | - | - | - | waits for its runs |"
+    dist = np.array([r["last_evaluations"]["final_distance"] for r in runs])
+    steady = [r["after_first_pass"] for r in runs]
+    limit, fewest = TARGET[env]
+    verdict = (f"mean <= {limit:g} over >= {fewest} seeds: "
+               + ("met" if dist.mean() <= limit and len(runs) >= fewest else
+                  "missed" if dist.mean() > limit else f"too few seeds ({len(runs)})"))
+    ended = sorted({r.get("stopped_by") or "-" for r in runs})
+    return (f"| {env} | {paper} | {dist.mean():.3f} +- {dist.std():.3f} ({_cell(list(dist), '{:.3f}')}) "
+            f"| {_cell([a['share'] for a in steady], '{:.0%}')} "
+            f"| {number(median(r['env_steps'] for r in runs))} / {number(median(r['paper_env_steps'] for r in runs))} "
             f"| {number(median(r['labels_used'] for r in runs))} "
-            f"| {number(median(r['wall_seconds'] / 60 for r in runs), 1)} | {verdict} |")
+            f"| {number(median(r['wall_seconds'] / 60 for r in runs), 1)} | {', '.join(ended)} | {verdict} |")
 
 
 def robots_table(kept: Path, *, page: Path) -> str:
     """The page's robot table, from the runs kept under ``kept/<task>/`` alone."""
-    rows, notes = [], []
+    rows, notes, episodes = [], [], {}
     for env in PAPER_HUGE:
         folder = kept / env
         record = read_record(folder)
         runs = []
+        if record is not None and record.get("protocol") != PROTOCOL:
+            notes.append(f"- {env}: the kept runs (`{record['command']}`, {record['date']}) predate this protocol; "
+                         "the row waits for a rerun")
+            record = None
         if record is not None:
             unchecked = record.get("unchecked", {})  # run -> why it cannot be checked; the table says so
             for name, s in read_kept_runs(folder).items():
@@ -130,5 +146,15 @@ def robots_table(kept: Path, *, page: Path) -> str:
                 notes.append(f"- {env}: configuration not checked for {', '.join(sorted(unchecked))} "
                              f"({'; '.join(sorted(set(unchecked.values())))})")
         rows.append(robot_row(env, runs))
-    return "\n".join(["### robots: HuGE with synthetic (oracle) labels, beside the paper", "", *HEADER, *rows,
-                      "", *notes]) + "\n"
+        if runs:
+            episodes[env] = runs[0]["last_evaluations"]["episodes_each"]
+    protocol = ("Protocol: the paper's distance for each task; a fixed budget for every seed (the paper's, "
+                "counted as the reference counts env steps, or the wall-clock cap, whichever ends first), no early "
+                "stop; the final distance is the mean over the last 5 evaluations ("
+                + (", ".join(f"{e} {n} episodes each" for e, n in episodes.items()) or "episodes per evaluation as "
+                   "each task's defaults give") + "). An evaluation "
+                "episode ends at the horizon or when the agent's stop rule fires (within the success threshold of "
+                "the goal), and its distance is taken then. A seed without a passing evaluation shows \"-\" for "
+                "the passing share.")
+    return "\n".join(["### robots: HuGE with synthetic (oracle) labels, beside the paper", "", protocol, "",
+                      *HEADER, *rows, "", *notes]) + "\n"

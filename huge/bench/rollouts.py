@@ -53,7 +53,7 @@ def measure(env_name: str, workers: int, *, episodes: int, repeats: int, ray_add
                 crumbs = [start.obs["desired_goal"] for start in starts]
                 trajectories = rollouts.explore(starts, policy, crumbs, policy_budget=max(horizon - cfg.explore_steps, 1),
                                                 rng=rng)
-                steps += sum(tr.length for tr in trajectories)
+                steps += sum(tr.steps_taken for tr in trajectories)
                 lengths += [tr.length for tr in trajectories]
                 done += n
             explore_rates.append(steps / (time.perf_counter() - t))

@@ -12,21 +12,27 @@ from trainer.config import TrainConfig
 from trainer.plots import line_groups
 
 
-def summary(seed, distance, success, steps_to_success):
+def summary(seed, distance, success, steps_to_success, share=None):
     return {"seed": seed, "final_distance": distance, "success_rate": success, "solved": success >= 0.9,
-            "env_steps": 20_000,
+            "env_steps": 20_000, "paper_env_steps": 30_000, "stopped_by": "max_paper_env_steps",
+            "last_evaluations": {"evaluations": 5, "episodes_each": 10, "final_distance": distance,
+                                 "success_rate": success},
+            "after_first_pass": {"first_pass_env_steps": steps_to_success, "later_evaluations": 4 if share else 0,
+                                 "passed": 0, "share": share},
             "env_steps_to_success": steps_to_success, "labels_used": 9000, "wall_seconds": 1500.0,
             "time_breakdown_seconds": {"policy_update": 700.0, "rollout": 50.0}}
 
 
-def test_table_puts_the_paper_beside_each_seed_and_judges_the_targets():
-    rows = {"block_stacking": robot_row("block_stacking", [summary(0, 0.0, 1.0, 14_000), summary(1, 0.2, 0.0, None)]),
-            "kitchen": robot_row("kitchen", [summary(0, 4.5, 0.0, None)])}
+def test_table_puts_the_paper_beside_each_seed_and_judges_the_targets_on_the_mean():
+    rows = {"block_stacking": robot_row("block_stacking", [summary(0, 0.0, 1.0, 14_000, 0.75),
+                                                           summary(1, 0.2, 0.0, None)]),
+            "kitchen": robot_row("kitchen", [summary(0, 0.5, 0.0, None)])}
     assert "0 (2,500,000)" in rows["block_stacking"] and "(0.000 / 0.200)" in rows["block_stacking"]
-    assert "0.100 +- 0.100" in rows["block_stacking"] and "| 1/2 |" in rows["block_stacking"]
-    assert "<= 0.05: missed" in rows["block_stacking"]  # one seed over the target is a miss
-    assert "(14,000 / -)" in rows["block_stacking"]  # a seed never successful keeps its place
-    assert "0.67 (10,000,000)" in rows["kitchen"] and "record how far 1 h gets" in rows["kitchen"]
+    assert "0.100 +- 0.100" in rows["block_stacking"] and "| 75% / - |" in rows["block_stacking"]
+    assert "| 20,000 / 30,000 |" in rows["block_stacking"]  # real env steps beside the reference's count
+    assert "mean <= 0.05 over >= 4 seeds: missed" in rows["block_stacking"]
+    assert "0.67 (10,000,000)" in rows["kitchen"] and "too few seeds (1)" in rows["kitchen"]
+    assert "max_paper_env_steps" in rows["kitchen"]
 
 
 def test_the_seeds_of_one_mode_get_a_colour_each_and_modes_share_one_when_compared():
@@ -39,7 +45,8 @@ def test_the_seeds_of_one_mode_get_a_colour_each_and_modes_share_one_when_compar
 
 def bench_config(**changes):
     cfg = TrainConfig.for_env("pusher", mode="huge", feedback="oracle", seed=0, max_env_steps=PAPER_BUDGET["pusher"],
-                              max_minutes=60, stop_on_success=True, **changes)
+                              max_paper_env_steps=PAPER_BUDGET["pusher"], max_minutes=60, stop_on_success=False,
+                              **changes)
     return json.loads(json.dumps(cfg.to_dict()))
 
 
@@ -48,7 +55,7 @@ def test_reuse_refuses_a_run_trained_under_another_configuration(tmp_path):
     benchmarks.write_text("# Benchmarks\n")
     run_dir = tmp_path / "pusher-s0"
     run_dir.mkdir()
-    record = {**summary(0, 0.02, 1.0, 15_000), "success_threshold": 0.03}
+    record = {**summary(0, 0.07, 1.0, 15_000), "success_threshold": 0.03}
     saved = bench_config(policy_batch=77)
     del saved["policy_average"]  # a field the run predates counts as its default
     (run_dir / "summary.json").write_text(json.dumps({**record, "config": saved}))
@@ -64,6 +71,21 @@ def test_reuse_refuses_a_run_trained_under_another_configuration(tmp_path):
                                          "explore/breadcrumb_distance\n7000,700,0.0,0.5,0.3\n15000,1500,1.0,0.02,0.01\n")
     run_robot_bench(envs=["pusher"], seeds=[0], max_minutes=60, jobs=1, out=tmp_path, kept=tmp_path / "kept",
                     benchmarks_file=benchmarks, console=console, reuse=True)
-    assert "| pusher | 0.11 (1,000,000) | 0.020 +- 0.000 (0.020) |" in benchmarks.read_text()
+    assert "| pusher | 0.11 (1,000,000) | 0.070 +- 0.000 (0.070) |" in benchmarks.read_text()
+    assert "Protocol: the paper's distance for each task" in benchmarks.read_text()
     assert (tmp_path / "kept" / "pusher" / "s0" / "summary.json").exists()  # the table's run is kept
     assert (tmp_path / "kept" / "pusher" / "s0" / "metrics.csv").exists()
+
+
+def test_kept_runs_of_an_older_protocol_leave_the_row_waiting(tmp_path):
+    from huge.bench.common import write_record
+    from huge.bench.robots import robots_table
+
+    folder = tmp_path / "kept" / "pusher"
+    (folder / "s0").mkdir(parents=True)
+    (folder / "s0" / "summary.json").write_text(json.dumps(summary(0, 0.02, 1.0, 15_000)))
+    write_record(folder, {"command": "huge bench robots --envs pusher --seeds 0", "date": "2026-12-16",
+                          "max_minutes": 60, "workers": 0, "jobs": 2, "machine": "m"})  # no protocol: stop on success
+    table = robots_table(tmp_path / "kept", page=tmp_path / "BENCHMARKS.md")
+    assert "| pusher | 0.11 (1,000,000) | no runs under this protocol yet |" in table
+    assert "predate this protocol; the row waits for a rerun" in table

@@ -65,7 +65,7 @@ def test_four_rooms_with_two_workers_on_two_nodes_solves_though_a_worker_is_kill
     # every env step counted is a step of a stored trajectory: the lost episode was run again, once
     buffer = torch.load(out / "checkpoint.pt", weights_only=False)["buffer"]
     assert buffer["added"] == buffer["size"] == summary["episodes"]
-    assert int(buffer["lengths"].sum()) == summary["env_steps"]
+    assert buffer["steps_taken"] == summary["env_steps"] >= int(buffer["lengths"].sum())
 
 
 def test_the_nav_bench_runs_its_seeds_as_ray_tasks(tmp_path, ray_cluster):
@@ -89,6 +89,18 @@ def test_workers_without_ray_say_what_to_install(tmp_path, monkeypatch):
     said = " ".join(result.output.split())
     assert result.exit_code == 2
     assert "pip install -e '.[distributed]'" in said and "--workers 0" in said
+    assert not (tmp_path / "r" / "summary.json").exists()
+
+
+def test_a_trainer_without_the_clusters_token_is_told_where_to_get_it(tmp_path, ray_cluster):
+    env = {k: v for k, v in os.environ.items() if k != "RAY_AUTH_TOKEN_PATH"}
+    env.update(HOME=str(tmp_path / "home"), OMP_NUM_THREADS="1")  # no ~/.ray/auth_token either
+    done = subprocess.run([sys.executable, "-m", "huge.cli", "train", "--env", "four_rooms", "--workers", "1",
+                           "--ray-address", ray_cluster, "--max-env-steps", "100", "--out", str(tmp_path / "r"),
+                           "--quiet"], capture_output=True, text=True, env=env, timeout=300)
+    said = " ".join((done.stdout + done.stderr).split())
+    assert done.returncode == 2, said
+    assert "could not join the Ray cluster" in said and "ray get-auth-token" in said
     assert not (tmp_path / "r" / "summary.json").exists()
 
 

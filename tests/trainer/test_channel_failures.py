@@ -140,9 +140,15 @@ def test_a_crowd_run_reports_failures_in_its_summary_and_silence_on_its_progress
     run = HuGE(cfg, tmp_path, broker=broker)
     seen: list[Progress] = []
 
+    slept: list[bool] = []
+
     def on_progress(p: Progress) -> None:
         seen.append(p)
-        time.sleep(0.02)  # nobody answers: make the run outlast the silence
+        # nobody answers: once the first request is out, outlast the silence (however fast the
+        # machine steps the env)
+        if run.feedback._heard_at is not None and not slept:
+            slept.append(True)
+            time.sleep(1.1)
 
     summary = run.train(on_progress=on_progress)
     problems = [p.feedback_problem for p in seen if p.feedback_problem]

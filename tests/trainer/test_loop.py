@@ -13,15 +13,39 @@ def weights(run):
                      + [p.detach().flatten() for p in run.goal_selector.net.parameters()])
 
 
-def test_counts_real_env_steps_and_writes_the_summary(tmp_path):
+def counting(env):
+    """The env, its class swapped for a subclass that counts its env.step calls (in ``env.steps``)."""
+    base = type(env)
+
+    def step(self, action):
+        self.steps += 1
+        return base.step(self, action)
+
+    env.__class__ = type(f"Counting{base.__name__}", (base,), {"step": step})
+    env.steps = 0
+    return env
+
+
+def test_counts_every_env_step_trimmed_ones_too_and_writes_the_summary(tmp_path, monkeypatch):
+    import trainer.loop
+
+    made = []
+    real_make_env = trainer.loop.make_env
+    monkeypatch.setattr(trainer.loop, "make_env", lambda *a, **k: made.append(counting(real_make_env(*a, **k)))
+                        or made[-1])
     run = HuGE(tiny_config(max_env_steps=500), tmp_path)
     summary = run.train()
     lengths = run.buffer.lengths[: run.buffer.size]
-    assert summary["env_steps"] == int(lengths.sum()) >= 500
-    assert summary["env_steps"] < summary["episodes"] * run.horizon  # episodes end early
+    # every call to env.step counts: exploration's (stuck steps trimmed from the stored trajectories
+    # included) in env_steps, evaluation's in eval_env_steps
+    assert summary["env_steps"] + summary["eval_env_steps"] == made[0].steps
+    assert summary["env_steps"] > int(lengths.sum())  # some episodes got stuck: their trimmed steps still count
+    assert summary["env_steps"] >= 500
+    assert summary["paper_env_steps"] == summary["episodes"] * run.horizon > summary["env_steps"]
+    assert summary["stopped_by"] == "max_env_steps"
     saved = json.loads((tmp_path / "summary.json").read_text())
     for key in ("success_rate", "final_distance", "env_steps", "env_steps_to_success", "labels_used",
-                "wall_seconds", "mode", "env", "seed"):
+                "wall_seconds", "mode", "env", "seed", "last_evaluations", "after_first_pass", "paper_env_steps"):
         assert key in saved
     assert saved["labels_used"] > 0
     assert saved["config"] == json.loads(json.dumps(run.cfg.to_dict()))  # what --reuse checks a run against
@@ -96,6 +120,37 @@ def test_a_wall_clock_budget_stops_the_run(tmp_path):
     summary = HuGE(tiny_config(max_env_steps=10_000_000, max_minutes=0.02), tmp_path).train()
     assert 0 < summary["env_steps"] < 10_000_000
     assert summary["max_minutes"] == 0.02 and (tmp_path / "summary.json").exists()
+
+
+def test_a_budget_in_the_references_steps_ends_the_run_after_as_many_episodes(tmp_path):
+    run = HuGE(tiny_config(max_env_steps=10_000_000, max_paper_env_steps=1_000), tmp_path)
+    summary = run.train()
+    assert summary["stopped_by"] == "max_paper_env_steps"
+    assert summary["episodes"] == -(-1_000 // run.horizon)  # rounds are single episodes here
+    assert summary["paper_env_steps"] == summary["episodes"] * run.horizon
+
+
+def test_the_protocol_figures_are_the_last_five_evaluations_and_the_passes_after_the_first():
+    from trainer.evaluate import protocol_figures
+
+    rates = [0.0, 0.5, 1.0, 0.0, 1.0, 1.0, 0.8, 1.0]
+    history = [{"time/env_steps": 100 * i, "eval/success_rate": r, "eval/reported_distance": 1.0 - r}
+               for i, r in enumerate(rates)]
+    got = protocol_figures(history, episodes_each=10, target=0.9)
+    assert got["last_evaluations"] == {"evaluations": 5, "episodes_each": 10,
+                                       "final_distance": pytest.approx(np.mean([1.0, 0.0, 0.0, 0.2, 0.0])),
+                                       "success_rate": pytest.approx(np.mean([0.0, 1.0, 1.0, 0.8, 1.0]))}
+    assert got["after_first_pass"] == {"first_pass_env_steps": 200, "later_evaluations": 5, "passed": 3,
+                                       "share": pytest.approx(0.6)}
+    never = protocol_figures(history[:2], episodes_each=10, target=0.9)["after_first_pass"]
+    assert never["first_pass_env_steps"] is None and never["share"] is None
+
+
+def test_the_pusher_reports_the_papers_distance_with_its_reach_floor(tmp_path):
+    summary = HuGE(tiny_config(env="pusher", max_env_steps=200, eval_every=1), tmp_path).train()
+    assert summary["reported_distance_offset"] == 0.05
+    assert summary["final_distance"] == pytest.approx(summary["shaped_final_distance"] + 0.05)
+    assert summary["last_evaluations"]["final_distance"] >= 0.05  # the paper's distance is never below its floor
 
 
 def test_policy_rate_decays_linearly_over_the_budget(tmp_path):

@@ -1,11 +1,16 @@
 """A real two-node Ray cluster on this machine for the tests: a head and a second node, each a
 `ray start --block` process with one CPU (so two rollout workers land one on each node), stopped by
-terminating the two processes (never `ray stop`, which would stop every Ray on the machine)."""
+terminating the two processes (never `ray stop`, which would stop every Ray on the machine).
+
+Ray's token authentication is on, as on a user's cluster: the cluster's token is a file of its own
+(``RAY_AUTH_TOKEN_PATH``), which the nodes, this process and every trainer it starts read; a
+machine's ``~/.ray/auth_token`` is never needed nor touched."""
 
 from __future__ import annotations
 
 import contextlib
 import os
+import secrets
 import signal
 import subprocess
 import sys
@@ -34,8 +39,14 @@ def _alive_nodes(address: str) -> int:
 
 @contextlib.contextmanager
 def two_node_cluster(logs: Path, cpus_per_node: int = 1) -> Iterator[str]:
-    """Yields the head's address (127.0.0.1:PORT) once both nodes are up."""
+    """Yields the head's address (127.0.0.1:PORT) once both nodes are up; meanwhile this process's
+    RAY_AUTH_TOKEN_PATH names the cluster's token."""
     logs.mkdir(parents=True, exist_ok=True)
+    token = logs / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    token.chmod(0o600)
+    saved = os.environ.get("RAY_AUTH_TOKEN_PATH")
+    os.environ["RAY_AUTH_TOKEN_PATH"] = str(token)
     port = free_port()
     address = f"127.0.0.1:{port}"
     procs = [_start(["--head", f"--port={port}", "--node-ip-address=127.0.0.1", f"--num-cpus={cpus_per_node}",
@@ -62,6 +73,10 @@ def two_node_cluster(logs: Path, cpus_per_node: int = 1) -> Iterator[str]:
             except subprocess.TimeoutExpired:
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(proc.pid, signal.SIGKILL)
+        if saved is None:
+            os.environ.pop("RAY_AUTH_TOKEN_PATH", None)
+        else:
+            os.environ["RAY_AUTH_TOKEN_PATH"] = saved
 
 
 def rollout_worker_pids() -> list[int]:
