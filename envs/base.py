@@ -40,6 +40,9 @@ class HuGEEnv(gym.Env, ABC):
       ``goal_distance`` where ours is shifted so that the goal sits at 0 (the pusher's reach floor).
       Evaluation reports ``goal_distance + reported_distance_offset`` beside the paper's figures.
       Optional for envs that do not derive from this class (read with a default of 0).
+    - ``solved_distance`` (float or None; default None): the mean final distance a solved run may
+      have, where the env's distance does not fall to 0 at the goal (the kitchen's, as the
+      reference defines it); None takes ``success_threshold``. Optional, as the offset.
 
     Methods: ``render_state``, ``achieved_goal``, ``goal_distance``, ``achieved_distance`` and
     ``is_success`` are required; ``goal_distances``, ``goal_state``, ``reached`` and
@@ -51,6 +54,7 @@ class HuGEEnv(gym.Env, ABC):
     stuck_threshold: float
     inert_state_dims: tuple[int, ...] = ()
     reported_distance_offset: float = 0.0
+    solved_distance: float | None = None
 
     @abstractmethod
     def render_state(self, state: np.ndarray, goal: np.ndarray | None = None) -> np.ndarray:

@@ -124,6 +124,9 @@ def kitchen_model() -> mujoco.MjModel:
 
 class KitchenEnv(HuGEEnv):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 12}
+    # the reference's distance stays above 0 once all three tasks are done (the hand is still some
+    # way from the last task's key position): success alone says solved
+    solved_distance = float("inf")
 
     def __init__(self, *, max_episode_steps: int = 200, image_size: int = 192, start_noise: float = 0.0,
                  render_mode: str | None = None):

@@ -102,6 +102,11 @@ def train(
                                          help="Oracle label noise sigma (world units).")] = TrainConfig.noise_std,
     mistake_prob: Annotated[float, typer.Option(min=0.0, max=1.0)] = TrainConfig.mistake_prob,
     skip_prob: Annotated[float, typer.Option(min=0.0, max=1.0, help="'I don't know' rate.")] = TrainConfig.skip_prob,
+    annotators: Annotated[int, typer.Option(min=0, help="Oracle feedback from N synthetic annotators, each with a "
+                                                        "profile of --crowd-mix (0: one synthetic human).")] =
+        TrainConfig.annotators,
+    crowd_mix: Annotated[str, typer.Option(help="The annotators' profiles: PROFILE:FRACTION,... of oracle, "
+                                                "adversarial, lazy, random.")] = TrainConfig.crowd_mix,
     config: Annotated[Path | None, typer.Option(help="YAML file of TrainConfig fields.")] = None,
     set_: Annotated[list[str] | None, typer.Option("--set", help="Override a TrainConfig field: KEY=VALUE.")] = None,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from its checkpoint.")] = False,
@@ -158,6 +163,7 @@ def train(
              "stop_on_success": ("stop_on_success", stop_on_success), "layout": ("layout", layout_text),
              "noise_std": ("noise", noise), "mistake_prob": ("mistake_prob", mistake_prob),
              "skip_prob": ("skip_prob", skip_prob), "experiment": ("experiment", experiment),
+             "annotators": ("annotators", annotators), "crowd_mix": ("crowd_mix", crowd_mix),
              "redis_url": ("redis_url", redis_url), "server_url": ("server_url", server_url),
              "label_timeout_s": ("label_timeout", label_timeout), "rollout_workers": ("workers", workers),
              "ray_address": ("ray_address", ray_address)}
@@ -230,6 +236,14 @@ def _train_with_progress(run, quiet: bool) -> dict:
         return run.train(on_progress=update)
 
 
+def _least_reliable(annotators: list[dict], shown: int = 3) -> str:
+    rated = sorted((a for a in annotators if a["estimated_reliability"] is not None),
+                   key=lambda a: a["estimated_reliability"])
+    cells = [f"{a['id']} {a['estimated_reliability']:.2f}" + (f" ({a['profile']})" if "profile" in a else "")
+             for a in rated[:shown]]
+    return f"{len(annotators)}: " + ", ".join(cells) + (", ..." if len(rated) > shown else "")
+
+
 def _print_summary(s: dict, out_dir: Path) -> None:
     table = Table(title="HuGE run", show_header=False)
     rows = [
@@ -240,6 +254,8 @@ def _print_summary(s: dict, out_dir: Path) -> None:
         ("env steps", f"{s['env_steps']:,}"),
         ("env steps to success", "never" if s["env_steps_to_success"] is None else f"{s['env_steps_to_success']:,}"),
         ("labels used", f"{s['labels_used']:,}  (skipped {s['labels_skipped']})"),
+        *([("annotators (estimated reliability, lowest first)", _least_reliable(s["annotators"]))]
+          if s.get("annotators") else []),
         ("wall-clock", f"{s['wall_seconds']:.1f} s"),
         ("time spent", ", ".join(f"{k} {v:.1f}s" for k, v in s["time_breakdown_seconds"].items())),
     ]
@@ -366,6 +382,8 @@ def up(
     host: Annotated[str, typer.Option(help="Address to bind (0.0.0.0 to label from a phone on your network).")] =
         "127.0.0.1",
     crowd: Annotated[int, typer.Option(min=0, max=200, help="Simulated annotators (0: people only).")] = 0,
+    crowd_mix: Annotated[str, typer.Option(help="Their profiles: PROFILE:FRACTION,... of oracle, adversarial, "
+                                                "lazy, random.")] = "oracle:1",
     noise: Annotated[float, typer.Option(min=0.0, help="Simulated annotators' noise sigma.")] = 0.3,
     skip_prob: Annotated[float, typer.Option(min=0.0, max=1.0)] = 0.1,
     max_env_steps: Annotated[int, typer.Option("--max-env-steps", "-n", min=1)] = 100_000,
@@ -379,11 +397,16 @@ def up(
     """The embedded demo in one process: server + trainer (SQLite, in-process broker), on FourRooms
     or --env."""
     from huge.embedded import start_embedded
+    from trainer.feedback import parse_crowd_mix
 
+    try:
+        mix = parse_crowd_mix(crowd_mix)
+    except ValueError as exc:
+        fail(str(exc))
     try:
         run = start_embedded(port=port, host=host, out=out, crowd=crowd, noise=noise, skip_prob=skip_prob,
                              max_env_steps=max_env_steps, seed=seed, label_timeout_s=label_timeout, console=console,
-                             env=env, env_kwargs=_env_kwargs(env_kwargs))
+                             env=env, env_kwargs=_env_kwargs(env_kwargs), crowd_mix=mix)
     except OSError as exc:
         fail(f"cannot start the server on {host}:{port} ({exc.strerror or exc}); pick another --port")
     except (TaskError, KeyError, LayoutError) as exc:
@@ -404,6 +427,8 @@ def crowd(
     url: Annotated[str, typer.Option(help="The server, e.g. http://127.0.0.1:8000 (loopback only).")],
     experiment: Annotated[str, typer.Option(help="Experiment to label.")],
     annotators: Annotated[int, typer.Option(min=1, max=500)] = 20,
+    crowd_mix: Annotated[str, typer.Option(help="Their profiles: PROFILE:FRACTION,... of oracle, adversarial, "
+                                                "lazy, random.")] = "oracle:1",
     env: Annotated[str, typer.Option("--env", "-e", help="Env whose shaped distance answers. " + ENV_HELP,
                                      callback=_env_name)] = "four_rooms",
     env_kwargs: EnvKwargs = None,
@@ -421,15 +446,21 @@ def crowd(
         fail("pass --admin-token (or set HUGE_ADMIN_TOKEN): the simulated annotators read query states through "
              "the admin query endpoint")
     from huge.crowd import run_crowd
+    from trainer.feedback import parse_crowd_mix
 
     try:
+        mix = parse_crowd_mix(crowd_mix)
         stats = run_crowd(url=url, experiment=experiment, env_name=env, env_kwargs=_env_kwargs(env_kwargs),
                           annotators=annotators, admin_token=admin_token, noise=noise, skip_prob=skip_prob,
-                          think_s=think_s, seconds=seconds, max_labels=max_labels)
-    except (TaskError, KeyError) as exc:
+                          think_s=think_s, seconds=seconds, max_labels=max_labels, mix=mix)
+    except (TaskError, KeyError, ValueError) as exc:
         fail(str(exc.args[0]) if exc.args else str(exc))
     console.print(f"{stats.labels} labels ({stats.skipped} 'I don't know'), {stats.empty_polls} empty polls, "
                   f"errors {stats.errors or 0}")
+    if len(mix) > 1 or "oracle" not in mix:
+        counts = {name: sum(p == name for p in stats.profiles.values()) for name in mix}
+        console.print("profiles: " + ", ".join(f"{name} {n}" for name, n in counts.items()) + "; by annotator id: "
+                      + ", ".join(f"{a[:8]} {p}" for a, p in sorted(stats.profiles.items())))
 
 
 DatabaseUrl = Annotated[str, typer.Option("--database-url", envvar="HUGE_DATABASE_URL",

@@ -16,7 +16,7 @@ import uvicorn
 
 from contract.broker import InProcessBroker
 from envs.task import signature
-from huge.crowd import run_crowd
+from huge.crowd import CrowdStats, run_crowd
 from server import db
 from server.app import create_app
 from server.settings import Settings
@@ -26,7 +26,7 @@ from trainer.loop import HuGE
 
 def start_embedded(*, port: int, host: str, out: Path, crowd: int, noise: float, skip_prob: float,
                    max_env_steps: int, seed: int, label_timeout_s: float, console, env: str = "four_rooms",
-                   env_kwargs: dict | None = None):
+                   env_kwargs: dict | None = None, crowd_mix: dict[str, float] | None = None):
     """Start the server (and the crowd); return the trainer, ready to ``train()``. The task is made
     (and checked: it must draw its states) before the server starts."""
     env_kwargs = dict(env_kwargs or {})
@@ -59,11 +59,15 @@ def start_embedded(*, port: int, host: str, out: Path, crowd: int, noise: float,
     console.print(f"[bold]admin dashboard:[/] {base}/admin   (admin token: {admin_token})")
 
     if crowd:
+        stats = CrowdStats()
+        run.annotator_profiles = stats.profiles  # filled as they start: summary.json ranks the estimates by them
         threading.Thread(target=run_crowd, name="crowd", daemon=True, kwargs=dict(
             url=base, experiment=experiment, env_name=env, env_kwargs=env_kwargs, annotators=crowd,
-            admin_token=admin_token,
-            noise=noise, skip_prob=skip_prob, think_s=0.5, seconds=24 * 3600, max_labels=10**9)).start()
-        console.print(f"{crowd} simulated annotators are labelling (noise {noise}, 'I don't know' {skip_prob:.0%})")
+            admin_token=admin_token, noise=noise, skip_prob=skip_prob, think_s=0.5, seconds=24 * 3600,
+            max_labels=10**9, mix=crowd_mix, stats=stats)).start()
+        mix = ", ".join(f"{name} {share:.0%}" for name, share in (crowd_mix or {"oracle": 1.0}).items())
+        console.print(f"{crowd} simulated annotators are labelling ({mix}; noise {noise}, "
+                      f"'I don't know' {skip_prob:.0%})")
     else:
         console.print("waiting for people to label: open the labelling page on a phone or a laptop")
     return run

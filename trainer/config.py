@@ -124,6 +124,13 @@ class TrainConfig:
     """Oracle: Gaussian noise on each distance (world units)."""
     mistake_prob: float = 0.0
     skip_prob: float = 0.0
+    annotators: int = 0
+    """Oracle feedback from this many synthetic annotators, each drawn once with a profile of
+    crowd_mix and its id on every label it gives (0: one synthetic human, labels without an id)."""
+    crowd_mix: str = "oracle:1"
+    """The synthetic annotators' profiles, PROFILE:FRACTION,... (oracle, adversarial, lazy, random)."""
+    reliability_model: bool = True
+    """Learn each annotator's reliability with the goal selector, wherever labels carry annotator ids."""
 
     # ---- evaluation, logging, checkpoints ---------------------------------------------------------
     eval_every: int = 10

@@ -60,6 +60,19 @@ class FeedbackSource(ABC):
         return None
 
 
+def oracle_choice(env: HuGEEnvLike, query: Query, rng: np.random.Generator, *, noise_std: float = 0.0,
+                  mistake_prob: float = 0.0, skip_prob: float = 0.0) -> Choice:
+    """The synthetic human's answer: d_i = shaped_distance(s_i, g) + N(0, noise_std), the smaller d;
+    flipped with ``mistake_prob``, "I don't know" with ``skip_prob``."""
+    d = env.goal_distances(np.stack([query.left_state, query.right_state]), query.goal)
+    d = d + rng.normal(0.0, noise_std, size=2) if noise_std > 0 else d
+    right = bool(d[1] < d[0])
+    if rng.random() < mistake_prob:
+        right = not right
+    choice = Choice.RIGHT if right else Choice.LEFT
+    return Choice.UNKNOWN if rng.random() < skip_prob else choice
+
+
 class OracleFeedback(FeedbackSource):
     """A synthetic human: d_i = shaped_distance(s_i, g) + N(0, noise_std); answers the smaller d.
 
@@ -75,17 +88,138 @@ class OracleFeedback(FeedbackSource):
         self.rng = np.random.default_rng(seed)
 
     def request(self, queries: list[Query]) -> list[Label]:
+        return [Label(q.query_id, q.left_state, q.right_state, q.goal,
+                      oracle_choice(self.env, q, self.rng, noise_std=self.noise_std, mistake_prob=self.mistake_prob,
+                                    skip_prob=self.skip_prob))
+                for q in queries]
+
+    def state_dict(self) -> dict:
+        return {"rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.rng.bit_generator.state = state["rng"]
+
+
+PROFILES = ("oracle", "adversarial", "lazy", "random")
+"""Synthetic annotators: ``oracle`` answers as the synthetic human (with its noise, mistakes and
+skips), ``adversarial`` the other side, ``lazy`` always the same side (drawn once), ``random`` a coin."""
+TRUE_RELIABILITY = {"adversarial": 0.0, "lazy": 0.5, "random": 0.5}
+"""How often each profile's answer is the noiseless oracle's, roughly (an oracle's: 1 - its mistakes
+and noise); what an annotator's estimated reliability is ranked against."""
+
+
+def annotator_table(selector, feedback: FeedbackSource | None, profiles: dict[str, str] | None = None) -> dict:
+    """summary.json's ``annotators`` (each one's id, labels and estimated reliability, and its
+    profile where it is synthetic, or ``profiles`` gives it: simulated annotators over HTTP) and,
+    for those, ``reliability_ranking``: the
+    Spearman correlation of the estimates with the profiles' true reliabilities, and the share of
+    the non-oracle annotators found among as many lowest estimates. Empty when no label carried an
+    annotator."""
+    if not selector.label_counts:
+        return {}
+    estimates = selector.reliabilities()
+    profiles = feedback.profiles if isinstance(feedback, SyntheticCrowdFeedback) else dict(profiles or {})
+    rows = [{"id": a, "labels": n, "estimated_reliability": round(estimates[a], 4) if a in estimates else None,
+             **({"profile": profiles[a]} if a in profiles else {})}
+            for a, n in sorted(selector.label_counts.items())]
+    out: dict = {"annotators": rows}
+    if profiles:
+        known = [r for r in rows if r["estimated_reliability"] is not None]
+        truth = [TRUE_RELIABILITY.get(r["profile"], 1.0) for r in known]
+        careless = sum(t < 1.0 for t in truth)
+        lowest = sorted(range(len(known)), key=lambda i: known[i]["estimated_reliability"])[:careless]
+        out["reliability_ranking"] = {
+            "spearman": spearman([r["estimated_reliability"] for r in known], truth), "annotators": len(known),
+            # of the annotators whose profile is not oracle, the share among the lowest estimates
+            "careless_at_bottom": round(sum(truth[i] < 1.0 for i in lowest) / careless, 4) if careless else None}
+    return out
+
+
+def spearman(a: list[float], b: list[float]) -> float | None:
+    """Spearman's rank correlation (ties share their mean rank); None when either side is constant."""
+    if len(a) < 2:
+        return None
+
+    def ranks(x):
+        x = np.asarray(x, np.float64)
+        order = np.argsort(x, kind="stable")
+        r = np.empty(len(x))
+        r[order] = np.arange(len(x))
+        for value in np.unique(x):  # ties: the mean of their ranks
+            r[x == value] = r[x == value].mean()
+        return r
+
+    ra, rb = ranks(a), ranks(b)
+    if ra.std() == 0 or rb.std() == 0:
+        return None
+    return round(float(np.corrcoef(ra, rb)[0, 1]), 4)
+
+
+def parse_crowd_mix(text: str) -> dict[str, float]:
+    """"oracle:0.7,adversarial:0.3" -> {"oracle": 0.7, "adversarial": 0.3}; the fractions must sum to 1."""
+    mix: dict[str, float] = {}
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        name, sep, value = part.partition(":")
+        name = name.strip()
+        if not sep or name not in PROFILES:
+            raise ValueError(f"--crowd-mix expects PROFILE:FRACTION,... with profiles {', '.join(PROFILES)}; "
+                             f"got {part!r}")
+        try:
+            fraction = float(value)
+        except ValueError:
+            raise ValueError(f"--crowd-mix: the fraction of {name!r} must be a number, got {value!r}") from None
+        if not 0.0 <= fraction <= 1.0:
+            raise ValueError(f"--crowd-mix: the fraction of {name!r} must be in [0, 1], got {fraction:g}")
+        mix[name] = mix.get(name, 0.0) + fraction
+    if not mix or abs(sum(mix.values()) - 1.0) > 1e-6:
+        raise ValueError(f"--crowd-mix fractions must sum to 1, got {sum(mix.values()):g} in {text!r}")
+    return mix
+
+
+def assign_profiles(count: int, mix: dict[str, float], rng: np.random.Generator) -> list[str]:
+    """``count`` profiles in the mix's proportions (largest remainders), in a random order."""
+    exact = {name: fraction * count for name, fraction in mix.items()}
+    counts = {name: int(np.floor(v)) for name, v in exact.items()}
+    for name in sorted(exact, key=lambda n: exact[n] - counts[n], reverse=True)[: count - sum(counts.values())]:
+        counts[name] += 1
+    profiles = [name for name in PROFILES for _ in range(counts.get(name, 0))]
+    return [profiles[i] for i in rng.permutation(len(profiles))]
+
+
+class SyntheticCrowdFeedback(FeedbackSource):
+    """``annotators`` synthetic annotators, each drawn once with a profile of ``mix`` (PROFILES);
+    each query is answered by one of them at random, and its label carries that annotator's id,
+    as a crowd's labels carry the real one."""
+
+    def __init__(self, env: HuGEEnvLike, *, annotators: int, mix: dict[str, float], noise_std: float = 0.0,
+                 mistake_prob: float = 0.0, skip_prob: float = 0.0, seed: int = 0):
+        if annotators < 1:
+            raise ValueError(f"--annotators must be at least 1, got {annotators}")
+        self.env = env
+        self.noise_std, self.mistake_prob, self.skip_prob = noise_std, mistake_prob, skip_prob
+        self.rng = np.random.default_rng(seed)
+        self.profiles = {f"synthetic-{i:03d}": profile
+                         for i, profile in enumerate(assign_profiles(annotators, mix, self.rng))}
+        self.lazy_side = {a: Choice.LEFT if self.rng.random() < 0.5 else Choice.RIGHT for a in self.profiles}
+        self.ids = list(self.profiles)
+
+    def answer(self, annotator: str, query: Query) -> Choice:
+        profile = self.profiles[annotator]
+        if profile == "lazy":
+            return self.lazy_side[annotator]
+        if profile == "random":
+            return Choice.RIGHT if self.rng.random() < 0.5 else Choice.LEFT
+        choice = oracle_choice(self.env, query, self.rng, noise_std=self.noise_std, mistake_prob=self.mistake_prob,
+                               skip_prob=self.skip_prob)
+        if profile == "adversarial" and choice != Choice.UNKNOWN:
+            return Choice.LEFT if choice == Choice.RIGHT else Choice.RIGHT
+        return choice
+
+    def request(self, queries: list[Query]) -> list[Label]:
         labels = []
         for q in queries:
-            d = self.env.goal_distances(np.stack([q.left_state, q.right_state]), q.goal)
-            d = d + self.rng.normal(0.0, self.noise_std, size=2) if self.noise_std > 0 else d
-            right = bool(d[1] < d[0])
-            if self.rng.random() < self.mistake_prob:
-                right = not right
-            choice = Choice.RIGHT if right else Choice.LEFT
-            if self.rng.random() < self.skip_prob:
-                choice = Choice.UNKNOWN
-            labels.append(Label(q.query_id, q.left_state, q.right_state, q.goal, choice))
+            annotator = self.ids[int(self.rng.integers(len(self.ids)))]
+            labels.append(Label(q.query_id, q.left_state, q.right_state, q.goal, self.answer(annotator, q), annotator))
         return labels
 
     def state_dict(self) -> dict:
@@ -379,7 +513,7 @@ class CrowdFeedback(FeedbackSource):
             self._latency(row["created_at"])
             labels.append(Label(row["query_id"], np.asarray(row["left_state"], np.float32),
                                 np.asarray(row["right_state"], np.float32), np.asarray(row["goal"], np.float32),
-                                Choice(row["choice"])))
+                                Choice(row["choice"]), row.get("annotator_id")))
         return labels
 
     def _ingest(self, events, waiting: set[str], labels: list[Label]) -> None:
@@ -397,7 +531,8 @@ class CrowdFeedback(FeedbackSource):
             self.seen.add(wire.label_id)
             self._heard()
             self._latency(wire.created_at)
-            labels.append(Label(query.query_id, query.left_state, query.right_state, query.goal, wire.choice))
+            labels.append(Label(query.query_id, query.left_state, query.right_state, query.goal, wire.choice,
+                                wire.annotator_id))
 
     def _forget_beyond(self, kept: int) -> None:
         """The oldest unanswered queries are forgotten here once more than ``kept`` wait."""

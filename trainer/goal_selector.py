@@ -1,4 +1,15 @@
-"""The goal selector f(s, g): a learned "distance to goal", fitted to comparisons (Bradley-Terry)."""
+"""The goal selector f(s, g): a learned "distance to goal", fitted to comparisons (Bradley-Terry),
+with each annotator's reliability learned beside it from the labels alone.
+
+The reliability model: annotator a answers as Bradley-Terry says with probability 1 - e_a and the
+other way with probability e_a (a flip probability, as in Dawid-Skene's one-coin model), so
+
+    P(answer) = (1 - e_a) * BT(answer) + e_a * (1 - BT(answer)),
+
+and e_a is fitted jointly with f by gradient on the same batches. A careful annotator ends near
+e = 0, one who answers backwards near 1, and one whose answers carry nothing (a coin, or always the
+same side) near 1/2, where its labels pull f neither way. Labels without an annotator (one oracle,
+a labels file) use plain Bradley-Terry."""
 
 from __future__ import annotations
 
@@ -11,13 +22,21 @@ from trainer.networks import MLP, adam
 from trainer.types import Label
 
 
-def bradley_terry_loss(f_left: torch.Tensor, f_right: torch.Tensor, right_closer: torch.Tensor) -> torch.Tensor:
+def bradley_terry_loss(f_left: torch.Tensor, f_right: torch.Tensor, right_closer: torch.Tensor,
+                       flip: torch.Tensor | None = None) -> torch.Tensor:
     """-log P(answer), with P(left closer) = exp(-f_left) / (exp(-f_left) + exp(-f_right)).
 
     f_* are distances (B,), lower = closer; right_closer is (B,) long, 1 when "right" was chosen.
+    ``flip`` (B,): each answer's annotator's flip probability (the reliability model), or None.
     """
     logits = torch.stack([-f_left, -f_right], dim=1)  # (B, 2)
-    return nn.functional.cross_entropy(logits, right_closer)
+    if flip is None:
+        return nn.functional.cross_entropy(logits, right_closer)
+    p = torch.softmax(logits, dim=1).gather(1, right_closer[:, None])[:, 0]  # BT's P(the answer given)
+    return -torch.log((1 - flip) * p + flip * (1 - p) + 1e-7).mean()
+
+
+FLIP_START = 0.1  # every annotator starts out mostly right: it breaks the model's symmetry (all flipped)
 
 
 class GoalSelector:
@@ -27,7 +46,8 @@ class GoalSelector:
 
     def __init__(self, state_low, state_high, goal_low, goal_high, *, hidden=(128, 128), fourier=True,
                  fourier_scale=1.0, lr=1e-3, grad_clip=5.0, batch_size=64, steps_per_update=100,
-                 holdout_fraction=0.2, device: torch.device):
+                 holdout_fraction=0.2, reliability: bool = True, reliability_lr: float = 0.05,
+                 device: torch.device):
         low = np.concatenate([state_low, goal_low])
         high = np.concatenate([state_high, goal_high])
         self.net = MLP(low, high, 1, tuple(hidden), fourier, fourier_scale).to(device)
@@ -37,8 +57,14 @@ class GoalSelector:
         self.steps_per_update = steps_per_update
         self.holdout_fraction = holdout_fraction
         self.device = device
-        # labelled pairs: (left, right, goal, right_closer, held_out)
-        self.pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray, int, bool]] = []
+        # labelled pairs: (left, right, goal, right_closer, held_out, annotator index or -1)
+        self.pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray, int, bool, int]] = []
+        self.reliability = reliability
+        self.reliability_lr = reliability_lr
+        self.annotators: dict[str, int] = {}  # annotator id -> index into the flip logits
+        self.label_counts: dict[str, int] = {}  # every label each annotator gave, "I don't know" included
+        self.flip_logits = torch.zeros(0, device=device)
+        self.flip_optimizer: torch.optim.Optimizer | None = None
         self.skipped = 0
         # the pairs as tensors, grown as pairs arrive: {held_out: (pairs seen, tensors or None)}
         self._cached: dict[bool, tuple[int, tuple[torch.Tensor, ...] | None]] = {False: (0, None), True: (0, None)}
@@ -50,12 +76,30 @@ class GoalSelector:
 
     def add(self, labels: list[Label], rng: np.random.Generator) -> None:
         for label in labels:
+            if label.annotator is not None:
+                self.label_counts[label.annotator] = self.label_counts.get(label.annotator, 0) + 1
             if label.choice == Choice.UNKNOWN:
                 self.skipped += 1
                 continue
             held_out = bool(rng.random() < self.holdout_fraction)
             self.pairs.append((label.left_state, label.right_state, label.goal,
-                               int(label.choice == Choice.RIGHT), held_out))
+                               int(label.choice == Choice.RIGHT), held_out, self._annotator_index(label.annotator)))
+
+    def _annotator_index(self, annotator: str | None) -> int:
+        if annotator is None:
+            return -1
+        if annotator not in self.annotators:
+            self.annotators[annotator] = len(self.annotators)
+            start = torch.full((1,), float(np.log(FLIP_START / (1 - FLIP_START))), device=self.device)
+            self.flip_logits = torch.cat([self.flip_logits.detach(), start]).requires_grad_(True)
+            # a fresh optimizer for the grown vector (its moments restart; the logits keep their values)
+            self.flip_optimizer = torch.optim.Adam([self.flip_logits], lr=self.reliability_lr)
+        return self.annotators[annotator]
+
+    def reliabilities(self) -> dict[str, float]:
+        """Each annotator's estimated reliability, 1 - its flip probability (FLIP_START's until fitted)."""
+        flips = torch.sigmoid(self.flip_logits.detach()).cpu().numpy()
+        return {a: float(1.0 - flips[i]) for a, i in self.annotators.items()}
 
     def distances(self, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """f(s, g) for states (N, state_dim) and one goal: (N,). Lower means closer."""
@@ -72,9 +116,10 @@ class GoalSelector:
         if seen < len(self.pairs):
             rows = [p for p in self.pairs[seen:] if p[4] == held_out]
             if rows:
-                left, right, goal, y, _ = zip(*rows, strict=True)
+                left, right, goal, y, _, who = zip(*rows, strict=True)
                 as_t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=self.device)  # noqa: E731
-                new = (as_t(left), as_t(right), as_t(goal), torch.as_tensor(y, device=self.device))
+                new = (as_t(left), as_t(right), as_t(goal), torch.as_tensor(y, device=self.device),
+                       torch.as_tensor(who, dtype=torch.long, device=self.device))
                 tensors = new if tensors is None else tuple(torch.cat([a, b]) for a, b in zip(tensors, new, strict=True))
             self._cached[held_out] = (len(self.pairs), tensors)
         return tensors
@@ -92,32 +137,51 @@ class GoalSelector:
         train = self._tensors(held_out=False)
         if train is None:
             return {}
-        left, right, goal, y = train
+        left, right, goal, y, who = train
+        modelled = self.reliability and self.flip_optimizer is not None
         losses = []
         for _ in range(self.steps_per_update):
             idx = torch.as_tensor(rng.integers(0, len(y), size=min(self.batch_size, len(y))), device=self.device)
-            loss = bradley_terry_loss(*self._f_pair(left[idx], right[idx], goal[idx]), y[idx])
+            flip = None
+            if modelled:
+                # labels without an annotator count as always right (flip 0)
+                flip = torch.where(who[idx] >= 0, torch.sigmoid(self.flip_logits[who[idx].clamp(min=0)]), 0.0)
+                self.flip_optimizer.zero_grad(set_to_none=True)
+            loss = bradley_terry_loss(*self._f_pair(left[idx], right[idx], goal[idx]), y[idx], flip)
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             nn.utils.clip_grad_norm_(self.net.parameters(), self.grad_clip)
             self.optimizer.step()
+            if modelled:
+                self.flip_optimizer.step()
             losses.append(float(loss.detach()))
         metrics = {"loss": float(np.mean(losses))}
         held = self._tensors(held_out=True)
         if held is not None:
             with torch.inference_mode():  # on the newest held-out pairs: the cost stays flat as labels grow
-                h_left, h_right, h_goal, h_y = (t[-self.ACCURACY_PAIRS:] for t in held)
+                h_left, h_right, h_goal, h_y, _ = (t[-self.ACCURACY_PAIRS:] for t in held)
                 f_left, f_right = self._f_pair(h_left, h_right, h_goal)
                 metrics["accuracy"] = float(((f_right < f_left).long() == h_y).float().mean())
         return metrics
 
     def state_dict(self) -> dict:
         return {"net": self.net.state_dict(), "optimizer": self.optimizer.state_dict(),
-                "pairs": list(self.pairs), "skipped": self.skipped}
+                "pairs": list(self.pairs), "skipped": self.skipped, "annotators": dict(self.annotators),
+                "label_counts": dict(self.label_counts), "flip_logits": self.flip_logits.detach().cpu(),
+                "flip_optimizer": self.flip_optimizer.state_dict() if self.flip_optimizer else None}
 
     def load_state_dict(self, state: dict) -> None:
         self.net.load_state_dict(state["net"])
         self.optimizer.load_state_dict(state["optimizer"])
-        self.pairs = list(state["pairs"])
+        self.pairs = [p if len(p) == 6 else (*p, -1) for p in state["pairs"]]  # older checkpoints: no annotators
         self.skipped = state["skipped"]
+        self.annotators = dict(state.get("annotators", {}))
+        self.label_counts = dict(state.get("label_counts", {}))
+        self.flip_logits = torch.as_tensor(state.get("flip_logits", torch.zeros(0)), device=self.device).clone()
+        self.flip_optimizer = None
+        if len(self.annotators):
+            self.flip_logits.requires_grad_(True)
+            self.flip_optimizer = torch.optim.Adam([self.flip_logits], lr=self.reliability_lr)
+            if state.get("flip_optimizer"):
+                self.flip_optimizer.load_state_dict(state["flip_optimizer"])
         self._cached = {False: (0, None), True: (0, None)}

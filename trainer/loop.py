@@ -27,7 +27,15 @@ from trainer.breadcrumbs import BreadcrumbSampler, Mode
 from trainer.buffer import ReplayBuffer
 from trainer.config import TrainConfig
 from trainer.evaluate import EvalResult, protocol_figures
-from trainer.feedback import FeedbackSource, OracleFeedback, ReplayFeedback, make_crowd_feedback
+from trainer.feedback import (
+    FeedbackSource,
+    OracleFeedback,
+    ReplayFeedback,
+    SyntheticCrowdFeedback,
+    annotator_table,
+    make_crowd_feedback,
+    parse_crowd_mix,
+)
 from trainer.goal_selector import GoalSelector
 from trainer.metrics import MetricsLogger
 from trainer.plots import MapPlot, RunPlots, write_run_plots
@@ -107,7 +115,7 @@ class HuGE:
             s_low, s_high, g_low, g_high, hidden=cfg.selector_hidden, fourier=cfg.selector_fourier,
             fourier_scale=cfg.selector_fourier_scale, lr=cfg.selector_lr, grad_clip=cfg.grad_clip,
             batch_size=cfg.selector_batch, steps_per_update=cfg.selector_steps,
-            holdout_fraction=cfg.holdout_fraction, device=self.device)
+            holdout_fraction=cfg.holdout_fraction, reliability=cfg.reliability_model, device=self.device)
         self.sampler = BreadcrumbSampler(cfg.mode, temperature=cfg.temperature,
                                          true_goal_prob=cfg.true_goal_prob, achieved_goal=env.achieved_goal)
         self.explorer = build_explorer(env, cfg)
@@ -121,12 +129,22 @@ class HuGE:
         self.goal: np.ndarray | None = None  # the task's goal of the newest episode (queries, heat map)
         self.last_eval: EvalResult | None = None
         self.stopped_by: str | None = None  # what ended the run: a budget's name, or "success"
+        # the true profiles of simulated annotators answering over HTTP, where known (huge up --crowd)
+        self.annotator_profiles: dict[str, str] | None = None
         self._recent: dict[str, list[float]] = {"policy_loss": [], "reached": [], "stuck": [], "crumb_dist": []}
         self._selector_metrics: dict[str, float] = {}
         self.metrics = MetricsLogger(self.out_dir)
 
     def _make_feedback(self) -> FeedbackSource:
         cfg, env = self.cfg, self.env
+        if cfg.feedback == "oracle" and cfg.annotators:
+            try:
+                mix = parse_crowd_mix(cfg.crowd_mix)
+                return SyntheticCrowdFeedback(env, annotators=cfg.annotators, mix=mix, noise_std=cfg.noise_std,
+                                              mistake_prob=cfg.mistake_prob, skip_prob=cfg.skip_prob,
+                                              seed=cfg.seed + 7919)
+            except ValueError as exc:
+                raise ConfigError(str(exc)) from None
         if cfg.feedback == "oracle":
             return OracleFeedback(env, noise_std=cfg.noise_std, mistake_prob=cfg.mistake_prob,
                                   skip_prob=cfg.skip_prob, seed=cfg.seed + 7919)
@@ -312,9 +330,11 @@ class HuGE:
             values.clear()
 
     def _solved(self, result: EvalResult) -> bool:
-        """The issue's bar: success rate >= target and mean final distance within the success threshold."""
+        """The issue's bar: success rate >= target and mean final distance within the success threshold
+        (or the env's ``solved_distance``, where its distance does not fall to 0 at the goal)."""
+        limit = getattr(self.env, "solved_distance", None)
         return (result.success_rate >= self.cfg.success_rate_target
-                and result.final_distance <= self.env.success_threshold)
+                and result.final_distance <= (self.env.success_threshold if limit is None else limit))
 
     def _stop_reason(self, started: float, *, confirm: bool = True) -> str | None:
         """Which budget is spent (or "success", with stop_on_success), or None to go on. ``confirm``
@@ -394,6 +414,7 @@ class HuGE:
             "labels_received": self.goal_selector.num_labels,
             "labels_skipped": self.goal_selector.skipped, "labels_requested": c.labels_requested,
             **(self.feedback.summary() if self.feedback else {}),
+            **annotator_table(self.goal_selector, self.feedback, self.annotator_profiles),
             "wall_seconds": round(c.wall_seconds, 2),
             "time_breakdown_seconds": {k: round(v, 2) for k, v in sorted(c.timings.items())},
             "success_threshold": self.env.success_threshold, "max_env_steps": cfg.max_env_steps,

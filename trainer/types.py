@@ -62,3 +62,5 @@ class Label:
     right_state: np.ndarray
     goal: np.ndarray
     choice: Choice
+    annotator: str | None = None
+    """Who answered: a crowd annotator's id, a synthetic annotator's, or None (one oracle, a file)."""

@@ -1,0 +1,137 @@
+"""A crowd of synthetic annotators with profiles, and the reliability model that learns who to
+believe from the labels alone: profiles answer as they say, the estimates rank the adversarial and
+lazy annotators at the bottom, and a selector with the model beats one without it against a crowd
+with 30% adversarial annotators."""
+
+import numpy as np
+import pytest
+import torch
+
+from contract.wire import Choice
+from envs import make_env
+from tests.utils.factories import tiny_config
+from trainer.feedback import (
+    SyntheticCrowdFeedback,
+    annotator_table,
+    assign_profiles,
+    parse_crowd_mix,
+    spearman,
+)
+from trainer.goal_selector import GoalSelector
+from trainer.loop import HuGE
+from trainer.types import Query
+
+
+def test_a_crowd_mix_is_parsed_and_assigned_in_its_proportions():
+    assert parse_crowd_mix("oracle:0.6, lazy:0.2,random:0.2") == {"oracle": 0.6, "lazy": 0.2, "random": 0.2}
+    for bad, said in (("oracle:0.5", "sum to 1"), ("oracle:1.5", r"in \[0, 1\]"), ("sleepy:1", "profiles oracle"),
+                      ("oracle", "PROFILE:FRACTION"), ("oracle:x", "must be a number")):
+        with pytest.raises(ValueError, match=said):
+            parse_crowd_mix(bad)
+    profiles = assign_profiles(20, {"oracle": 0.7, "adversarial": 0.3}, np.random.default_rng(0))
+    assert sorted(profiles).count("adversarial") == 6 and len(profiles) == 20
+    assert sorted(assign_profiles(3, {"oracle": 0.5, "random": 0.5}, np.random.default_rng(0))).count("oracle") in (1, 2)
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = make_env("four_rooms")
+    yield e
+    e.close()
+
+
+def random_queries(env, count: int, seed: int) -> list[Query]:
+    """Pairs of states from random walks, against the task's goal."""
+    rng = np.random.default_rng(seed)
+    states = []
+    obs, _ = env.reset(seed=seed)
+    goal = obs["desired_goal"]
+    while len(states) < 2 * count:
+        obs, *_ = env.step(int(rng.integers(env.action_space.n)))
+        states.append(obs["observation"])
+        if len(states) % 60 == 0:
+            obs, _ = env.reset(seed=int(rng.integers(1 << 30)))
+    order = rng.permutation(len(states))
+    return [Query(f"q{i}", states[order[2 * i]], states[order[2 * i + 1]], goal) for i in range(count)]
+
+
+def test_each_profile_answers_as_it_says(env):
+    crowd = SyntheticCrowdFeedback(env, annotators=4, mix={"oracle": 0.25, "adversarial": 0.25, "lazy": 0.25,
+                                                           "random": 0.25}, seed=1)
+    by_profile = {p: a for a, p in crowd.profiles.items()}
+    queries = [q for q in random_queries(env, 300, seed=2)
+               if env.goal_distance(q.left_state, q.goal) != env.goal_distance(q.right_state, q.goal)]
+    truth = [Choice.RIGHT if env.goal_distance(q.right_state, q.goal) < env.goal_distance(q.left_state, q.goal)
+             else Choice.LEFT for q in queries]
+    agree = {p: np.mean([crowd.answer(a, q) == t for q, t in zip(queries, truth, strict=True)])
+             for p, a in by_profile.items()}
+    assert agree["oracle"] == 1.0 and agree["adversarial"] == 0.0
+    assert len({crowd.answer(by_profile["lazy"], q) for q in queries}) == 1
+    assert 0.4 < agree["random"] < 0.6
+    labels = crowd.request(queries[:50])
+    assert {label.annotator for label in labels} <= set(crowd.profiles) and len({lb.annotator for lb in labels}) > 1
+
+
+def fitted_selector(env, labels, *, reliability: bool) -> GoalSelector:
+    torch.manual_seed(0)
+    space = env.observation_space
+    selector = GoalSelector(space["observation"].low, space["observation"].high, space["desired_goal"].low,
+                            space["desired_goal"].high, hidden=(64, 64), steps_per_update=50,
+                            holdout_fraction=0.0, reliability=reliability, device=torch.device("cpu"))
+    rng = np.random.default_rng(0)
+    selector.add(labels, rng)
+    for _ in range(30):
+        selector.update(rng)
+    return selector
+
+
+def agreement_with_the_truth(env, selector, queries) -> float:
+    right = [selector.distances(np.stack([q.left_state, q.right_state]), q.goal) for q in queries]
+    truth = [env.goal_distance(q.right_state, q.goal) < env.goal_distance(q.left_state, q.goal) for q in queries]
+    return float(np.mean([(d[1] < d[0]) == t for d, t in zip(right, truth, strict=True)]))
+
+
+def test_the_reliability_model_ranks_the_adversaries_last_and_learns_the_task_through_them(env):
+    crowd = SyntheticCrowdFeedback(env, annotators=10, mix={"oracle": 0.7, "adversarial": 0.3}, seed=3)
+    labels = crowd.request(random_queries(env, 1500, seed=4))
+    test = random_queries(env, 400, seed=5)
+    modelled = fitted_selector(env, labels, reliability=True)
+    plain = fitted_selector(env, labels, reliability=False)
+    estimates = modelled.reliabilities()
+    adversaries = [a for a, p in crowd.profiles.items() if p == "adversarial"]
+    honest = [a for a, p in crowd.profiles.items() if p == "oracle"]
+    assert max(estimates[a] for a in adversaries) < 0.5 < min(estimates[a] for a in honest)
+    table = annotator_table(modelled, crowd)
+    assert table["reliability_ranking"]["spearman"] > 0.7 and len(table["annotators"]) == 10
+    assert table["reliability_ranking"]["careless_at_bottom"] == 1.0
+    assert {row["profile"] for row in table["annotators"]} == {"oracle", "adversarial"}
+    # the model's selector orders unseen pairs as the true distance does more often than the plain one's
+    assert agreement_with_the_truth(env, modelled, test) > agreement_with_the_truth(env, plain, test)
+
+
+def test_lazy_and_random_annotators_are_estimated_near_a_coin(env):
+    crowd = SyntheticCrowdFeedback(env, annotators=10, mix={"oracle": 0.6, "lazy": 0.2, "random": 0.2}, seed=6)
+    selector = fitted_selector(env, crowd.request(random_queries(env, 1500, seed=7)), reliability=True)
+    estimates = selector.reliabilities()
+    careless = [estimates[a] for a, p in crowd.profiles.items() if p != "oracle"]
+    honest = [estimates[a] for a, p in crowd.profiles.items() if p == "oracle"]
+    assert max(careless) < min(honest)
+    assert all(0.3 < e < 0.75 for e in careless)
+
+
+def test_spearman_of_ties_and_constants():
+    assert spearman([0.1, 0.9, 0.8], [0.0, 1.0, 1.0]) == pytest.approx(0.866, abs=1e-3)
+    assert spearman([0.2, 0.2], [0.0, 1.0]) is None
+
+
+def test_a_run_with_synthetic_annotators_reports_each_one(tmp_path):
+    run = HuGE(tiny_config(annotators=6, crowd_mix="oracle:0.5,adversarial:0.5", max_env_steps=800), tmp_path)
+    summary = run.train()
+    rows = summary["annotators"]
+    assert {r["profile"] for r in rows} == {"oracle", "adversarial"} and len(rows) <= 6
+    assert sum(r["labels"] for r in rows) == summary["labels_used"]
+    assert all(0.0 <= r["estimated_reliability"] <= 1.0 for r in rows)
+    assert "spearman" in summary["reliability_ranking"]
+    resumed = HuGE(tiny_config(annotators=6, crowd_mix="oracle:0.5,adversarial:0.5", max_env_steps=800), tmp_path)
+    resumed.load_checkpoint()
+    assert resumed.goal_selector.reliabilities() == run.goal_selector.reliabilities()
