@@ -72,6 +72,15 @@ class Broker(ABC):
         """Every announced experiment: name -> env."""
 
     @abstractmethod
+    def publish_reliability(self, experiment: str, estimates: Mapping[str, float]) -> None:
+        """The trainer's newest estimate of each annotator's reliability in an experiment (the goal
+        selector's reliability model), for the admin dashboard and the export."""
+
+    @abstractmethod
+    def reliability(self, experiment: str) -> dict[str, float]:
+        """The estimates last published for an experiment: annotator id -> reliability in [0, 1]."""
+
+    @abstractmethod
     def publish_query(self, query: QueryCreate, images: Mapping[str, bytes]) -> None:
         """Store the query's PNGs (keys goal, left, right) and put the query in its experiment's pool."""
 
@@ -360,6 +369,15 @@ class RedisBroker(Broker):
         raw = self.redis.hgetall(keys.experiments_hash(self.prefix))
         return {k.decode(): (v.decode() or None) for k, v in raw.items()}
 
+    def publish_reliability(self, experiment: str, estimates: Mapping[str, float]) -> None:
+        if estimates:
+            self.redis.hset(keys.reliability_hash(self.prefix, experiment),
+                            mapping={a: repr(float(e)) for a, e in estimates.items()})
+
+    def reliability(self, experiment: str) -> dict[str, float]:
+        raw = self.redis.hgetall(keys.reliability_hash(self.prefix, experiment))
+        return {k.decode(): float(v) for k, v in raw.items()}
+
     def publish_query(self, query: QueryCreate, images: Mapping[str, bytes]) -> None:
         stream = keys.query_stream(self.prefix, query.experiment)
         self._group(stream, keys.QUERY_GROUP)
@@ -523,6 +541,7 @@ class InProcessBroker(Broker):
         self._labels: dict[str, _LabelLog] = {}
         self._images: dict[str, tuple[bytes, float]] = {}
         self._experiments: dict[str, str | None] = {}
+        self._reliability: dict[str, dict[str, float]] = {}
         self._seq = 0
 
     def _next_id(self) -> str:
@@ -536,6 +555,14 @@ class InProcessBroker(Broker):
     def experiments(self) -> dict[str, str | None]:
         with self._lock:
             return dict(self._experiments)
+
+    def publish_reliability(self, experiment: str, estimates: Mapping[str, float]) -> None:
+        with self._lock:
+            self._reliability.setdefault(experiment, {}).update({a: float(e) for a, e in estimates.items()})
+
+    def reliability(self, experiment: str) -> dict[str, float]:
+        with self._lock:
+            return dict(self._reliability.get(experiment, {}))
 
     def publish_query(self, query: QueryCreate, images: Mapping[str, bytes]) -> None:
         expires = time.monotonic() + self.image_ttl_seconds

@@ -51,3 +51,8 @@ def rate_limit_head(prefix: str) -> str:
 def admin_session(prefix: str, session_id: str) -> str:
     """A live admin (dashboard) session; deleted at logout, expires with its cookie."""
     return f"{prefix}:admin-session:{session_id}"
+
+
+def reliability_hash(prefix: str, experiment: str) -> str:
+    """annotator id -> the trainer's estimate of that annotator's reliability in this experiment."""
+    return f"{prefix}:reliability:{experiment}"

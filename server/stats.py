@@ -44,7 +44,7 @@ def dashboard_stats(session: Session, broker: Broker, *, hours: int = 24) -> dic
                                              .where(Annotator.last_seen_at >= active_since)) or 0),
             "active_window_minutes": ACTIVE_MINUTES,
         },
-        "per_annotator": per_annotator(session),
+        "per_annotator": per_annotator(session, estimates=trainer_estimates(broker, [e["name"] for e in experiments])),
         "outbox": undelivered(session, before=stamp - dt.timedelta(seconds=UNDELIVERED_AFTER_S)),
         "generated_at": stamp.isoformat(),
     }
@@ -61,7 +61,17 @@ def undelivered(session: Session, *, before: dt.datetime) -> dict:
             "oldest_undelivered_at": None if oldest is None else utc(oldest).isoformat()}
 
 
-def per_annotator(session: Session, limit: int = 200) -> list[dict]:
+def trainer_estimates(broker: Broker, experiments: list[str]) -> dict[str, float]:
+    """Each annotator's reliability as the trainers last estimated it (the goal selector's model,
+    published through the broker); an annotator of several experiments gets the lowest estimate."""
+    out: dict[str, float] = {}
+    for name in experiments:
+        for annotator, estimate in broker.reliability(name).items():
+            out[annotator] = min(estimate, out.get(annotator, estimate))
+    return out
+
+
+def per_annotator(session: Session, limit: int = 200, *, estimates: dict[str, float] | None = None) -> list[dict]:
     rows = session.execute(select(Label.annotator_id, Label.choice, Label.response_ms, Query.oracle_choice)
                            .join(Query, Label.query_id == Query.id)).all()
     grouped: dict[str, list] = defaultdict(list)
@@ -76,6 +86,7 @@ def per_annotator(session: Session, limit: int = 200) -> list[dict]:
             "skip_rate": sum(r.choice == "unknown" for r in labels) / len(labels),
             "median_response_ms": statistics.median(times) if times else None,
             "oracle_agreement": (sum(r.choice == r.oracle_choice for r in judged) / len(judged)) if judged else None,
+            "estimated_reliability": (estimates or {}).get(annotator_id),
         })
     out.sort(key=lambda r: -r["labels"])
     return out[:limit]
@@ -93,7 +104,10 @@ def demographics_tables(session: Session) -> dict:
     return {"annotators": len(annotators), "tables": tables}
 
 
-def export_rows(session: Session, *, experiment: Experiment) -> list[dict]:
+def export_rows(session: Session, *, experiment: Experiment, estimates: dict[str, float] | None = None) -> list[dict]:
+    """Every label with its query's states, and its annotator's reliability as the trainer last
+    estimated it in this experiment (None before any estimate)."""
+    estimates = estimates or {}
     rows = session.execute(
         select(Label, Query).join(Query, Label.query_id == Query.id)
         .where(Query.experiment_id == experiment.id).order_by(Label.seq)
@@ -101,5 +115,6 @@ def export_rows(session: Session, *, experiment: Experiment) -> list[dict]:
     return [{"label_id": label.id, "query_id": label.query_id, "annotator_id": label.annotator_id,
              "choice": label.choice, "response_ms": label.response_ms,
              "created_at": utc(label.created_at).isoformat(), "oracle_choice": query.oracle_choice,
+             "estimated_reliability": estimates.get(label.annotator_id),
              "left_state": query.left_state, "right_state": query.right_state, "goal": query.goal}
             for label, query in rows]

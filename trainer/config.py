@@ -131,6 +131,12 @@ class TrainConfig:
     """The synthetic annotators' profiles, PROFILE:FRACTION,... (oracle, adversarial, lazy, random)."""
     reliability_model: bool = True
     """Learn each annotator's reliability with the goal selector, wherever labels carry annotator ids."""
+    query_selection: str = "random"
+    """Which pairs to ask: random (pairs of recent states) or disagreement (of query_candidates times as
+    many random pairs, those where the goal selector's ensemble disagrees most: B-Pref)."""
+    query_candidates: int = 10
+    selector_ensemble: int | None = None
+    """Nets in the goal selector (f is their mean); None: 3 with disagreement selection, else 1."""
 
     # ---- evaluation, logging, checkpoints ---------------------------------------------------------
     eval_every: int = 10

@@ -53,6 +53,11 @@ class FeedbackSource(ABC):
         """What the run's progress line should say about this source, or None while all is well."""
         return None
 
+    def report_reliability(self, estimates: dict[str, float]) -> None:  # noqa: B027 - most sources have no one to tell
+        """The goal selector's newest estimate of each annotator's reliability (the crowd's admin
+        dashboard shows them); most sources have no one to tell."""
+        return None
+
     def state_dict(self) -> dict:
         return {}
 
@@ -533,6 +538,14 @@ class CrowdFeedback(FeedbackSource):
             self._latency(wire.created_at)
             labels.append(Label(query.query_id, query.left_state, query.right_state, query.goal, wire.choice,
                                 wire.annotator_id))
+
+    def report_reliability(self, estimates: dict[str, float]) -> None:
+        """To the broker, for the server's dashboard and export; a failure counts as a failed publish."""
+        try:
+            self.broker.publish_reliability(self.experiment, estimates)
+        except Exception as exc:  # noqa: BLE001 - whatever failed: count it, log it, train on
+            self.failures.failed("publish", f"publishing {len(estimates)} reliability estimates to "
+                                            f"{self.broker_name}", exc, "the dashboard shows the last ones it got")
 
     def _forget_beyond(self, kept: int) -> None:
         """The oldest unanswered queries are forgotten here once more than ``kept`` wait."""

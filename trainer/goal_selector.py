@@ -46,12 +46,14 @@ class GoalSelector:
 
     def __init__(self, state_low, state_high, goal_low, goal_high, *, hidden=(128, 128), fourier=True,
                  fourier_scale=1.0, lr=1e-3, grad_clip=5.0, batch_size=64, steps_per_update=100,
-                 holdout_fraction=0.2, reliability: bool = True, reliability_lr: float = 0.05,
+                 holdout_fraction=0.2, reliability: bool = True, reliability_lr: float = 0.05, ensemble: int = 1,
                  device: torch.device):
         low = np.concatenate([state_low, goal_low])
         high = np.concatenate([state_high, goal_high])
-        self.net = MLP(low, high, 1, tuple(hidden), fourier, fourier_scale).to(device)
-        self.optimizer = adam(self.net.parameters(), lr=lr)
+        # an ensemble of nets (each on its own batches): f is their mean; their disagreement on a
+        # pair is how unsure the selector is about it (query_selection = disagreement)
+        self.nets = [MLP(low, high, 1, tuple(hidden), fourier, fourier_scale).to(device) for _ in range(ensemble)]
+        self.optimizers = [adam(net.parameters(), lr=lr) for net in self.nets]
         self.grad_clip = grad_clip
         self.batch_size = batch_size
         self.steps_per_update = steps_per_update
@@ -68,6 +70,11 @@ class GoalSelector:
         self.skipped = 0
         # the pairs as tensors, grown as pairs arrive: {held_out: (pairs seen, tensors or None)}
         self._cached: dict[bool, tuple[int, tuple[torch.Tensor, ...] | None]] = {False: (0, None), True: (0, None)}
+
+    @property
+    def net(self) -> nn.Module:
+        """The first member of the ensemble (the only one, by default)."""
+        return self.nets[0]
 
     @property
     def num_labels(self) -> int:
@@ -106,7 +113,20 @@ class GoalSelector:
         goals = np.broadcast_to(np.asarray(goal, np.float32), (len(states), len(goal)))
         x = torch.as_tensor(np.concatenate([states, goals], axis=1), dtype=torch.float32, device=self.device)
         with torch.inference_mode():
-            return self.net(x)[:, 0].cpu().numpy()
+            return torch.stack([net(x)[:, 0] for net in self.nets]).mean(0).cpu().numpy()
+
+    def disagreement(self, left: np.ndarray, right: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """For pairs (N, state_dim) x 2 against one goal: the spread (std) over the ensemble's members
+        of P(right is closer); 0 with a single net. B-Pref's disagreement sampling asks about the
+        pairs where it is largest."""
+        if len(self.nets) < 2:
+            return np.zeros(len(left))
+        goals = np.broadcast_to(np.asarray(goal, np.float32), (len(left), len(goal)))
+        as_t = lambda a: torch.as_tensor(np.asarray(a, np.float32), device=self.device)  # noqa: E731
+        with torch.inference_mode():
+            p = torch.stack([torch.sigmoid(f_left - f_right) for f_left, f_right in
+                             (self._f_pair(as_t(left), as_t(right), as_t(goals), net) for net in self.nets)])
+        return p.std(0).cpu().numpy()
 
     def _tensors(self, held_out: bool):
         """(left, right, goal, right_closer) of the training or held-out pairs, in arrival order.
@@ -124,12 +144,12 @@ class GoalSelector:
             self._cached[held_out] = (len(self.pairs), tensors)
         return tensors
 
-    def _f(self, states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([states, goals], dim=1))[:, 0]
-
-    def _f_pair(self, left: torch.Tensor, right: torch.Tensor, goals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """f of both sides of a batch of pairs in one forward pass (half the per-call overhead)."""
-        both = self._f(torch.cat([left, right]), torch.cat([goals, goals]))
+    def _f_pair(self, left: torch.Tensor, right: torch.Tensor, goals: torch.Tensor,
+                net: nn.Module | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """f of both sides of a batch of pairs in one forward pass (half the per-call overhead); by
+        one member, or the ensemble's mean."""
+        x = torch.cat([torch.cat([left, right]), torch.cat([goals, goals])], dim=1)
+        both = (net(x) if net is not None else torch.stack([n(x) for n in self.nets]).mean(0))[:, 0]
         return both[: len(left)], both[len(left):]
 
     def update(self, rng: np.random.Generator) -> dict[str, float]:
@@ -141,17 +161,23 @@ class GoalSelector:
         modelled = self.reliability and self.flip_optimizer is not None
         losses = []
         for _ in range(self.steps_per_update):
-            idx = torch.as_tensor(rng.integers(0, len(y), size=min(self.batch_size, len(y))), device=self.device)
-            flip = None
+            loss = torch.zeros((), device=self.device)
+            for net in self.nets:  # each member on its own batch
+                idx = torch.as_tensor(rng.integers(0, len(y), size=min(self.batch_size, len(y))), device=self.device)
+                flip = None
+                if modelled:
+                    # labels without an annotator count as always right (flip 0)
+                    flip = torch.where(who[idx] >= 0, torch.sigmoid(self.flip_logits[who[idx].clamp(min=0)]), 0.0)
+                loss = loss + bradley_terry_loss(*self._f_pair(left[idx], right[idx], goal[idx], net), y[idx], flip)
+            loss = loss / len(self.nets)
+            for optimizer in self.optimizers:
+                optimizer.zero_grad(set_to_none=True)
             if modelled:
-                # labels without an annotator count as always right (flip 0)
-                flip = torch.where(who[idx] >= 0, torch.sigmoid(self.flip_logits[who[idx].clamp(min=0)]), 0.0)
                 self.flip_optimizer.zero_grad(set_to_none=True)
-            loss = bradley_terry_loss(*self._f_pair(left[idx], right[idx], goal[idx]), y[idx], flip)
-            self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            nn.utils.clip_grad_norm_(self.net.parameters(), self.grad_clip)
-            self.optimizer.step()
+            for net, optimizer in zip(self.nets, self.optimizers, strict=True):
+                nn.utils.clip_grad_norm_(net.parameters(), self.grad_clip)
+                optimizer.step()
             if modelled:
                 self.flip_optimizer.step()
             losses.append(float(loss.detach()))
@@ -165,14 +191,20 @@ class GoalSelector:
         return metrics
 
     def state_dict(self) -> dict:
-        return {"net": self.net.state_dict(), "optimizer": self.optimizer.state_dict(),
+        return {"nets": [net.state_dict() for net in self.nets],
+                "optimizers": [optimizer.state_dict() for optimizer in self.optimizers],
                 "pairs": list(self.pairs), "skipped": self.skipped, "annotators": dict(self.annotators),
                 "label_counts": dict(self.label_counts), "flip_logits": self.flip_logits.detach().cpu(),
                 "flip_optimizer": self.flip_optimizer.state_dict() if self.flip_optimizer else None}
 
     def load_state_dict(self, state: dict) -> None:
-        self.net.load_state_dict(state["net"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        nets = state["nets"] if "nets" in state else [state["net"]]  # older checkpoints: one net
+        optimizers = state["optimizers"] if "optimizers" in state else [state["optimizer"]]
+        if len(nets) != len(self.nets):
+            raise ValueError(f"the checkpoint's goal selector has {len(nets)} nets, this run's {len(self.nets)}")
+        for net, optimizer, net_state, optimizer_state in zip(self.nets, self.optimizers, nets, optimizers, strict=True):
+            net.load_state_dict(net_state)
+            optimizer.load_state_dict(optimizer_state)
         self.pairs = [p if len(p) == 6 else (*p, -1) for p in state["pairs"]]  # older checkpoints: no annotators
         self.skipped = state["skipped"]
         self.annotators = dict(state.get("annotators", {}))

@@ -78,6 +78,21 @@ class Counters:
     timings: dict[str, float] = field(default_factory=dict)
 
 
+QUERY_SELECTIONS = ("random", "disagreement")
+
+
+def ensemble_size(cfg: TrainConfig) -> int:
+    """The goal selector's nets: selector_ensemble, else 3 with disagreement selection (it needs two
+    or more to disagree), else 1."""
+    if cfg.query_selection not in QUERY_SELECTIONS:
+        raise ConfigError(f"query_selection must be one of {', '.join(QUERY_SELECTIONS)}, got {cfg.query_selection!r}")
+    size = cfg.selector_ensemble or (3 if cfg.query_selection == "disagreement" else 1)
+    if cfg.query_selection == "disagreement" and size < 2:
+        raise ConfigError(f"query_selection=disagreement needs selector_ensemble >= 2 (nets that can disagree), "
+                          f"got {size}")
+    return size
+
+
 def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -115,7 +130,8 @@ class HuGE:
             s_low, s_high, g_low, g_high, hidden=cfg.selector_hidden, fourier=cfg.selector_fourier,
             fourier_scale=cfg.selector_fourier_scale, lr=cfg.selector_lr, grad_clip=cfg.grad_clip,
             batch_size=cfg.selector_batch, steps_per_update=cfg.selector_steps,
-            holdout_fraction=cfg.holdout_fraction, reliability=cfg.reliability_model, device=self.device)
+            holdout_fraction=cfg.holdout_fraction, reliability=cfg.reliability_model,
+            ensemble=ensemble_size(cfg), device=self.device)
         self.sampler = BreadcrumbSampler(cfg.mode, temperature=cfg.temperature,
                                          true_goal_prob=cfg.true_goal_prob, achieved_goal=env.achieved_goal)
         self.explorer = build_explorer(env, cfg)
@@ -269,13 +285,23 @@ class HuGE:
         return max(frontier - cfg.explore_steps, 1)
 
     def _make_queries(self) -> list[Query]:
-        """K random pairs from the last k steps of the last m trajectories, against the task goal."""
+        """K pairs from the last k steps of the last m trajectories, against the task goal: at random,
+        or (query_selection = disagreement, once the selector has labels) the K of query_candidates x K
+        random pairs on which the selector's ensemble disagrees most."""
         cfg, rng = self.cfg, self.rng
         pool = self.buffer.recent_states(cfg.label_last_trajectories, cfg.label_last_steps)
         goal = np.asarray(self.goal, np.float32)
+        if len(pool) < 2:
+            return []
+        chosen = None
+        if cfg.query_selection == "disagreement" and self.goal_selector.num_labels:
+            candidates = np.array([rng.choice(len(pool), size=2, replace=False)
+                                   for _ in range(cfg.labels_per_batch * cfg.query_candidates)])
+            spread = self.goal_selector.disagreement(pool[candidates[:, 0]], pool[candidates[:, 1]], goal)
+            chosen = iter(candidates[np.argsort(-spread, kind="stable")[: cfg.labels_per_batch]])
         queries = []
-        for _ in range(cfg.labels_per_batch if len(pool) >= 2 else 0):
-            i, j = rng.choice(len(pool), size=2, replace=False)
+        for _ in range(cfg.labels_per_batch):
+            i, j = rng.choice(len(pool), size=2, replace=False) if chosen is None else next(chosen)
             queries.append(Query(str(uuid.UUID(int=int(rng.integers(2**63)) << 64 | self.counters.queries_made)),
                                  pool[i].copy(), pool[j].copy(), goal))
             self.counters.queries_made += 1
@@ -289,6 +315,8 @@ class HuGE:
         self.goal_selector.add(labels, self.rng)
         if self.goal_selector.num_labels:
             self._selector_metrics = self.goal_selector.update(self.rng)
+            if self.goal_selector.annotators and self.feedback is not None:
+                self.feedback.report_reliability(self.goal_selector.reliabilities())
 
     def _track_exploration(self, trajectory, goal) -> None:
         r = self._recent

@@ -52,7 +52,7 @@ async def admin_demographics(_: AdminDep, server: ServerDep) -> dict:
 
 
 EXPORT_COLUMNS = ["label_id", "query_id", "annotator_id", "choice", "response_ms", "created_at", "oracle_choice",
-                  "left_state", "right_state", "goal"]
+                  "estimated_reliability", "left_state", "right_state", "goal"]
 
 
 @router.get("/experiments/{experiment}/labels.{fmt}", response_class=Response,
@@ -76,7 +76,8 @@ async def export_labels(experiment: Slug, fmt: str, _: AdminDep, server: ServerD
 
 
 def _export_rows(session: Session, broker: Broker, *, experiment: str) -> list[dict]:
-    return stats.export_rows(session, experiment=services.get_experiment(session, broker, name=experiment))
+    found = services.get_experiment(session, broker, name=experiment)
+    return stats.export_rows(session, experiment=found, estimates=broker.reliability(found.name))
 
 
 @router.get("/run/{name}.png", response_class=Response,

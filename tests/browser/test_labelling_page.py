@@ -78,6 +78,8 @@ def test_the_admin_page_shows_labels_and_escapes_what_annotators_typed(service, 
     for choice in ("left", "right", "unknown"):
         body = annotator.get("/api/v1/experiments/rooms/queries/next").json()
         annotator.post(f"/api/v1/queries/{body['query_id']}/label", json={"choice": choice, "response_ms": 900})
+    annotator_id = annotator.get("/api/v1/annotators/me").json()["annotator_id"]
+    service.broker.publish_reliability("rooms", {annotator_id: 0.25})  # as a trainer's reliability model would
     with LiveServer(service.app) as live:
         page = browser.new_page(viewport=VIEWPORTS["desktop"])
         dialogs = []
@@ -91,6 +93,8 @@ def test_the_admin_page_shows_labels_and_escapes_what_annotators_typed(service, 
         assert dialogs == [], "a script from the demographics ran"
         assert page.locator("#labels-unknown").text_content() == "1"
         assert page.locator("#experiments tr").count() == 1
+        cells = page.locator("#annotators tr td").all_text_contents()
+        assert cells[-1] == "25%"  # the trainer's estimate, beside the oracle agreement
         page.close()
 
 

@@ -1,6 +1,6 @@
 """`huge up --crowd N --crowd-mix ...`: simulated annotators with profiles answer over HTTP, the
-trainer sees only their server-side ids, and its summary ranks its reliability estimates against
-the profiles the crowd drew."""
+trainer sees only their server-side ids, its summary ranks its reliability estimates against the
+profiles the crowd drew, and the estimates reach the server (its dashboard and export)."""
 
 import io
 
@@ -21,3 +21,6 @@ def test_an_embedded_crowd_with_adversaries_is_ranked_by_the_trainer(tmp_path):
     assert {r["profile"] for r in rows} <= {"oracle", "adversarial"} and all("profile" in r for r in rows)
     assert sum(r["labels"] for r in rows) == summary["labels_used"] > 0
     assert summary["reliability_ranking"]["annotators"] == sum(r["estimated_reliability"] is not None for r in rows)
+    # the trainer published its estimates for the server's dashboard and export
+    published = run.feedback.broker.reliability(run.cfg.experiment)
+    assert published.keys() == {r["id"] for r in rows if r["estimated_reliability"] is not None}

@@ -379,6 +379,22 @@ def test_admin_stats_demographics_and_exports(service):
     jsonl = service.client.get("/api/v1/admin/experiments/exp-a/labels.jsonl", headers=service.admin_headers())
     assert [__import__("json").loads(line)["choice"] for line in jsonl.text.splitlines()] == [
         "left", "left", "right", "unknown"]
+    assert all(__import__("json").loads(line)["estimated_reliability"] is None for line in jsonl.text.splitlines())
+
+
+def test_the_trainers_reliability_estimates_show_beside_the_oracle_agreement_and_in_the_export(service):
+    service.seed(n=3, oracle=Choice.LEFT)
+    annotator = service.new_annotator()
+    answer_all(service, annotator, ["right", "right", "left"])
+    (row,) = service.client.get("/api/v1/admin/stats", headers=service.admin_headers()).json()["per_annotator"]
+    assert row["estimated_reliability"] is None  # no trainer has estimated it yet
+    service.broker.publish_reliability("exp-a", {row["annotator_id"]: 0.25, "someone-else": 0.9})
+    (row,) = service.client.get("/api/v1/admin/stats", headers=service.admin_headers()).json()["per_annotator"]
+    assert row["estimated_reliability"] == 0.25 and abs(row["oracle_agreement"] - 1 / 3) < 1e-9
+    jsonl = service.client.get("/api/v1/admin/experiments/exp-a/labels.jsonl", headers=service.admin_headers())
+    assert {__import__("json").loads(line)["estimated_reliability"] for line in jsonl.text.splitlines()} == {0.25}
+    csv_text = service.client.get("/api/v1/admin/experiments/exp-a/labels.csv", headers=service.admin_headers()).text
+    assert "estimated_reliability" in csv_text.splitlines()[0] and ",0.25," in csv_text
 
 
 def test_dashboard_login_with_the_token(service):

@@ -94,6 +94,16 @@ def test_queries_are_leased_in_order_and_completed(make_broker):
     assert lease(broker, "exp-a", "annotator-0") is None
 
 
+def test_reliability_estimates_are_kept_per_experiment_and_updated(make_broker):
+    broker = make_broker()
+    assert broker.reliability("exp-a") == {}
+    broker.publish_reliability("exp-a", {"ann-1": 0.9, "ann-2": 0.1})
+    broker.publish_reliability("exp-a", {"ann-2": 0.2})
+    broker.publish_reliability("exp-b", {"ann-1": 0.5})
+    assert broker.reliability("exp-a") == {"ann-1": 0.9, "ann-2": 0.2}
+    assert broker.reliability("exp-b") == {"ann-1": 0.5}
+
+
 def test_experiments_are_separate(make_broker):
     broker = make_broker()
     broker.publish_query(query("exp-a"), {})

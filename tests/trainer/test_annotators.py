@@ -135,3 +135,25 @@ def test_a_run_with_synthetic_annotators_reports_each_one(tmp_path):
     resumed = HuGE(tiny_config(annotators=6, crowd_mix="oracle:0.5,adversarial:0.5", max_env_steps=800), tmp_path)
     resumed.load_checkpoint()
     assert resumed.goal_selector.reliabilities() == run.goal_selector.reliabilities()
+
+
+def test_disagreement_selection_asks_where_the_ensemble_is_least_sure(tmp_path):
+    run = HuGE(tiny_config(query_selection="disagreement", max_env_steps=600), tmp_path)
+    assert len(run.goal_selector.nets) == 3
+    summary = run.train()
+    assert summary["labels_used"] > 0
+    pool = run.buffer.recent_states(run.cfg.label_last_trajectories, run.cfg.label_last_steps)
+    rng = np.random.default_rng(0)
+    pairs = np.array([rng.choice(len(pool), 2, replace=False) for _ in range(200)])
+    spread = run.goal_selector.disagreement(pool[pairs[:, 0]], pool[pairs[:, 1]], run.goal)
+    assert spread.max() > 0 and spread.shape == (200,)
+    queries = run._make_queries()
+    asked = run.goal_selector.disagreement(np.stack([q.left_state for q in queries]),
+                                           np.stack([q.right_state for q in queries]), run.goal)
+    assert asked.min() >= np.median(spread)  # the top of 50 candidates, well above a random pair's
+    from trainer.loop import ConfigError
+
+    with pytest.raises(ConfigError, match="selector_ensemble >= 2"):
+        HuGE(tiny_config(query_selection="disagreement", selector_ensemble=1), tmp_path / "one")
+    with pytest.raises(ConfigError, match="random, disagreement"):
+        HuGE(tiny_config(query_selection="best"), tmp_path / "bad")

@@ -58,7 +58,7 @@
       const tr = document.createElement("tr");
       tr.append(cell(a.annotator_id.slice(0, 8)), cell(a.labels), cell(pct(a.skip_rate)),
                 cell(a.median_response_ms === null ? "-" : `${(a.median_response_ms / 1000).toFixed(1)} s`),
-                cell(pct(a.oracle_agreement)));
+                cell(pct(a.oracle_agreement)), cell(pct(a.estimated_reliability)));
       return tr;
     }));
     $("demographics").replaceChildren(...Object.entries(demo.tables).map(([field, rows]) => {
