@@ -315,6 +315,49 @@ def bench_nav(
         fail(str(exc))
 
 
+@bench_app.command("labels")
+def bench_labels(
+    env: Annotated[str, typer.Option("--env", "-e", help=ENV_HELP, callback=_env_name)] = "four_rooms",
+    conditions: Annotated[str, typer.Option(help="Comma-separated: clean, sigma0.5, sigma1, mistake0.2, "
+                                                 "adversarial30, careless40.")] =
+        "clean,sigma0.5,sigma1,mistake0.2,adversarial30,careless40",
+    variants: Annotated[str, typer.Option(help="Comma-separated: plain-random, model-random, plain-disagreement, "
+                                               "model-disagreement.")] =
+        "plain-random,model-random,plain-disagreement,model-disagreement",
+    seeds: Annotated[str, typer.Option(help="Seeds: '0-4' or '0,1,2'.")] = "0-4",
+    max_env_steps: Annotated[int, typer.Option("--max-env-steps", "--steps", "-n", min=1)] = 200_000,
+    jobs: Annotated[int, typer.Option(min=1, help="Runs side by side (one torch thread each).")] = 2,
+    out: Annotated[Path, typer.Option("--out", "-o")] = Path("runs/bench-labels"),
+    benchmarks_file: Annotated[Path, typer.Option(help="Markdown file to record the table in.")] = Path("BENCHMARKS.md"),
+    kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept.")] = Path("docs/benchmarks/runs"),
+    set_: Annotated[list[str] | None, typer.Option("--set", help="TrainConfig override KEY=VALUE for every run.")] = None,
+    reuse: Annotated[bool, typer.Option(help="Rebuild the table from runs already in --out (no training).")] = False,
+    ray_address: Annotated[str | None, typer.Option("--ray-address", show_default=False,
+                                                    help="Run each seed as a Ray task (one CPU) on the cluster at "
+                                                         "HOST:PORT; --jobs caps how many run at once.")] = None,
+) -> None:
+    """HuGE under uneven labels: conditions x variants x seeds, each run to success; a table in BENCHMARKS.md."""
+    from huge.bench.labels import CONDITIONS, VARIANTS, run_labels_bench
+    from trainer.cluster import ClusterError
+
+    chosen = {"conditions": [c.strip() for c in conditions.split(",") if c.strip()],
+              "variants": [v.strip() for v in variants.split(",") if v.strip()]}
+    for kind, known in (("conditions", CONDITIONS), ("variants", VARIANTS)):
+        unknown = [name for name in chosen[kind] if name not in known]
+        if unknown or not chosen[kind]:
+            fail(f"unknown {kind} {', '.join(unknown) or '(none given)'}; expected some of: {', '.join(known)}")
+    try:
+        seed_list = _parse_seeds(seeds)
+    except ValueError as exc:
+        fail(str(exc))
+    try:
+        run_labels_bench(env=env, conditions=chosen["conditions"], variants=chosen["variants"], seeds=seed_list,
+                         max_env_steps=max_env_steps, jobs=jobs, out=out, kept=kept, benchmarks_file=benchmarks_file,
+                         overrides=_parse_overrides(set_ or []), console=console, reuse=reuse, ray_address=ray_address)
+    except ClusterError as exc:
+        fail(str(exc))
+
+
 @app.command()
 def serve(
     host: Annotated[str, typer.Option(help="Address to bind.")] = "127.0.0.1",

@@ -128,8 +128,8 @@ def annotator_table(selector, feedback: FeedbackSource | None, profiles: dict[st
              **({"profile": profiles[a]} if a in profiles else {})}
             for a, n in sorted(selector.label_counts.items())]
     out: dict = {"annotators": rows}
-    if profiles:
-        known = [r for r in rows if r["estimated_reliability"] is not None]
+    known = [r for r in rows if r["estimated_reliability"] is not None and "profile" in r]
+    if known:
         truth = [TRUE_RELIABILITY.get(r["profile"], 1.0) for r in known]
         careless = sum(t < 1.0 for t in truth)
         lowest = sorted(range(len(known)), key=lambda i: known[i]["estimated_reliability"])[:careless]

@@ -104,7 +104,10 @@ class GoalSelector:
         return self.annotators[annotator]
 
     def reliabilities(self) -> dict[str, float]:
-        """Each annotator's estimated reliability, 1 - its flip probability (FLIP_START's until fitted)."""
+        """Each annotator's estimated reliability, 1 - its flip probability (FLIP_START's until fitted);
+        none without the reliability model."""
+        if not self.reliability:
+            return {}
         flips = torch.sigmoid(self.flip_logits.detach()).cpu().numpy()
         return {a: float(1.0 - flips[i]) for a, i in self.annotators.items()}
 

@@ -194,3 +194,24 @@ def test_set_and_the_config_are_not_undone_by_flags_left_at_their_defaults(tmp_p
     run("train", "--env", "examples.reacher:ReacherEnv", "--max-env-steps", "300", "--out", tmp_path / "b",
         "--quiet", "--set", "noise_std=0.25", "--noise", "0.5", *TINY)
     assert json.loads((tmp_path / "b" / "summary.json").read_text())["config"]["noise_std"] == 0.5, "a flag given wins"
+
+
+def test_bench_labels_writes_a_table_of_conditions_and_variants(tmp_path):
+    bench_file = tmp_path / "BENCH.md"
+    result = run("bench", "labels", "--conditions", "clean,adversarial30", "--variants", "plain-random,model-random",
+                 "--seeds", "0", "--max-env-steps", "300", "--jobs", "2", "--out", tmp_path / "bench",
+                 "--benchmarks-file", bench_file, "--keep", tmp_path / "kept", *TINY)
+    assert result.exit_code == 0, result.output
+    text = bench_file.read_text()
+    assert "### labels: four_rooms, HuGE under uneven labels" in text
+    for cell in ("| clean | plain-random |", "| clean | model-random |", "| adversarial30 | model-random |"):
+        assert cell in text
+    kept = tmp_path / "kept" / "labels-four_rooms"
+    assert sorted(p.name for p in kept.iterdir()) == ["adversarial30-model-random-s0", "adversarial30-plain-random-s0",
+                                                      "bench.json", "clean-model-random-s0", "clean-plain-random-s0"]
+    crowd = json.loads((kept / "adversarial30-model-random-s0" / "summary.json").read_text())
+    assert crowd["config"]["annotators"] == 20 and crowd["config"]["reliability_model"] is True
+    one = json.loads((kept / "clean-model-random-s0" / "summary.json").read_text())
+    assert one["config"]["annotators"] == 1  # the model learns the one synthetic human's flips too
+    bad = run("bench", "labels", "--conditions", "clean,noisy", "--out", tmp_path / "x")
+    assert bad.exit_code == 2 and "unknown conditions noisy" in " ".join(bad.output.split())

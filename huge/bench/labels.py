@@ -1,0 +1,127 @@
+"""``huge bench labels``: HuGE under uneven labels (issue 21). Conditions (a clean synthetic human,
+noise, mistakes, crowds with adversarial or careless annotators) x variants (with and without the
+reliability model, random or disagreement query selection) x seeds, each run until success; the
+runs are kept under docs/benchmarks/runs/labels-<env>/ and the page's table is rebuilt from them."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import sys
+from pathlib import Path
+
+from huge.bench.common import (
+    keep_runs,
+    machine_description,
+    median,
+    number,
+    read_kept_runs,
+    read_record,
+    update_section,
+)
+from huge.bench.training import TrainingRun, check_config, train_all
+from trainer.config import TrainConfig
+
+CONDITIONS: dict[str, dict] = {
+    "clean": {},
+    "sigma0.5": {"noise_std": 0.5},
+    "sigma1": {"noise_std": 1.0},
+    "mistake0.2": {"mistake_prob": 0.2},
+    "adversarial30": {"annotators": 20, "crowd_mix": "oracle:0.7,adversarial:0.3"},
+    "careless40": {"annotators": 20, "crowd_mix": "oracle:0.6,lazy:0.2,random:0.2"},
+}
+"""What the labels are like. A condition without a crowd is one synthetic human."""
+VARIANTS: dict[str, dict] = {
+    "plain-random": {"reliability_model": False, "query_selection": "random"},
+    "model-random": {"reliability_model": True, "query_selection": "random"},
+    "plain-disagreement": {"reliability_model": False, "query_selection": "disagreement"},
+    "model-disagreement": {"reliability_model": True, "query_selection": "disagreement"},
+}
+"""How the trainer takes them. With the model and no crowd, the one synthetic human's labels carry
+an id of their own (annotators 1), so that its flip probability is learned too."""
+
+
+def run_config(condition: str, variant: str) -> dict:
+    """The TrainConfig fields of one cell of the table."""
+    fields = {**CONDITIONS[condition], **VARIANTS[variant]}
+    if fields["reliability_model"] and not fields.get("annotators"):
+        fields.update(annotators=1, crowd_mix="oracle:1")
+    return fields
+
+
+def expected_config(record: dict, condition: str, variant: str, seed: int) -> TrainConfig:
+    return TrainConfig.for_env(record["env"], mode="huge", feedback="oracle", seed=seed,
+                               max_env_steps=record["max_env_steps"], stop_on_success=True,
+                               **run_config(condition, variant), **record["overrides"])
+
+
+def run_labels_bench(*, env: str, conditions: list[str], variants: list[str], seeds: list[int], max_env_steps: int,
+                     jobs: int, out: Path, kept: Path, benchmarks_file: Path, overrides: dict, console,
+                     reuse: bool = False, ray_address: str | None = None) -> None:
+    table = f"labels-{env}"
+    command = (f"huge bench labels --env {env} --conditions {','.join(conditions)} --variants {','.join(variants)} "
+               f"--seeds {','.join(map(str, seeds))} --max-env-steps {max_env_steps} --jobs {jobs}"
+               + "".join(f" --set {k}={json.dumps(v)}" for k, v in overrides.items()))
+    record = {"bench": "labels", "command": command, "env": env, "conditions": conditions, "variants": variants,
+              "seeds": seeds, "max_env_steps": max_env_steps, "overrides": overrides, "jobs": jobs}
+    runs = []
+    for condition in conditions:
+        for variant in variants:
+            for seed in seeds:
+                run_dir = out / table / f"{condition}-{variant}-s{seed}"
+                cmd = [sys.executable, "-m", "huge.cli", "train", "--env", env, "--mode", "huge", "--seed", str(seed),
+                       "--max-env-steps", str(max_env_steps), "--stop-on-success", "--out", str(run_dir), "--quiet"]
+                for key, value in {**run_config(condition, variant), **overrides}.items():
+                    cmd += ["--set", f"{key}={json.dumps(value)}"]
+                runs.append(TrainingRun(f"{condition} {variant} seed {seed}", run_dir, cmd,
+                                        expected_config(record, condition, variant, seed)))
+    console.print(f"bench labels: {len(runs)} runs ({len(conditions)} conditions x {len(variants)} variants x "
+                  f"seeds {seeds}), {jobs} at a time, budget {max_env_steps:,} env steps")
+    summaries, elapsed = train_all(runs, jobs=jobs, reuse=reuse, console=console, ray_address=ray_address)
+    done = {run.run_dir.name: run.run_dir for run, s in zip(runs, summaries, strict=True) if s}
+    keep_runs(kept / table, done, {**record, "date": dt.date.today().isoformat(), "machine": machine_description(),
+                                   "elapsed_s": round(elapsed)})
+    section = labels_table(kept / table)
+    update_section(benchmarks_file, f"labels:{env}", section)
+    console.print(section)
+
+
+def labels_table(folder: Path) -> str:
+    """The page's section, from the kept runs alone: per condition and variant, how many seeds got
+    to success and what it took, beside the clean condition's figure of the same variant."""
+    record = read_record(folder)
+    if record is None:
+        return f"### labels: {folder.name}\n\nNo kept runs in `{folder}`.\n"
+    cells: dict[tuple[str, str], list[dict]] = {}
+    for name, s in read_kept_runs(folder).items():
+        condition, variant = name.rsplit("-s", 1)[0].split("-", 1)
+        check_config(folder / name, s.get("config"), expected_config(record, condition, variant, s["seed"]))
+        cells.setdefault((condition, variant), []).append(s)
+
+    def to_success(runs: list[dict], key: str) -> float | None:
+        return median(r[key] for r in runs if r["env_steps_to_success"] is not None)
+
+    lines = [f"### labels: {record['env']}, HuGE under uneven labels", "",
+             f"`{record['command']}` ({record['date']}; {record['machine']}; {record['jobs']} runs side by side; about "
+             f"{record['elapsed_s']} s in all). Each run stops on success (budget {record['max_env_steps']:,} env "
+             "steps); medians over the seeds that got there; x clean: against the clean condition's median in the "
+             "same variant; ranking: the Spearman correlation of the reliability estimates with the true profiles "
+             "(median over seeds) and the share of non-oracle annotators among as many lowest estimates.", "",
+             "| condition | variant | reached success >= 0.9 | labels to success (x clean) "
+             "| env steps to success (x clean) | ranking: Spearman, careless at bottom |",
+             "|---|---|---|---|---|---|"]
+    for condition in record["conditions"]:
+        for variant in record["variants"]:
+            runs = cells.get((condition, variant), [])
+            clean = cells.get(("clean", variant), [])
+            reached = sum(r["env_steps_to_success"] is not None for r in runs)
+            labels, steps = to_success(runs, "labels_to_success"), to_success(runs, "env_steps_to_success")
+            base_labels, base_steps = to_success(clean, "labels_to_success"), to_success(clean, "env_steps_to_success")
+            ratio = lambda a, b: f" ({a / b:.2f}x)" if a is not None and b else ""  # noqa: E731
+            ranks = [r["reliability_ranking"] for r in runs if r.get("reliability_ranking")]
+            ranking = "-" if not ranks or all(k["careless_at_bottom"] is None for k in ranks) else (
+                f"{number(median(k['spearman'] for k in ranks if k['spearman'] is not None), 2)}, "
+                f"{number(median(k['careless_at_bottom'] for k in ranks if k['careless_at_bottom'] is not None), 2)}")
+            lines.append(f"| {condition} | {variant} | {reached}/{len(runs)} | {number(labels)}{ratio(labels, base_labels)} "
+                         f"| {number(steps)}{ratio(steps, base_steps)} | {ranking} |")
+    return "\n".join(lines) + "\n"
