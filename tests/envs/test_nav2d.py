@@ -154,3 +154,15 @@ def test_observations_stay_out_of_walls_after_float32_rounding():
         obs, *_ = env.step(int(rng.integers(9)))
         assert env.world.is_free(obs["observation"].astype(np.float64))[0]
     assert np.isfinite(env.goal_distance(obs["observation"], obs["desired_goal"]))
+
+
+@pytest.mark.parametrize("name", ["corridor", "spiral", "rooms_grid"])
+def test_the_example_maps_load_and_their_goal_is_reachable(name):
+    """The three maps of issue 21's stability check (examples/maps/): no default was tuned on them."""
+    from pathlib import Path
+
+    env = Nav2DEnv((Path(__file__).resolve().parents[2] / "examples" / "maps" / f"{name}.txt").read_text())
+    obs, _ = env.reset(seed=0)
+    distance = env.goal_distance(obs["observation"], obs["desired_goal"])
+    assert 20 < distance < 60 and np.isfinite(distance)
+    assert env.render_state(obs["observation"], obs["desired_goal"]).shape == (192, 192, 3)
