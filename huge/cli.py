@@ -652,7 +652,8 @@ def bench_robots(
                                                     help="Run each seed as a Ray task (one CPU) on the cluster at "
                                                          "HOST:PORT; --jobs caps how many run at once.")] = None,
 ) -> None:
-    """HuGE (oracle labels) on the robot tasks within a wall-clock budget, beside the paper's table."""
+    """HuGE (oracle labels) on the robot tasks under the robot table's protocol (the paper's budget as the
+    reference counts steps, or --max-minutes, whichever ends first; no early stop), beside the paper."""
     from huge.bench.common import KeptRunMismatch
     from huge.bench.robots import PAPER_BUDGET, run_robot_bench
     from trainer.cluster import ClusterError
