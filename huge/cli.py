@@ -281,6 +281,7 @@ def list_envs() -> None:
 def bench_nav(
     env: Annotated[str, typer.Option("--env", "-e", help=ENV_HELP, callback=_env_name)] = "four_rooms",
     env_kwargs: EnvKwargs = None,
+    layout: Annotated[Path | None, typer.Option(help="ASCII map file for --env nav2d.")] = None,
     modes: Annotated[str, typer.Option(help="Comma-separated modes.")] = "huge,oracle,uniform,gcsl",
     seeds: Annotated[str, typer.Option(help="Seeds: '0-4' or '0,1,2'.")] = "0-4",
     max_env_steps: Annotated[int, typer.Option("--max-env-steps", "--steps", "-n", min=1)] = 40_000,
@@ -299,6 +300,10 @@ def bench_nav(
     """Run modes x seeds side by side; write the paper-style table to BENCHMARKS.md and a PNG of the curves."""
     from huge.bench.nav import run_nav_bench
 
+    if (layout is None) != (env != "nav2d"):
+        fail("--layout FILE goes with --env nav2d, and --env nav2d needs one")
+    if layout is not None and not layout.exists():
+        fail(f"layout file {layout} does not exist")
     try:
         seed_list = _parse_seeds(seeds)
         mode_list = [ModeName(m.strip()).value for m in modes.split(",") if m.strip()]
@@ -310,7 +315,7 @@ def bench_nav(
         run_nav_bench(env=env, env_kwargs=_env_kwargs(env_kwargs), modes=mode_list, seeds=seed_list,
                       max_env_steps=max_env_steps, noise=noise, jobs=jobs, stop_on_success=stop_on_success, out=out,
                       kept=kept, benchmarks_file=benchmarks_file, overrides=_parse_overrides(set_ or []),
-                      console=console, reuse=reuse, ray_address=ray_address)
+                      console=console, reuse=reuse, ray_address=ray_address, layout=layout)
     except ClusterError as exc:
         fail(str(exc))
 

@@ -215,3 +215,18 @@ def test_bench_labels_writes_a_table_of_conditions_and_variants(tmp_path):
     assert one["config"]["annotators"] == 1  # the model learns the one synthetic human's flips too
     bad = run("bench", "labels", "--conditions", "clean,noisy", "--out", tmp_path / "x")
     assert bad.exit_code == 2 and "unknown conditions noisy" in " ".join(bad.output.split())
+
+
+def test_bench_nav_runs_a_map_of_ones_own_and_reports_how_steady_the_policy_stayed(tmp_path):
+    bench_file = tmp_path / "BENCH.md"
+    layout = tmp_path / "tiny.txt"
+    layout.write_text("#######\n#S...G#\n#######\n")
+    result = run("bench", "nav", "--env", "nav2d", "--layout", layout, "--modes", "gcsl", "--seeds", "0",
+                 "--max-env-steps", "400", "--no-stop-on-success", "--jobs", "1", "--out", tmp_path / "bench",
+                 "--benchmarks-file", bench_file, "--keep", tmp_path / "kept", *TINY)
+    assert result.exit_code == 0, result.output
+    text = bench_file.read_text()
+    assert f"### nav: nav2d ({layout}), label noise sigma = 0" in text
+    assert "evaluations passing after the first pass" in text
+    assert (tmp_path / "kept" / "nav2d-tiny-noise0" / "gcsl-s0" / "summary.json").exists()
+    assert run("bench", "nav", "--env", "nav2d", "--out", tmp_path / "x").exit_code == 2
