@@ -230,3 +230,11 @@ def test_bench_nav_runs_a_map_of_ones_own_and_reports_how_steady_the_policy_stay
     assert "evaluations passing after the first pass" in text
     assert (tmp_path / "kept" / "nav2d-tiny-noise0" / "gcsl-s0" / "summary.json").exists()
     assert run("bench", "nav", "--env", "nav2d", "--out", tmp_path / "x").exit_code == 2
+
+
+def test_a_crowd_mix_that_does_not_add_up_is_one_clear_line(tmp_path):
+    for args in (["crowd", "--url", "http://127.0.0.1:9", "--experiment", "x", "--admin-token", "t"],
+                 ["train", "--annotators", "4", "--out", tmp_path / "r"]):
+        result = run(*args, "--crowd-mix", "oracle:0.5,random:0.2")
+        assert result.exit_code == 2, result.output
+        assert "fractions must sum to 1" in " ".join(result.output.split())
