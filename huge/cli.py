@@ -239,7 +239,8 @@ def _train_with_progress(run, quiet: bool) -> dict:
 def _least_reliable(annotators: list[dict], shown: int = 3) -> str:
     rated = sorted((a for a in annotators if a["estimated_reliability"] is not None),
                    key=lambda a: a["estimated_reliability"])
-    cells = [f"{a['id']} {a['estimated_reliability']:.2f}" + (f" ({a['profile']})" if "profile" in a else "")
+    short = lambda a: a if len(a) <= 13 else a[:8]  # noqa: E731 - a server's UUID: its first 8 characters
+    cells = [f"{short(a['id'])} {a['estimated_reliability']:.2f}" + (f" ({a['profile']})" if "profile" in a else "")
              for a in rated[:shown]]
     return f"{len(annotators)}: " + ", ".join(cells) + (", ..." if len(rated) > shown else "")
 
