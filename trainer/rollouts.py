@@ -14,8 +14,9 @@ the lost episode again from the same job (its reset seed and random stream), so 
 trajectories, env steps and labels are what they would have been; one that cannot be brought back
 ends the run with ``WorkerLost``.
 
-Workers pay off where env steps are slow (the kitchen: 86 steps/s, 70% of an hour in rollouts and
-evaluation) with cores to spare; the policy and goal-selector updates stay in the trainer process.
+Workers pay off where env steps are slow (the block tasks' picks and places; the earlier IK kitchen
+ran 86 steps/s, 70% of an hour in rollouts and evaluation) with cores to spare; the policy and
+goal-selector updates stay in the trainer process, and bound the speed-up (``huge bench rollouts``).
 """
 
 from __future__ import annotations
