@@ -204,7 +204,8 @@ def rollout_section(record: dict) -> str:
         f"`{record['command']}` ({record['date']}, {record['machine']}; medians over {record['repeats']} repeats of "
         f"{record['episodes']} exploration and {record['episodes']} greedy evaluation episodes, untrained policy, no "
         "learning; ratios against 0 workers; a round's overhead is its time less its slowest episode: the weights' "
-        "put, shipping, waiting). The last column is the model's (below), learning included.",
+        "put, shipping, waiting). The last column is the model's (below), learning included."
+        + (f" {record['note']}." if record.get("note") else ""),
         "",
         "| workers | exploration env steps/s (ratio) | evaluation env steps/s (ratio) | start-up s "
         "| overhead per round ms (weights put) | weights / trajectories per round kB | learning run: episodes/s "
