@@ -331,7 +331,7 @@ def bench_labels(
                                                "model-disagreement.")] =
         "plain-random,model-random,plain-disagreement,model-disagreement",
     seeds: Annotated[str, typer.Option(help="Seeds: '0-4' or '0,1,2'.")] = "0-4",
-    max_env_steps: Annotated[int, typer.Option("--max-env-steps", "--steps", "-n", min=1)] = 200_000,
+    max_env_steps: Annotated[int, typer.Option("--max-env-steps", "--steps", "-n", min=1)] = 100_000,
     jobs: Annotated[int, typer.Option(min=1, help="Runs side by side (one torch thread each).")] = 2,
     out: Annotated[Path, typer.Option("--out", "-o")] = Path("runs/bench-labels"),
     benchmarks_file: Annotated[Path, typer.Option(help="Markdown file to record the table in.")] = Path("BENCHMARKS.md"),
