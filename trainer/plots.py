@@ -70,7 +70,7 @@ def plot_curves(runs: dict[str, list[dict]], path: Path, *, title: str, threshol
         ax_d.plot(steps, [max(r["eval/final_distance"], 1e-3) for r in rows], label=label, lw=1.1, color=colour,
                   alpha=0.8)
     ax_s.set(xlabel="env steps", ylabel="eval success rate", ylim=(-0.03, 1.03), title=f"{title}: success")
-    ax_d.set(xlabel="env steps", ylabel="final distance to goal (mean)", title=f"{title}: distance")
+    ax_d.set(xlabel="env steps", ylabel="final shaped distance (mean; trainer units)", title=f"{title}: distance")
     if threshold is not None:
         ax_d.axhline(threshold, color="gray", ls="--", lw=1, label="success threshold")
     ax_d.set_yscale("log")
