@@ -175,7 +175,8 @@ class KitchenEnv(HuGEEnv):
                                *self._arm_limits)
         self._reset_scene(qpos)
         self._t = 0
-        return self._obs(), self._info()
+        state = self.state
+        return self._obs(state), self._info(state)
 
     def step(self, action):
         if not self.action_space.contains(action):
@@ -214,8 +215,9 @@ class KitchenEnv(HuGEEnv):
             mujoco.mj_step(m, d)
         mujoco.mj_forward(m, d)  # positions (and so the state) of the configuration after the step
         self._t += 1
-        reward = float(self.is_success(self.state, self._goal))
-        return self._obs(), reward, False, self._t >= self.max_episode_steps, self._info()
+        state = self.state  # built once per step: the observation, the reward and the info share it
+        info = self._info(state)
+        return self._obs(state), float(info["is_success"]), False, self._t >= self.max_episode_steps, info
 
     def render(self):
         return self.render_state(self.state)
@@ -307,12 +309,10 @@ class KitchenEnv(HuGEEnv):
                 low[adr], high[adr] = m.jnt_range[j] + [-0.01, 0.01]
         return low, high
 
-    def _obs(self) -> dict[str, np.ndarray]:
-        state = self.state
+    def _obs(self, state: np.ndarray) -> dict[str, np.ndarray]:
         return {"observation": state, "achieved_goal": state[:GOAL_DIM].copy(), "desired_goal": self.goal}
 
-    def _info(self) -> dict[str, Any]:
-        state = self.state
+    def _info(self, state: np.ndarray) -> dict[str, Any]:
         return {"distance": self.goal_distance(state, self._goal), "is_success": self.is_success(state, self._goal),
                 "tasks_done": int(tasks_done(state[None, :3].astype(np.float64), self._goal)[0].sum())}
 

@@ -50,6 +50,12 @@ def _env_name(value: str | None) -> str | None:
 ENV_HELP = "Environment: a shipped one (huge envs), MODULE:ATTR (your env class or factory) or gym:ID."
 ENV_KWARGS_HELP = "Your task's constructor arguments, a JSON object (with MODULE:ATTR or gym:ID)."
 EnvKwargs = Annotated[str | None, typer.Option("--env-kwargs", help=ENV_KWARGS_HELP, show_default=False)]
+# options the benches share
+BenchRayAddress = Annotated[str | None, typer.Option("--ray-address", show_default=False,
+                                                     help="Run each seed as a Ray task (one CPU) on the cluster at "
+                                                          "HOST:PORT; --jobs caps how many run at once.")]
+BenchOverrides = Annotated[list[str] | None, typer.Option("--set", help="TrainConfig override KEY=VALUE for every run.")]
+BenchmarksFile = Annotated[Path, typer.Option(help="Markdown file to record the table in.")]
 
 
 def _env_kwargs(text: str | None) -> dict:
@@ -290,13 +296,11 @@ def bench_nav(
     jobs: Annotated[int, typer.Option(min=1, help="Runs side by side (one torch thread each).")] = 2,
     stop_on_success: Annotated[bool, typer.Option("--stop-on-success/--no-stop-on-success")] = True,
     out: Annotated[Path, typer.Option("--out", "-o")] = Path("runs/bench"),
-    benchmarks_file: Annotated[Path, typer.Option(help="Markdown file to record the table in.")] = Path("BENCHMARKS.md"),
+    benchmarks_file: BenchmarksFile = Path("BENCHMARKS.md"),
     kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept (summary.json, metrics.csv).")] = Path("docs/benchmarks/runs"),
-    set_: Annotated[list[str] | None, typer.Option("--set", help="TrainConfig override KEY=VALUE for every run.")] = None,
+    set_: BenchOverrides = None,
     reuse: Annotated[bool, typer.Option(help="Rebuild the table from runs already in --out (no training).")] = False,
-    ray_address: Annotated[str | None, typer.Option("--ray-address", show_default=False,
-                                                    help="Run each seed as a Ray task (one CPU) on the cluster at "
-                                                         "HOST:PORT; --jobs caps how many run at once.")] = None,
+    ray_address: BenchRayAddress = None,
 ) -> None:
     """Run modes x seeds side by side; write the paper-style table to BENCHMARKS.md and a PNG of the curves."""
     from huge.bench.nav import run_nav_bench
@@ -334,13 +338,11 @@ def bench_labels(
     max_env_steps: Annotated[int, typer.Option("--max-env-steps", "--steps", "-n", min=1)] = 100_000,
     jobs: Annotated[int, typer.Option(min=1, help="Runs side by side (one torch thread each).")] = 2,
     out: Annotated[Path, typer.Option("--out", "-o")] = Path("runs/bench-labels"),
-    benchmarks_file: Annotated[Path, typer.Option(help="Markdown file to record the table in.")] = Path("BENCHMARKS.md"),
+    benchmarks_file: BenchmarksFile = Path("BENCHMARKS.md"),
     kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept.")] = Path("docs/benchmarks/runs"),
-    set_: Annotated[list[str] | None, typer.Option("--set", help="TrainConfig override KEY=VALUE for every run.")] = None,
+    set_: BenchOverrides = None,
     reuse: Annotated[bool, typer.Option(help="Rebuild the table from runs already in --out (no training).")] = False,
-    ray_address: Annotated[str | None, typer.Option("--ray-address", show_default=False,
-                                                    help="Run each seed as a Ray task (one CPU) on the cluster at "
-                                                         "HOST:PORT; --jobs caps how many run at once.")] = None,
+    ray_address: BenchRayAddress = None,
 ) -> None:
     """HuGE under uneven labels: conditions x variants x seeds, each run to success; a table in BENCHMARKS.md."""
     from huge.bench.labels import CONDITIONS, VARIANTS, run_labels_bench
@@ -654,9 +656,7 @@ def bench_robots(
     workers: Annotated[int, typer.Option(min=0, max=64, help="RolloutWorker actors (on Ray) per run.")] = 0,
     benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
     kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept (summary.json, metrics.csv).")] = Path("docs/benchmarks/runs"),
-    ray_address: Annotated[str | None, typer.Option("--ray-address", show_default=False,
-                                                    help="Run each seed as a Ray task (one CPU) on the cluster at "
-                                                         "HOST:PORT; --jobs caps how many run at once.")] = None,
+    ray_address: BenchRayAddress = None,
 ) -> None:
     """HuGE (oracle labels) on the robot tasks under the robot table's protocol (the paper's budget as the
     reference counts steps, or --max-minutes, whichever ends first; no early stop), beside the paper."""
@@ -688,7 +688,7 @@ def bench_rollouts(
     repeats: Annotated[int, typer.Option(min=1, max=20)] = 3,
     ray_address: Annotated[str | None, typer.Option("--ray-address", show_default=False,
                                                     help="The Ray cluster the workers run on (default: a local Ray).")] = None,
-    benchmarks_file: Annotated[Path, typer.Option(help="Markdown file to record the table in.")] = Path("BENCHMARKS.md"),
+    benchmarks_file: BenchmarksFile = Path("BENCHMARKS.md"),
     kept: Annotated[Path, typer.Option("--keep", help="Where the run's record is kept (ENV.json).")] = Path(
         "docs/benchmarks/runs/rollouts"),
 ) -> None:

@@ -5,21 +5,18 @@ runs are kept under docs/benchmarks/runs/labels-<env>/ and the page's table is r
 
 from __future__ import annotations
 
-import datetime as dt
 import json
 import sys
 from pathlib import Path
 
 from huge.bench.common import (
-    keep_runs,
-    machine_description,
     median,
     number,
     read_kept_runs,
     read_record,
     update_section,
 )
-from huge.bench.training import TrainingRun, check_config, train_all
+from huge.bench.training import TrainingRun, check_config, train_and_keep
 from trainer.config import TrainConfig
 
 CONDITIONS: dict[str, dict] = {
@@ -77,10 +74,7 @@ def run_labels_bench(*, env: str, conditions: list[str], variants: list[str], se
                                         expected_config(record, condition, variant, seed)))
     console.print(f"bench labels: {len(runs)} runs ({len(conditions)} conditions x {len(variants)} variants x "
                   f"seeds {seeds}), {jobs} at a time, budget {max_env_steps:,} env steps")
-    summaries, elapsed = train_all(runs, jobs=jobs, reuse=reuse, console=console, ray_address=ray_address)
-    done = {run.run_dir.name: run.run_dir for run, s in zip(runs, summaries, strict=True) if s}
-    keep_runs(kept / table, done, {**record, "date": dt.date.today().isoformat(), "machine": machine_description(),
-                                   "elapsed_s": round(elapsed)})
+    train_and_keep(runs, kept / table, record, jobs=jobs, reuse=reuse, console=console, ray_address=ray_address)
     section = labels_table(kept / table)
     update_section(benchmarks_file, f"labels:{env}", section)
     console.print(section)

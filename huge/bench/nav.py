@@ -3,7 +3,6 @@ docs/benchmarks/runs/<env>-noise<sigma>/ and its table on the page is rebuilt fr
 
 from __future__ import annotations
 
-import datetime as dt
 import json
 import sys
 from pathlib import Path
@@ -12,8 +11,6 @@ import numpy as np
 
 from envs.task import is_outside, signature
 from huge.bench.common import (
-    keep_runs,
-    machine_description,
     median,
     number,
     picture,
@@ -21,7 +18,7 @@ from huge.bench.common import (
     read_record,
     update_section,
 )
-from huge.bench.training import TrainingRun, check_config, train_all
+from huge.bench.training import TrainingRun, check_config, train_and_keep
 from trainer.config import TrainConfig
 from trainer.metrics import read_metrics
 from trainer.plots import plot_curves
@@ -71,10 +68,7 @@ def run_nav_bench(*, env: str, modes: list[str], seeds: list[int], max_env_steps
             runs.append(TrainingRun(f"{mode} seed {seed}", run_dir, cmd, expected_config(record, mode, seed)))
     console.print(f"bench nav: {len(runs)} runs ({', '.join(modes)} x seeds {seeds}), {jobs} at a time, "
                   f"budget {max_env_steps:,} env steps")
-    summaries, elapsed = train_all(runs, jobs=jobs, reuse=reuse, console=console, ray_address=ray_address)
-    done = {run.run_dir.name: run.run_dir for run, s in zip(runs, summaries, strict=True) if s}
-    keep_runs(kept / table, done, {**record, "date": dt.date.today().isoformat(), "machine": machine_description(),
-                                   "elapsed_s": round(elapsed)})
+    train_and_keep(runs, kept / table, record, jobs=jobs, reuse=reuse, console=console, ray_address=ray_address)
     draw(kept / table, kept.parent / f"{table}-curves.png")
     section = nav_table(kept / table, page=benchmarks_file)
     update_section(benchmarks_file, f"nav:{table}", section)

@@ -4,6 +4,7 @@ that a kept or reused run was trained under the configuration the bench's comman
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import sys
 import tempfile
@@ -12,7 +13,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from huge.bench.common import KeptRunMismatch, number, run_one
+from huge.bench.common import KeptRunMismatch, keep_runs, machine_description, number, run_one
 from trainer.config import TrainConfig
 from trainer.loop import CHECKPOINT, checkpoint_config
 
@@ -80,6 +81,16 @@ def _launch_remotely(run: TrainingRun, remote) -> int:
     for name, data in result["files"].items():
         (run.run_dir / name).write_bytes(data)
     return result["code"]
+
+
+def train_and_keep(runs: list[TrainingRun], folder: Path, record: dict, *, jobs: int, reuse: bool, console,
+                   ray_address: str | None = None) -> None:
+    """``train_all``, then keep the finished runs in ``folder`` with the bench's record (its
+    command and settings, plus the date, the machine and the seconds it took)."""
+    summaries, elapsed = train_all(runs, jobs=jobs, reuse=reuse, console=console, ray_address=ray_address)
+    done = {run.run_dir.name: run.run_dir for run, s in zip(runs, summaries, strict=True) if s}
+    keep_runs(folder, done, {**record, "date": dt.date.today().isoformat(), "machine": machine_description(),
+                             "elapsed_s": round(elapsed)})
 
 
 def train_all(runs: list[TrainingRun], *, jobs: int, reuse: bool, console,
