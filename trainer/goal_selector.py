@@ -4,12 +4,18 @@ with each annotator's reliability learned beside it from the labels alone.
 The reliability model: annotator a answers as Bradley-Terry says with probability 1 - e_a and the
 other way with probability e_a (a flip probability, as in Dawid-Skene's one-coin model), so
 
-    P(answer) = (1 - e_a) * BT(answer) + e_a * (1 - BT(answer)),
+    P(answer) = (1 - e_a) * BT(answer) + e_a * (1 - BT(answer)).
 
-and e_a is fitted jointly with f by gradient on the same batches. A careful annotator ends near
-e = 0, one who answers backwards near 1, and one whose answers carry nothing (a coin, or always the
-same side) near 1/2, where its labels pull f neither way. Labels without an annotator (one oracle,
-a labels file) use plain Bradley-Terry."""
+f and the e_a are fitted by EM, once per update: the E step gives each of a's answers the posterior
+probability that it was flipped under the current f, the M step sets e_a to their mean with a Beta
+prior of PRIOR_LABELS pseudo-answers at FLIP_PRIOR (an annotator with few answers stays near the
+prior), and f then takes its gradient steps on the mixture likelihood with the e_a held fixed.
+A careful annotator ends near e = 0, one who answers backwards near 1, and one whose answers carry
+nothing (a coin, or always the same side) near 1/2, where its labels pull f neither way. The closed
+form is why it is stable: fitted by gradient beside f (an earlier version), the e_a of a crowd of
+many annotators with few answers each could outrun f at the start and settle on the mirror solution
+(every e_a near 1, f backwards). Labels without an annotator (one oracle, a labels file) use plain
+Bradley-Terry."""
 
 from __future__ import annotations
 
@@ -36,7 +42,9 @@ def bradley_terry_loss(f_left: torch.Tensor, f_right: torch.Tensor, right_closer
     return -torch.log((1 - flip) * p + flip * (1 - p) + 1e-7).mean()
 
 
-FLIP_START = 0.1  # every annotator starts out mostly right: it breaks the model's symmetry (all flipped)
+FLIP_PRIOR = 0.1  # the prior's flip probability: annotators are mostly right (it also breaks the mirror symmetry)
+PRIOR_LABELS = 10.0  # the prior's weight, in answers
+EM_ROUNDS = 3  # E and M steps per update (cheap: f is evaluated once)
 
 
 class GoalSelector:
@@ -46,7 +54,7 @@ class GoalSelector:
 
     def __init__(self, state_low, state_high, goal_low, goal_high, *, hidden=(128, 128), fourier=True,
                  fourier_scale=1.0, lr=1e-3, grad_clip=5.0, batch_size=64, steps_per_update=100,
-                 holdout_fraction=0.2, reliability: bool = True, reliability_lr: float = 0.05, ensemble: int = 1,
+                 holdout_fraction=0.2, reliability: bool = True, ensemble: int = 1,
                  device: torch.device):
         low = np.concatenate([state_low, goal_low])
         high = np.concatenate([state_high, goal_high])
@@ -62,11 +70,9 @@ class GoalSelector:
         # labelled pairs: (left, right, goal, right_closer, held_out, annotator index or -1)
         self.pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray, int, bool, int]] = []
         self.reliability = reliability
-        self.reliability_lr = reliability_lr
-        self.annotators: dict[str, int] = {}  # annotator id -> index into the flip logits
+        self.annotators: dict[str, int] = {}  # annotator id -> index into the flip probabilities
         self.label_counts: dict[str, int] = {}  # every label each annotator gave, "I don't know" included
-        self.flip_logits = torch.zeros(0, device=device)
-        self.flip_optimizer: torch.optim.Optimizer | None = None
+        self.flips = torch.zeros(0, device=device)  # e_a, by annotator index
         self.skipped = 0
         # the pairs as tensors, grown as pairs arrive: {held_out: (pairs seen, tensors or None)}
         self._cached: dict[bool, tuple[int, tuple[torch.Tensor, ...] | None]] = {False: (0, None), True: (0, None)}
@@ -97,18 +103,15 @@ class GoalSelector:
             return -1
         if annotator not in self.annotators:
             self.annotators[annotator] = len(self.annotators)
-            start = torch.full((1,), float(np.log(FLIP_START / (1 - FLIP_START))), device=self.device)
-            self.flip_logits = torch.cat([self.flip_logits.detach(), start]).requires_grad_(True)
-            # a fresh optimizer for the grown vector (its moments restart; the logits keep their values)
-            self.flip_optimizer = torch.optim.Adam([self.flip_logits], lr=self.reliability_lr)
+            self.flips = torch.cat([self.flips, torch.full((1,), FLIP_PRIOR, device=self.device)])
         return self.annotators[annotator]
 
     def reliabilities(self) -> dict[str, float]:
-        """Each annotator's estimated reliability, 1 - its flip probability (FLIP_START's until fitted);
+        """Each annotator's estimated reliability, 1 - its flip probability (the prior's until fitted);
         none without the reliability model."""
         if not self.reliability:
             return {}
-        flips = torch.sigmoid(self.flip_logits.detach()).cpu().numpy()
+        flips = self.flips.cpu().numpy()
         return {a: float(1.0 - flips[i]) for a, i in self.annotators.items()}
 
     def distances(self, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -124,7 +127,7 @@ class GoalSelector:
         pairs where it is largest."""
         if len(self.nets) < 2:
             return np.zeros(len(left))
-        goals = np.broadcast_to(np.asarray(goal, np.float32), (len(left), len(goal)))
+        goals = np.repeat(np.asarray(goal, np.float32)[None], len(left), axis=0)
         as_t = lambda a: torch.as_tensor(np.asarray(a, np.float32), device=self.device)  # noqa: E731
         with torch.inference_mode():
             p = torch.stack([torch.sigmoid(f_left - f_right) for f_left, f_right in
@@ -155,13 +158,35 @@ class GoalSelector:
         both = (net(x) if net is not None else torch.stack([n(x) for n in self.nets]).mean(0))[:, 0]
         return both[: len(left)], both[len(left):]
 
+    def _fit_flips(self, left, right, goal, y, who) -> None:
+        """EM's E and M steps for the flip probabilities e_a, under the current f (see the module's
+        docstring); answers without an annotator take no part."""
+        mine = who >= 0
+        if not bool(mine.any()):
+            return
+        with torch.inference_mode():
+            f_left, f_right = self._f_pair(left[mine], right[mine], goal[mine])
+            p_right = torch.sigmoid(f_left - f_right)
+            p = torch.where(y[mine] == 1, p_right, 1 - p_right)  # BT's P(the answer given)
+            index = who[mine]
+            counts = torch.bincount(index, minlength=len(self.flips)).float()
+            flips = self.flips
+            for _ in range(EM_ROUNDS):
+                e = flips[index]
+                flipped = e * (1 - p) / (e * (1 - p) + (1 - e) * p + 1e-12)  # E: P(this answer was flipped)
+                total = torch.zeros_like(flips).index_add_(0, index, flipped)
+                flips = (FLIP_PRIOR * PRIOR_LABELS + total) / (PRIOR_LABELS + counts)  # M, with the prior
+        self.flips = flips.clone()
+
     def update(self, rng: np.random.Generator) -> dict[str, float]:
         """Warm-started training on all training pairs; returns loss and held-out accuracy."""
         train = self._tensors(held_out=False)
         if train is None:
             return {}
         left, right, goal, y, who = train
-        modelled = self.reliability and self.flip_optimizer is not None
+        modelled = self.reliability and len(self.annotators) > 0
+        if modelled:
+            self._fit_flips(left, right, goal, y, who)
         losses = []
         for _ in range(self.steps_per_update):
             loss = torch.zeros((), device=self.device)
@@ -170,19 +195,15 @@ class GoalSelector:
                 flip = None
                 if modelled:
                     # labels without an annotator count as always right (flip 0)
-                    flip = torch.where(who[idx] >= 0, torch.sigmoid(self.flip_logits[who[idx].clamp(min=0)]), 0.0)
+                    flip = torch.where(who[idx] >= 0, self.flips[who[idx].clamp(min=0)], 0.0)
                 loss = loss + bradley_terry_loss(*self._f_pair(left[idx], right[idx], goal[idx], net), y[idx], flip)
             loss = loss / len(self.nets)
             for optimizer in self.optimizers:
                 optimizer.zero_grad(set_to_none=True)
-            if modelled:
-                self.flip_optimizer.zero_grad(set_to_none=True)
             loss.backward()
             for net, optimizer in zip(self.nets, self.optimizers, strict=True):
                 nn.utils.clip_grad_norm_(net.parameters(), self.grad_clip)
                 optimizer.step()
-            if modelled:
-                self.flip_optimizer.step()
             losses.append(float(loss.detach()))
         metrics = {"loss": float(np.mean(losses))}
         held = self._tensors(held_out=True)
@@ -197,8 +218,7 @@ class GoalSelector:
         return {"nets": [net.state_dict() for net in self.nets],
                 "optimizers": [optimizer.state_dict() for optimizer in self.optimizers],
                 "pairs": list(self.pairs), "skipped": self.skipped, "annotators": dict(self.annotators),
-                "label_counts": dict(self.label_counts), "flip_logits": self.flip_logits.detach().cpu(),
-                "flip_optimizer": self.flip_optimizer.state_dict() if self.flip_optimizer else None}
+                "label_counts": dict(self.label_counts), "flips": self.flips.cpu()}
 
     def load_state_dict(self, state: dict) -> None:
         nets = state["nets"] if "nets" in state else [state["net"]]  # older checkpoints: one net
@@ -212,11 +232,9 @@ class GoalSelector:
         self.skipped = state["skipped"]
         self.annotators = dict(state.get("annotators", {}))
         self.label_counts = dict(state.get("label_counts", {}))
-        self.flip_logits = torch.as_tensor(state.get("flip_logits", torch.zeros(0)), device=self.device).clone()
-        self.flip_optimizer = None
-        if len(self.annotators):
-            self.flip_logits.requires_grad_(True)
-            self.flip_optimizer = torch.optim.Adam([self.flip_logits], lr=self.reliability_lr)
-            if state.get("flip_optimizer"):
-                self.flip_optimizer.load_state_dict(state["flip_optimizer"])
+        if "flips" in state:
+            flips = torch.as_tensor(state["flips"])
+        else:  # checkpoints of the gradient-fitted model kept logits
+            flips = torch.sigmoid(torch.as_tensor(state.get("flip_logits", torch.zeros(0))).detach())
+        self.flips = flips.to(self.device).clone()
         self._cached = {False: (0, None), True: (0, None)}

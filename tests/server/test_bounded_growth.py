@@ -154,11 +154,14 @@ class SlowFlakyBroker(InProcessBroker):
     def __init__(self, failing: str):
         super().__init__()
         self.failing, self.failed_at, self.published_at = failing, None, None
+        self.others_at: list[float] = []  # when each other label was delivered
 
     def deliver(self, deliveries):
         time.sleep(0.02)
         published = []
         for d in deliveries:
+            if d.label.label_id != self.failing:
+                self.others_at.append(time.monotonic())
             if d.label.label_id == self.failing and self.failed_at is None:
                 self.failed_at = time.monotonic()
                 published.append(False)
@@ -196,7 +199,9 @@ def test_the_outbox_retries_a_failed_publish_while_new_labels_keep_coming(databa
         assert broker.failed_at is not None, "the delivery tried it first"
         assert broker.published_at is not None, "the outbox never retried it while labels kept coming"
         assert broker.published_at - broker.failed_at < 2 * interval + 0.3, "by the next round or the one after"
-        assert outbox.delivery.pending() > 0, "the queue was busy all along"
+        # the premise, checked: other labels went out between the failure and the retry (a pending()
+        # count read afterwards can be 0 on a loaded machine, where the feeder falls behind)
+        assert any(broker.failed_at < t < broker.published_at for t in broker.others_at), "labels kept coming"
     finally:
         stop.set()
         feeder.join()

@@ -109,6 +109,25 @@ def test_the_reliability_model_ranks_the_adversaries_last_and_learns_the_task_th
     assert agreement_with_the_truth(env, modelled, test) > agreement_with_the_truth(env, plain, test)
 
 
+def test_a_crowd_of_many_annotators_with_few_answers_each_does_not_learn_the_task_backwards(env):
+    # as in the loop: 20 careful annotators (noise 0.3, skips 0.1), ten answers at a time and an update
+    # after each batch. Fitted by gradient beside f, this seed's flip probabilities outran f at the
+    # start and settled on the mirror solution (every e near 1, f backwards: 14% agreement with the
+    # true order), which is how a crowd run through the server ended at success 0 in CI
+    torch.manual_seed(1)
+    crowd = SyntheticCrowdFeedback(env, annotators=20, mix={"oracle": 1.0}, noise_std=0.3, skip_prob=0.1, seed=1)
+    space = env.observation_space
+    selector = GoalSelector(space["observation"].low, space["observation"].high, space["desired_goal"].low,
+                            space["desired_goal"].high, device=torch.device("cpu"))
+    rng = np.random.default_rng(1)
+    queries = random_queries(env, 600, seed=101)
+    for start in range(0, len(queries), 10):
+        selector.add(crowd.request(queries[start:start + 10]), rng)
+        selector.update(rng)
+    assert min(selector.reliabilities().values()) > 0.5
+    assert agreement_with_the_truth(env, selector, random_queries(env, 400, seed=5)) > 0.65
+
+
 def test_lazy_and_random_annotators_are_estimated_near_a_coin(env):
     crowd = SyntheticCrowdFeedback(env, annotators=10, mix={"oracle": 0.6, "lazy": 0.2, "random": 0.2}, seed=6)
     selector = fitted_selector(env, crowd.request(random_queries(env, 1500, seed=7)), reliability=True)
