@@ -767,29 +767,32 @@ def bench_crowd(
 
 @bench_app.command("report")
 def bench_report(
-    benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
+    benchmarks_file: Annotated[list[Path], typer.Option(help="A page to rebuild (give it again for more pages).")] = [  # noqa: B006
+        Path("BENCHMARKS.md"), Path("docs/benchmarks/tables.md")],
     kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept (summary.json, metrics.csv).")] = Path("docs/benchmarks/runs"),
     check: Annotated[bool, typer.Option(help="Change nothing; exit 1 if a table differs from its kept runs.")] = False,
     plots: Annotated[bool, typer.Option(help="Also redraw the curves of the nav and robot tables.")] = False,
 ) -> None:
-    """Rebuild every table of BENCHMARKS.md from the runs kept under --keep."""
+    """Rebuild every table of BENCHMARKS.md and of the page of further tables from the runs kept under --keep."""
     from huge.bench.common import KeptRunMismatch
     from huge.bench.report import UnknownSection, draw_pictures, rebuild
 
-    if not benchmarks_file.exists():
-        fail(f"{benchmarks_file} does not exist; run from the repository's root or pass --benchmarks-file")
-    try:
-        text = rebuild(benchmarks_file, kept)
-    except (KeptRunMismatch, UnknownSection) as exc:
-        fail(str(exc))
-    if check:
-        if text != benchmarks_file.read_text():
-            fail(f"{benchmarks_file} differs from what its kept runs give; run huge bench report to rebuild it", code=1)
-        console.print(f"{benchmarks_file}: every table matches its kept runs")
-        return
-    benchmarks_file.write_text(text)
-    drawn = draw_pictures(benchmarks_file, kept) if plots else []
-    console.print(f"rebuilt {benchmarks_file} from {kept}" + (f"; drew {len(drawn)} pictures" if drawn else ""))
+    for page in benchmarks_file:
+        if not page.exists():
+            fail(f"{page} does not exist; run from the repository's root or pass --benchmarks-file")
+    for page in benchmarks_file:
+        try:
+            text = rebuild(page, kept)
+        except (KeptRunMismatch, UnknownSection) as exc:
+            fail(str(exc))
+        if check:
+            if text != page.read_text():
+                fail(f"{page} differs from what its kept runs give; run huge bench report to rebuild it", code=1)
+            console.print(f"{page}: every table matches its kept runs")
+            continue
+        page.write_text(text)
+        drawn = draw_pictures(page, kept) if plots else []
+        console.print(f"rebuilt {page} from {kept}" + (f"; drew {len(drawn)} pictures" if drawn else ""))
 
 
 def _parse_seeds(text: str) -> list[int]:

@@ -6,16 +6,24 @@ other way with probability e_a (a flip probability, as in Dawid-Skene's one-coin
 
     P(answer) = (1 - e_a) * BT(answer) + e_a * (1 - BT(answer)).
 
-f and the e_a are fitted by EM, once per update: the E step gives each of a's answers the posterior
+The e_a are fitted by EM, once per update: the E step gives each of a's answers the posterior
 probability that it was flipped under the current f, the M step sets e_a to their mean with a Beta
-prior of PRIOR_LABELS pseudo-answers at FLIP_PRIOR (an annotator with few answers stays near the
-prior), and f then takes its gradient steps on the mixture likelihood with the e_a held fixed.
-A careful annotator ends near e = 0, one who answers backwards near 1, and one whose answers carry
-nothing (a coin, or always the same side) near 1/2, where its labels pull f neither way. The closed
-form is why it is stable: fitted by gradient beside f (an earlier version), the e_a of a crowd of
-many annotators with few answers each could outrun f at the start and settle on the mirror solution
-(every e_a near 1, f backwards). Labels without an annotator (one oracle, a labels file) use plain
-Bradley-Terry."""
+prior of PRIOR_LABELS pseudo-answers at the crowd's typical e (an annotator with few answers is
+taken for a typical one, until its answers say otherwise). Measured against f, every e_a also holds f's own mistakes, which are the same for everyone:
+f then trains on the mixture likelihood with each annotator's flip probability *relative to the
+crowd's typical one* (the label-weighted median e_ref; two flips in a row, e_a = e_ref (1 - r_a) +
+(1 - e_ref) r_a, give r_a = (e_a - e_ref) / (1 - 2 e_ref)). So a crowd of careful annotators, or a
+single one, trains f as plain Bradley-Terry does; one who answers backwards ends near r = 1, and one
+whose answers carry nothing (a coin, or always the same side) near 1/2, where its labels pull f
+neither way. The reported reliability is 1 - r_a.
+
+Why EM and not gradient: fitted by gradient beside f (an earlier version), the flip probabilities
+of a crowd of many annotators with few answers each could outrun f at the start and settle on the
+mirror solution (every e near 1, f backwards). The typical annotator is the reference because the
+absolute e_a, used directly, damped f's pull from exactly the labels it got wrong: one careful
+annotator needed 1.7x the labels of plain Bradley-Terry. The model assumes most labels come from
+careful annotators. Labels without an annotator (one oracle, a labels file) count as the typical
+annotator's."""
 
 from __future__ import annotations
 
@@ -42,8 +50,8 @@ def bradley_terry_loss(f_left: torch.Tensor, f_right: torch.Tensor, right_closer
     return -torch.log((1 - flip) * p + flip * (1 - p) + 1e-7).mean()
 
 
-FLIP_PRIOR = 0.1  # the prior's flip probability: annotators are mostly right (it also breaks the mirror symmetry)
-PRIOR_LABELS = 10.0  # the prior's weight, in answers
+FLIP_PRIOR = 0.1  # a new annotator's e, before any fit: annotators are mostly right
+PRIOR_LABELS = 10.0  # the prior's weight, in answers: an annotator's e is pulled toward the crowd's typical one
 EM_ROUNDS = 3  # E and M steps per update (cheap: f is evaluated once)
 
 
@@ -72,7 +80,8 @@ class GoalSelector:
         self.reliability = reliability
         self.annotators: dict[str, int] = {}  # annotator id -> index into the flip probabilities
         self.label_counts: dict[str, int] = {}  # every label each annotator gave, "I don't know" included
-        self.flips = torch.zeros(0, device=device)  # e_a, by annotator index
+        self.flips = torch.zeros(0, device=device)  # e_a against f, by annotator index
+        self.relative_flips = torch.zeros(0, device=device)  # r_a, against the typical annotator
         self.skipped = 0
         # the pairs as tensors, grown as pairs arrive: {held_out: (pairs seen, tensors or None)}
         self._cached: dict[bool, tuple[int, tuple[torch.Tensor, ...] | None]] = {False: (0, None), True: (0, None)}
@@ -104,14 +113,15 @@ class GoalSelector:
         if annotator not in self.annotators:
             self.annotators[annotator] = len(self.annotators)
             self.flips = torch.cat([self.flips, torch.full((1,), FLIP_PRIOR, device=self.device)])
+            self.relative_flips = torch.cat([self.relative_flips, torch.zeros(1, device=self.device)])
         return self.annotators[annotator]
 
     def reliabilities(self) -> dict[str, float]:
-        """Each annotator's estimated reliability, 1 - its flip probability (the prior's until fitted);
-        none without the reliability model."""
+        """Each annotator's estimated reliability, 1 - its flip probability relative to the crowd's
+        typical annotator (1 until fitted); none without the reliability model."""
         if not self.reliability:
             return {}
-        flips = self.flips.cpu().numpy()
+        flips = self.relative_flips.cpu().numpy()
         return {a: float(1.0 - flips[i]) for a, i in self.annotators.items()}
 
     def distances(self, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -172,11 +182,22 @@ class GoalSelector:
             counts = torch.bincount(index, minlength=len(self.flips)).float()
             flips = self.flips
             for _ in range(EM_ROUNDS):
+                typical = self._typical(flips, counts)
                 e = flips[index]
                 flipped = e * (1 - p) / (e * (1 - p) + (1 - e) * p + 1e-12)  # E: P(this answer was flipped)
                 total = torch.zeros_like(flips).index_add_(0, index, flipped)
-                flips = (FLIP_PRIOR * PRIOR_LABELS + total) / (PRIOR_LABELS + counts)  # M, with the prior
-        self.flips = flips.clone()
+                flips = (typical * PRIOR_LABELS + total) / (PRIOR_LABELS + counts)  # M, with the crowd as prior
+            typical = self._typical(flips, counts)
+            relative = ((flips - typical) / (1 - 2 * typical)).clamp(0.0, 1.0)
+        self.flips, self.relative_flips = flips.clone(), relative.clone()
+
+    @staticmethod
+    def _typical(flips: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+        """The crowd's typical annotator's e: the label-weighted median (below 1/2, or f would be
+        backwards)."""
+        order = torch.argsort(flips)
+        middle = torch.searchsorted(torch.cumsum(counts[order], 0), counts.sum() / 2)
+        return flips[order[middle.clamp(max=len(order) - 1)]].clamp(max=0.45)
 
     def update(self, rng: np.random.Generator) -> dict[str, float]:
         """Warm-started training on all training pairs; returns loss and held-out accuracy."""
@@ -194,8 +215,8 @@ class GoalSelector:
                 idx = torch.as_tensor(rng.integers(0, len(y), size=min(self.batch_size, len(y))), device=self.device)
                 flip = None
                 if modelled:
-                    # labels without an annotator count as always right (flip 0)
-                    flip = torch.where(who[idx] >= 0, self.flips[who[idx].clamp(min=0)], 0.0)
+                    # labels without an annotator count as the typical annotator's (relative flip 0)
+                    flip = torch.where(who[idx] >= 0, self.relative_flips[who[idx].clamp(min=0)], 0.0)
                 loss = loss + bradley_terry_loss(*self._f_pair(left[idx], right[idx], goal[idx], net), y[idx], flip)
             loss = loss / len(self.nets)
             for optimizer in self.optimizers:
@@ -218,7 +239,8 @@ class GoalSelector:
         return {"nets": [net.state_dict() for net in self.nets],
                 "optimizers": [optimizer.state_dict() for optimizer in self.optimizers],
                 "pairs": list(self.pairs), "skipped": self.skipped, "annotators": dict(self.annotators),
-                "label_counts": dict(self.label_counts), "flips": self.flips.cpu()}
+                "label_counts": dict(self.label_counts), "flips": self.flips.cpu(),
+                "relative_flips": self.relative_flips.cpu()}
 
     def load_state_dict(self, state: dict) -> None:
         nets = state["nets"] if "nets" in state else [state["net"]]  # older checkpoints: one net
@@ -237,4 +259,6 @@ class GoalSelector:
         else:  # checkpoints of the gradient-fitted model kept logits
             flips = torch.sigmoid(torch.as_tensor(state.get("flip_logits", torch.zeros(0))).detach())
         self.flips = flips.to(self.device).clone()
+        # checkpoints of the earlier models used the absolute flips; the next update refits both
+        self.relative_flips = torch.as_tensor(state.get("relative_flips", flips)).to(self.device).clone()
         self._cached = {False: (0, None), True: (0, None)}

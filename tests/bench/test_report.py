@@ -15,17 +15,20 @@ from huge.cli import app
 
 ROOT = Path(__file__).resolve().parents[2]
 PAGE = ROOT / "BENCHMARKS.md"
+MORE = ROOT / "docs" / "benchmarks" / "tables.md"  # the page of further tables, rebuilt with it
 KEPT = ROOT / "docs" / "benchmarks" / "runs"
 
 
 def test_the_page_is_what_its_kept_runs_give_byte_for_byte():
-    assert rebuild(PAGE, KEPT) == PAGE.read_text(), "run `huge bench report` and commit BENCHMARKS.md"
+    for page in (PAGE, MORE):
+        assert rebuild(page, KEPT) == page.read_text(), f"run `huge bench report` and commit {page.name}"
 
 
 def test_the_page_is_short_and_every_table_it_shows_has_kept_runs():
     text = PAGE.read_text()
     assert len(text.splitlines()) <= 250
     assert "No kept runs in" not in text and "No kept record in" not in text
+    assert "No kept runs in" not in MORE.read_text() and "(docs/benchmarks/tables.md)" in text
 
 
 def test_report_check_exits_nonzero_when_a_table_differs(tmp_path):
