@@ -366,6 +366,43 @@ def bench_labels(
         fail(str(exc))
 
 
+@bench_app.command("stability")
+def bench_stability(
+    tasks: Annotated[str, typer.Option(help="Comma-separated: four_rooms, maze, corridor, spiral, rooms_grid.")] =
+        "four_rooms,maze,corridor,spiral,rooms_grid",
+    seeds: Annotated[str, typer.Option(help="Seeds: '0-2' or '0,1,2'.")] = "0-2",
+    jobs: Annotated[int, typer.Option(min=1, help="Runs side by side (one torch thread each).")] = 2,
+    budget_scale: Annotated[float, typer.Option(min=0.0, help="Each task's budget times this (a quick look).")] = 1.0,
+    out: Annotated[Path, typer.Option("--out", "-o")] = Path("runs/bench-stability"),
+    benchmarks_file: BenchmarksFile = Path("BENCHMARKS.md"),
+    kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept.")] = Path("docs/benchmarks/runs"),
+    set_: BenchOverrides = None,
+    reuse: Annotated[bool, typer.Option(help="Take the runs already finished in --out; train the rest.")] = False,
+    ray_address: BenchRayAddress = None,
+) -> None:
+    """Does the greedy policy stay solved once it first passes? Fixed budgets, no early stop; a table in BENCHMARKS.md
+    (the Pusher's row from the robot table's kept runs)."""
+    from huge.bench.stability import TASKS, run_stability_bench
+    from trainer.cluster import ClusterError
+
+    chosen = [t.strip() for t in tasks.split(",") if t.strip()]
+    unknown = [t for t in chosen if t not in TASKS]
+    if unknown or not chosen:
+        fail(f"unknown tasks {', '.join(unknown) or '(none given)'}; expected some of: {', '.join(TASKS)}")
+    if budget_scale <= 0:
+        fail(f"--budget-scale must be above 0, got {budget_scale:g}")
+    try:
+        seed_list = _parse_seeds(seeds)
+    except ValueError as exc:
+        fail(str(exc))
+    try:
+        run_stability_bench(tasks=chosen, seeds=seed_list, jobs=jobs, out=out, kept=kept, benchmarks_file=benchmarks_file,
+                            overrides=_parse_overrides(set_ or []), console=console, reuse=reuse,
+                            budget_scale=budget_scale, ray_address=ray_address)
+    except ClusterError as exc:
+        fail(str(exc))
+
+
 @app.command()
 def serve(
     host: Annotated[str, typer.Option(help="Address to bind.")] = "127.0.0.1",

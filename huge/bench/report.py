@@ -6,7 +6,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from huge.bench import abuse, crowd, envs, labels, nav, robots, rollouts, server
+from huge.bench import abuse, crowd, envs, labels, nav, robots, rollouts, server, stability
 
 MARKER = re.compile(r"<!-- bench:(?P<key>[^ ]+) -->\n.*?<!-- /bench:(?P=key) -->\n", re.S)
 
@@ -31,10 +31,12 @@ def build_section(key: str, kept: Path, page: Path) -> str:
         return envs.envs_table(kept / "envs")
     if key.startswith("rollouts:"):
         return rollouts.rollout_table(kept / "rollouts", key.removeprefix("rollouts:"))
+    if key == stability.FOLDER:
+        return stability.stability_table(kept)
     if key.startswith("labels:"):
         return labels.labels_table(kept / f"labels-{key.removeprefix('labels:')}")
     raise UnknownSection(f"{page} marks a section 'bench:{key}' that no bench builds; expected nav:<env>-noise<sigma>, "
-                         "robots, server, server-think<seconds>, crowd, crowd-abuse, envs, rollouts:<env> or labels:<env>")
+                         "robots, server, server-think<seconds>, crowd, crowd-abuse, envs, rollouts:<env>, labels:<env> or stability")
 
 
 def rebuild(page: Path, kept: Path) -> str:

@@ -1,9 +1,14 @@
 import json
+import shutil
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
 
+from huge.bench.report import rebuild
 from huge.cli import app
+
+ROOT = Path(__file__).resolve().parents[2]
 
 runner = CliRunner()
 TINY = ["--set", "policy_hidden=[32,32]", "--set", "selector_hidden=[16,16]", "--set", "policy_updates_per_episode=5",
@@ -230,6 +235,25 @@ def test_bench_nav_runs_a_map_of_ones_own_and_reports_how_steady_the_policy_stay
     assert "evaluations passing after the first pass" in text
     assert (tmp_path / "kept" / "nav2d-tiny-noise0" / "gcsl-s0" / "summary.json").exists()
     assert run("bench", "nav", "--env", "nav2d", "--out", tmp_path / "x").exit_code == 2
+
+
+def test_bench_stability_runs_without_a_stop_and_reads_the_pushers_row_from_the_robot_table(tmp_path):
+    bench_file, kept = tmp_path / "BENCH.md", tmp_path / "kept"
+    shutil.copytree(ROOT / "docs" / "benchmarks" / "runs" / "pusher", kept / "pusher")  # the robot table's runs
+    result = run("bench", "stability", "--tasks", "four_rooms,corridor", "--seeds", "0", "--budget-scale", "0.005",
+                 "--jobs", "2", "--out", tmp_path / "bench", "--benchmarks-file", bench_file, "--keep", kept, *TINY)
+    assert result.exit_code == 0, result.output
+    text = bench_file.read_text()
+    assert "--budget-scale 0.005" in text and "| four_rooms | 1 | 500 env steps | 2 |" in text
+    assert "| corridor | 1 | 1,500 env steps |" in text
+    pusher = next(line for line in text.splitlines() if line.startswith("| pusher |"))
+    assert "| 4 | the robot table's | 5 |" in pusher and "not met" in pusher  # 65-85% after the first pass
+    for name in ("four_rooms-s0", "corridor-s0"):
+        summary = json.loads((kept / "stability" / name / "summary.json").read_text())
+        assert summary["config"]["stop_on_success"] is False
+    assert rebuild(bench_file, kept) == text  # huge bench report gives the same table
+    bad = run("bench", "stability", "--tasks", "four_rooms,moon", "--out", tmp_path / "x")
+    assert bad.exit_code == 2 and "unknown tasks moon" in " ".join(bad.output.split())
 
 
 def test_a_crowd_mix_that_does_not_add_up_is_one_clear_line(tmp_path):
