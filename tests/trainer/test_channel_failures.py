@@ -5,6 +5,7 @@ logged at warning level with its cause (repeats rate-limited), and a run that ha
 import io
 import json
 import logging
+import re
 import time
 
 import pytest
@@ -124,7 +125,8 @@ def test_a_silent_crowd_is_named_once_the_silence_is_longer_than_label_silence_s
         crowd.request([])
         crowd.request([])
     problem = crowd.problem()
-    assert problem is not None and problem.startswith("no label for 1 s while 3 queries wait")
+    # 1 s, or more on a loaded machine (each request waits its timeout too)
+    assert problem is not None and re.match(r"no label for \d+ s while 3 queries wait", problem), problem
     assert "is the crowd server reachable? (crowd: http://crowd.example/e/exp)" in problem
     assert sum("no label for" in m for m in warnings_of(caplog)) == 1, "logged once per silence"
     answer(broker, "exp", queries[0].query_id)
