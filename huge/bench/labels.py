@@ -34,16 +34,24 @@ VARIANTS: dict[str, dict] = {
     "plain-disagreement": {"reliability_model": False, "query_selection": "disagreement"},
     "model-disagreement": {"reliability_model": True, "query_selection": "disagreement"},
 }
-"""How the trainer takes them. With the model and no crowd, the one synthetic human's labels carry
-an id of their own (annotators 1), so that its flip probability is learned too."""
+"""How the trainer takes them."""
+
+
+def runs_on_its_own(condition: str, variant: str) -> bool:
+    """False for the model's variants of a condition without a crowd: one annotator is the crowd's
+    typical annotator, its flip relative to itself is 0, and the model is plain Bradley-Terry, so
+    those runs would be the plain variant's again (the table says so instead)."""
+    return not (VARIANTS[variant]["reliability_model"] and not CONDITIONS[condition].get("annotators"))
+
+
+def baseline_variant(variant: str) -> str:
+    """The clean condition's cell that a variant's "x clean" is against."""
+    return variant if runs_on_its_own("clean", variant) else variant.replace("model-", "plain-", 1)
 
 
 def run_config(condition: str, variant: str) -> dict:
     """The TrainConfig fields of one cell of the table."""
-    fields = {**CONDITIONS[condition], **VARIANTS[variant]}
-    if fields["reliability_model"] and not fields.get("annotators"):
-        fields.update(annotators=1, crowd_mix="oracle:1")
-    return fields
+    return {**CONDITIONS[condition], **VARIANTS[variant]}
 
 
 def expected_config(record: dict, condition: str, variant: str, seed: int) -> TrainConfig:
@@ -63,7 +71,7 @@ def run_labels_bench(*, env: str, conditions: list[str], variants: list[str], se
               "seeds": seeds, "max_env_steps": max_env_steps, "overrides": overrides, "jobs": jobs}
     runs = []
     for condition in conditions:
-        for variant in variants:
+        for variant in (v for v in variants if runs_on_its_own(condition, v)):
             for seed in seeds:
                 run_dir = out / table / f"{condition}-{variant}-s{seed}"
                 cmd = [sys.executable, "-m", "huge.cli", "train", "--env", env, "--mode", "huge", "--seed", str(seed),
@@ -73,7 +81,8 @@ def run_labels_bench(*, env: str, conditions: list[str], variants: list[str], se
                 runs.append(TrainingRun(f"{condition} {variant} seed {seed}", run_dir, cmd,
                                         expected_config(record, condition, variant, seed)))
     console.print(f"bench labels: {len(runs)} runs ({len(conditions)} conditions x {len(variants)} variants x "
-                  f"seeds {seeds}), {jobs} at a time, budget {max_env_steps:,} env steps")
+                  f"seeds {seeds}, less the model's variants of one synthetic human, which are the plain ones), "
+                  f"{jobs} at a time, budget {max_env_steps:,} env steps")
     train_and_keep(runs, kept / table, record, jobs=jobs, reuse=reuse, console=console, ray_address=ray_address)
     section = labels_table(kept / table)
     update_section(benchmarks_file, f"labels:{env}", section)
@@ -99,15 +108,20 @@ def labels_table(folder: Path) -> str:
              f"`{record['command']}` ({record['date']}; {record['machine']}; {record['jobs']} runs side by side; about "
              f"{record['elapsed_s']} s in all). Each run stops on success (budget {record['max_env_steps']:,} env "
              "steps); medians over the seeds that got there; x clean: against the clean condition's median in the "
-             "same variant; ranking: the Spearman correlation of the reliability estimates with the true profiles "
+             "same variant (the plain one's where the model's clean cell is plain's); ranking: the Spearman correlation of the reliability estimates with the true profiles "
              "(median over seeds) and the share of non-oracle annotators among as many lowest estimates.", "",
              "| condition | variant | reached success >= 0.9 | labels to success (x clean) "
              "| env steps to success (x clean) | ranking: Spearman, careless at bottom |",
              "|---|---|---|---|---|---|"]
     for condition in record["conditions"]:
         for variant in record["variants"]:
+            if not runs_on_its_own(condition, variant):
+                same = variant.replace("model-", "plain-", 1)
+                lines.append(f"| {condition} | {variant} | = {same} (one annotator: the model is plain Bradley-Terry) "
+                             f"| = {same} | = {same} | - |")
+                continue
             runs = cells.get((condition, variant), [])
-            clean = cells.get(("clean", variant), [])
+            clean = cells.get(("clean", baseline_variant(variant)), [])
             reached = sum(r["env_steps_to_success"] is not None for r in runs)
             labels, steps = to_success(runs, "labels_to_success"), to_success(runs, "env_steps_to_success")
             base_labels, base_steps = to_success(clean, "labels_to_success"), to_success(clean, "env_steps_to_success")

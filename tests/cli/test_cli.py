@@ -209,15 +209,15 @@ def test_bench_labels_writes_a_table_of_conditions_and_variants(tmp_path):
     assert result.exit_code == 0, result.output
     text = bench_file.read_text()
     assert "### labels: four_rooms, HuGE under uneven labels" in text
-    for cell in ("| clean | plain-random |", "| clean | model-random |", "| adversarial30 | model-random |"):
+    for cell in ("| clean | plain-random |", "| adversarial30 | plain-random |", "| adversarial30 | model-random |",
+                 "| clean | model-random | = plain-random (one annotator: the model is plain Bradley-Terry) |"):
         assert cell in text
     kept = tmp_path / "kept" / "labels-four_rooms"
+    # one synthetic human's model runs would be the plain ones again: not run
     assert sorted(p.name for p in kept.iterdir()) == ["adversarial30-model-random-s0", "adversarial30-plain-random-s0",
-                                                      "bench.json", "clean-model-random-s0", "clean-plain-random-s0"]
+                                                      "bench.json", "clean-plain-random-s0"]
     crowd = json.loads((kept / "adversarial30-model-random-s0" / "summary.json").read_text())
     assert crowd["config"]["annotators"] == 20 and crowd["config"]["reliability_model"] is True
-    one = json.loads((kept / "clean-model-random-s0" / "summary.json").read_text())
-    assert one["config"]["annotators"] == 1  # the model learns the one synthetic human's flips too
     bad = run("bench", "labels", "--conditions", "clean,noisy", "--out", tmp_path / "x")
     assert bad.exit_code == 2 and "unknown conditions noisy" in " ".join(bad.output.split())
 
