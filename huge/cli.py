@@ -56,6 +56,10 @@ BenchRayAddress = Annotated[str | None, typer.Option("--ray-address", show_defau
                                                           "HOST:PORT; --jobs caps how many run at once.")]
 BenchOverrides = Annotated[list[str] | None, typer.Option("--set", help="TrainConfig override KEY=VALUE for every run.")]
 BenchmarksFile = Annotated[Path, typer.Option(help="Markdown file to record the table in.")]
+BenchKept = Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept (summary.json, metrics.csv).")]
+BenchJobs = Annotated[int, typer.Option(min=1, help="Runs side by side (one torch thread each).")]
+BenchReuse = Annotated[bool, typer.Option(help="Take the runs already finished in --out (their configuration "
+                                               "checked); train the rest.")]
 
 
 def _env_kwargs(text: str | None) -> dict:
@@ -293,13 +297,13 @@ def bench_nav(
     seeds: Annotated[str, typer.Option(help="Seeds: '0-4' or '0,1,2'.")] = "0-4",
     max_env_steps: Annotated[int, typer.Option("--max-env-steps", "--steps", "-n", min=1)] = 40_000,
     noise: Annotated[float, typer.Option("--noise", "--noise-std", min=0.0)] = 0.0,
-    jobs: Annotated[int, typer.Option(min=1, help="Runs side by side (one torch thread each).")] = 2,
+    jobs: BenchJobs = 2,
     stop_on_success: Annotated[bool, typer.Option("--stop-on-success/--no-stop-on-success")] = True,
     out: Annotated[Path, typer.Option("--out", "-o")] = Path("runs/bench"),
     benchmarks_file: BenchmarksFile = Path("BENCHMARKS.md"),
-    kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept (summary.json, metrics.csv).")] = Path("docs/benchmarks/runs"),
+    kept: BenchKept = Path("docs/benchmarks/runs"),
     set_: BenchOverrides = None,
-    reuse: Annotated[bool, typer.Option(help="Rebuild the table from runs already in --out (no training).")] = False,
+    reuse: BenchReuse = False,
     ray_address: BenchRayAddress = None,
 ) -> None:
     """Run modes x seeds side by side; write the paper-style table to BENCHMARKS.md and a PNG of the curves."""
@@ -336,12 +340,12 @@ def bench_labels(
         "plain-random,model-random,plain-disagreement,model-disagreement",
     seeds: Annotated[str, typer.Option(help="Seeds: '0-4' or '0,1,2'.")] = "0-4",
     max_env_steps: Annotated[int, typer.Option("--max-env-steps", "--steps", "-n", min=1)] = 100_000,
-    jobs: Annotated[int, typer.Option(min=1, help="Runs side by side (one torch thread each).")] = 2,
+    jobs: BenchJobs = 2,
     out: Annotated[Path, typer.Option("--out", "-o")] = Path("runs/bench-labels"),
     benchmarks_file: BenchmarksFile = Path("BENCHMARKS.md"),
-    kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept.")] = Path("docs/benchmarks/runs"),
+    kept: BenchKept = Path("docs/benchmarks/runs"),
     set_: BenchOverrides = None,
-    reuse: Annotated[bool, typer.Option(help="Rebuild the table from runs already in --out (no training).")] = False,
+    reuse: BenchReuse = False,
     ray_address: BenchRayAddress = None,
 ) -> None:
     """HuGE under uneven labels: conditions x variants x seeds, each run to success; a table in BENCHMARKS.md."""
@@ -371,13 +375,13 @@ def bench_stability(
     tasks: Annotated[str, typer.Option(help="Comma-separated: four_rooms, maze, corridor, spiral, rooms_grid.")] =
         "four_rooms,maze,corridor,spiral,rooms_grid",
     seeds: Annotated[str, typer.Option(help="Seeds: '0-2' or '0,1,2'.")] = "0-2",
-    jobs: Annotated[int, typer.Option(min=1, help="Runs side by side (one torch thread each).")] = 2,
+    jobs: BenchJobs = 2,
     budget_scale: Annotated[float, typer.Option(min=0.0, help="Each task's budget times this (a quick look).")] = 1.0,
     out: Annotated[Path, typer.Option("--out", "-o")] = Path("runs/bench-stability"),
     benchmarks_file: BenchmarksFile = Path("BENCHMARKS.md"),
-    kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept.")] = Path("docs/benchmarks/runs"),
+    kept: BenchKept = Path("docs/benchmarks/runs"),
     set_: BenchOverrides = None,
-    reuse: Annotated[bool, typer.Option(help="Take the runs already finished in --out; train the rest.")] = False,
+    reuse: BenchReuse = False,
     ray_address: BenchRayAddress = None,
 ) -> None:
     """Does the greedy policy stay solved once it first passes? Fixed budgets, no early stop; a table in BENCHMARKS.md
@@ -621,7 +625,7 @@ def bench_server(
         "postgresql://postgres@127.0.0.1:5432/postgres",
     redis_url: Annotated[str, typer.Option()] = "redis://127.0.0.1:6379/0",
     benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
-    kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept (summary.json, metrics.csv).")] = Path("docs/benchmarks/runs"),
+    kept: BenchKept = Path("docs/benchmarks/runs"),
 ) -> None:
     """Load-test uvicorn + PostgreSQL + Redis on 127.0.0.1 with simulated annotators; record in BENCHMARKS.md."""
     from huge.bench.server import run_server_bench
@@ -692,7 +696,7 @@ def bench_robots(
     reuse: Annotated[bool, typer.Option(help="Rebuild the table from finished runs in --out.")] = False,
     workers: Annotated[int, typer.Option(min=0, max=64, help="RolloutWorker actors (on Ray) per run.")] = 0,
     benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
-    kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept (summary.json, metrics.csv).")] = Path("docs/benchmarks/runs"),
+    kept: BenchKept = Path("docs/benchmarks/runs"),
     ray_address: BenchRayAddress = None,
 ) -> None:
     """HuGE (oracle labels) on the robot tasks under the robot table's protocol (the paper's budget as the
@@ -757,7 +761,7 @@ def bench_envs(
     renders: Annotated[int, typer.Option(min=10)] = 300,
     repeats: Annotated[int, typer.Option(min=1, max=20)] = 5,
     benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
-    kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept (summary.json, metrics.csv).")] = Path("docs/benchmarks/runs"),
+    kept: BenchKept = Path("docs/benchmarks/runs"),
 ) -> None:
     """Env steps/s and images/s (render_state) per env; record in BENCHMARKS.md."""
     from huge.bench.envs import run_env_bench
@@ -785,7 +789,7 @@ def bench_crowd(
     redis_url: Annotated[str, typer.Option()] = "redis://127.0.0.1:6379/0",
     out: Annotated[Path, typer.Option("--out", "-o")] = Path("runs/bench-crowd"),
     benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
-    kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept (summary.json, metrics.csv).")] = Path("docs/benchmarks/runs"),
+    kept: BenchKept = Path("docs/benchmarks/runs"),
 ) -> None:
     """FourRooms end to end with simulated annotators over HTTP (distributed and embedded); record in BENCHMARKS.md."""
     from huge.bench.crowd import run_crowd_bench
@@ -806,7 +810,7 @@ def bench_crowd(
 def bench_report(
     benchmarks_file: Annotated[list[Path], typer.Option(help="A page to rebuild (give it again for more pages).")] = [  # noqa: B006
         Path("BENCHMARKS.md"), Path("docs/benchmarks/tables.md")],
-    kept: Annotated[Path, typer.Option("--keep", help="Where the table's runs are kept (summary.json, metrics.csv).")] = Path("docs/benchmarks/runs"),
+    kept: BenchKept = Path("docs/benchmarks/runs"),
     check: Annotated[bool, typer.Option(help="Change nothing; exit 1 if a table differs from its kept runs.")] = False,
     plots: Annotated[bool, typer.Option(help="Also redraw the curves of the nav and robot tables.")] = False,
 ) -> None:

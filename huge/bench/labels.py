@@ -44,9 +44,14 @@ def runs_on_its_own(condition: str, variant: str) -> bool:
     return not (VARIANTS[variant]["reliability_model"] and not CONDITIONS[condition].get("annotators"))
 
 
+def plain_twin(variant: str) -> str:
+    """The variant with the same query selection and no reliability model."""
+    return variant.replace("model-", "plain-", 1)
+
+
 def baseline_variant(variant: str) -> str:
     """The clean condition's cell that a variant's "x clean" is against."""
-    return variant if runs_on_its_own("clean", variant) else variant.replace("model-", "plain-", 1)
+    return variant if runs_on_its_own("clean", variant) else plain_twin(variant)
 
 
 def run_config(condition: str, variant: str) -> dict:
@@ -108,15 +113,15 @@ def labels_table(folder: Path) -> str:
              f"`{record['command']}` ({record['date']}; {record['machine']}; {record['jobs']} runs side by side; about "
              f"{record['elapsed_s']} s in all). Each run stops on success (budget {record['max_env_steps']:,} env "
              "steps); medians over the seeds that got there; x clean: against the clean condition's median in the "
-             "same variant (the plain one's where the model's clean cell is plain's); ranking: the Spearman correlation of the reliability estimates with the true profiles "
-             "(median over seeds) and the share of non-oracle annotators among as many lowest estimates.", "",
+             "same variant (the plain one's where the model's clean cell is plain's); ranking: the Spearman "
+             "correlation of the reliability estimates with the true profiles (median over seeds) and the share of non-oracle annotators among as many lowest estimates.", "",
              "| condition | variant | reached success >= 0.9 | labels to success (x clean) "
              "| env steps to success (x clean) | ranking: Spearman, careless at bottom |",
              "|---|---|---|---|---|---|"]
     for condition in record["conditions"]:
         for variant in record["variants"]:
             if not runs_on_its_own(condition, variant):
-                same = variant.replace("model-", "plain-", 1)
+                same = plain_twin(variant)
                 lines.append(f"| {condition} | {variant} | = {same} (one annotator: the model is plain Bradley-Terry) "
                              f"| = {same} | = {same} | - |")
                 continue
