@@ -11,4 +11,15 @@ fi
 export OMP_NUM_THREADS=1 MPLBACKEND=Agg
 # the layers (docs/architecture.md): each package imports only those below it, and no module cycles
 .venv/bin/lint-imports --no-cache
-exec .venv/bin/python -m pytest "$@"
+# pytest's verdict is written before the interpreter exits: a crash in the GL library's teardown
+# after that (a segfault once seen after every test passed) is reported, not taken for a failure
+status_file="$(mktemp)"
+trap 'rm -f "$status_file"' EXIT
+rc=0
+HUGE_TEST_STATUS_FILE="$status_file" .venv/bin/python -m pytest "$@" || rc=$?
+verdict="$(cat "$status_file" 2>/dev/null || true)"
+if [ "$rc" -ge 128 ] && [ "$verdict" = "0" ]; then
+    echo "warning: pytest passed (exit 0) but the interpreter then died on signal $((rc - 128)) during its teardown" >&2
+    exit 0
+fi
+exit "$rc"

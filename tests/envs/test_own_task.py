@@ -40,13 +40,23 @@ def test_the_tasks_constructor_arguments_come_from_env_kwargs():
     assert env.render_state(obs["observation"], obs["desired_goal"]).shape == (256, 256, 3)
 
 
-def _live_painter(task, **kwargs):
-    """The env ``task`` steps, made to draw itself (as a user would watch it) with the same camera."""
-    return load_task(task, {"render_mode": "rgb_array", "width": IMAGE_SIZE, "height": IMAGE_SIZE, **kwargs})
+@pytest.fixture
+def live_painter():
+    """Makes the env ``task`` steps, drawing itself (as a user would watch it) with the same camera;
+    closed after the test (a GL context left to the interpreter's exit can crash it)."""
+    made = []
+
+    def make(task, **kwargs):
+        made.append(load_task(task, {"render_mode": "rgb_array", "width": IMAGE_SIZE, "height": IMAGE_SIZE, **kwargs}))
+        return made[-1]
+
+    yield make
+    for task in made:
+        task.close()
 
 
-def test_pointmaze_draws_a_stored_state_as_it_looked_live():
-    task = _live_painter("gym:PointMaze_UMaze-v3")
+def test_pointmaze_draws_a_stored_state_as_it_looked_live(live_painter):
+    task = live_painter("gym:PointMaze_UMaze-v3")
     assert isinstance(task, PointMazeTask)
     task.env.point_env.mujoco_renderer.default_cam_config = task.camera()  # the pictures' camera: from above
     obs, _ = task.reset(seed=3)
@@ -64,8 +74,8 @@ def test_pointmaze_draws_a_stored_state_as_it_looked_live():
     assert np.mean(other != live) > 0.001, "and another state's is not"
 
 
-def test_fetch_draws_a_stored_state_as_it_looked_live():
-    task = _live_painter("gym:FetchPush-v4", default_camera_config=FETCH_CAMERA)
+def test_fetch_draws_a_stored_state_as_it_looked_live(live_painter):
+    task = live_painter("gym:FetchPush-v4", default_camera_config=FETCH_CAMERA)
     assert isinstance(task, FetchTask) and task.observation_space["observation"].shape == (25 + task.nq,)
     hide_mocap_marks(task.env.model)  # as the pictures do: the hand's target is not part of the task
     obs, _ = task.reset(seed=1)
