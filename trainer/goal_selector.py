@@ -7,9 +7,14 @@ other way with probability e_a (a flip probability, as in Dawid-Skene's one-coin
     P(answer) = (1 - e_a) * BT(answer) + e_a * (1 - BT(answer)).
 
 The e_a are fitted by EM, once per update: the E step gives each of a's answers the posterior
-probability that it was flipped under the current f, the M step sets e_a to their mean with a Beta
-prior of PRIOR_LABELS pseudo-answers at the crowd's typical e (an annotator with few answers is
-taken for a typical one, until its answers say otherwise). Measured against f, every e_a also holds f's own mistakes, which are the same for everyone:
+probability that it was flipped, the M step sets e_a to their mean with a Beta prior of
+PRIOR_LABELS pseudo-answers at the crowd's typical e (an annotator with few answers is taken for a
+typical one, until its answers say otherwise). The E step is cross-fitted: each training pair is
+judged by one of two small nets (``fold_nets``, trained as f is, each on its own half of the
+pairs) that never trained on it. Judged by f itself, an adversary looked honest: f had learnt its
+answers by heart (at 200 labels of a crowd with 30% adversaries every e was near 0), so the
+adversaries were found only after several hundred labels, and runs needed several times the labels
+of runs given the true reliabilities (FourRooms: 1280 and 820 labels against 120 and 260). Measured against f, every e_a also holds f's own mistakes, which are the same for everyone:
 f then trains on the mixture likelihood with each annotator's flip probability *relative to the
 crowd's typical one* (the label-weighted median e_ref; two flips in a row, e_a = e_ref (1 - r_a) +
 (1 - e_ref) r_a, give r_a = (e_a - e_ref) / (1 - 2 e_ref)). So a crowd of careful annotators, or a
@@ -52,7 +57,10 @@ def bradley_terry_loss(f_left: torch.Tensor, f_right: torch.Tensor, right_closer
 
 FLIP_PRIOR = 0.1  # a new annotator's e, before any fit: annotators are mostly right
 PRIOR_LABELS = 10.0  # the prior's weight, in answers: an annotator's e is pulled toward the crowd's typical one
-EM_ROUNDS = 3  # E and M steps per update (cheap: f is evaluated once)
+EM_ROUNDS = 3  # E and M steps per update (cheap: the fold nets are evaluated once)
+SIGNIFICANCE = 2.0  # standard errors an annotator's e must exceed the typical one by before it counts
+FOLDS = 2  # the E step's cross-fitting: a training pair's fold is its place among them, modulo FOLDS
+FOLD_HIDDEN = (64, 64)  # the fold nets' layers: they only judge answers, f ranks states
 
 
 class GoalSelector:
@@ -70,6 +78,10 @@ class GoalSelector:
         # pair is how unsure the selector is about it (query_selection = disagreement)
         self.nets = [MLP(low, high, 1, tuple(hidden), fourier, fourier_scale).to(device) for _ in range(ensemble)]
         self.optimizers = [adam(net.parameters(), lr=lr) for net in self.nets]
+        # the reliability model's E step: nets that each train on one fold of the pairs and judge the other's
+        self.fold_nets = [MLP(low, high, 1, FOLD_HIDDEN, fourier, fourier_scale).to(device)
+                          for _ in range(FOLDS if reliability else 0)]
+        self.fold_optimizers = [adam(net.parameters(), lr=lr) for net in self.fold_nets]
         self.grad_clip = grad_clip
         self.batch_size = batch_size
         self.steps_per_update = steps_per_update
@@ -168,16 +180,25 @@ class GoalSelector:
         both = (net(x) if net is not None else torch.stack([n(x) for n in self.nets]).mean(0))[:, 0]
         return both[: len(left)], both[len(left):]
 
+    def _folds(self, count: int) -> torch.Tensor:
+        return torch.arange(count, device=self.device) % FOLDS
+
     def _fit_flips(self, left, right, goal, y, who) -> None:
-        """EM's E and M steps for the flip probabilities e_a, under the current f (see the module's
-        docstring); answers without an annotator take no part."""
+        """EM's E and M steps for the flip probabilities e_a, each answer judged by the fold net
+        that did not train on it (see the module's docstring); answers without an annotator take
+        no part."""
         mine = who >= 0
         if not bool(mine.any()):
             return
         with torch.inference_mode():
-            f_left, f_right = self._f_pair(left[mine], right[mine], goal[mine])
-            p_right = torch.sigmoid(f_left - f_right)
-            p = torch.where(y[mine] == 1, p_right, 1 - p_right)  # BT's P(the answer given)
+            p_right = torch.empty(len(y), device=self.device)
+            folds = self._folds(len(y))
+            for k in range(FOLDS):
+                judged = folds == k
+                f_left, f_right = self._f_pair(left[judged], right[judged], goal[judged],
+                                               self.fold_nets[(k + 1) % FOLDS])
+                p_right[judged] = torch.sigmoid(f_left - f_right)
+            p = torch.where(y[mine] == 1, p_right[mine], 1 - p_right[mine])  # BT's P(the answer given)
             index = who[mine]
             counts = torch.bincount(index, minlength=len(self.flips)).float()
             flips = self.flips
@@ -188,8 +209,33 @@ class GoalSelector:
                 total = torch.zeros_like(flips).index_add_(0, index, flipped)
                 flips = (typical * PRIOR_LABELS + total) / (PRIOR_LABELS + counts)  # M, with the crowd as prior
             typical = self._typical(flips, counts)
-            relative = ((flips - typical) / (1 - 2 * typical)).clamp(0.0, 1.0)
+            # believed less only as far as its answers show beyond chance: the excess over the typical
+            # e, less SIGNIFICANCE standard errors of an e estimated from this many answers
+            chance = SIGNIFICANCE * torch.sqrt(typical * (1 - typical) / (counts + PRIOR_LABELS))
+            relative = ((flips - typical - chance) / (1 - 2 * typical)).clamp(0.0, 1.0)
         self.flips, self.relative_flips = flips.clone(), relative.clone()
+
+    def _relative_flip(self, who: torch.Tensor) -> torch.Tensor:
+        """The answers' annotators' relative flips; labels without an annotator count as the
+        typical annotator's (0)."""
+        return torch.where(who >= 0, self.relative_flips[who.clamp(min=0)], 0.0)
+
+    def _train_fold_nets(self, left, right, goal, y, who, rng: np.random.Generator) -> None:
+        """Half of f's steps for each fold net, on its own fold's pairs, with the same likelihood."""
+        folds = self._folds(len(y)).cpu().numpy()
+        for k, (net, optimizer) in enumerate(zip(self.fold_nets, self.fold_optimizers, strict=True)):
+            own = np.flatnonzero(folds == k)
+            if not len(own):
+                continue
+            for _ in range(max(1, self.steps_per_update // 2)):
+                idx = torch.as_tensor(own[rng.integers(0, len(own), size=min(self.batch_size, len(own)))],
+                                      device=self.device)
+                loss = bradley_terry_loss(*self._f_pair(left[idx], right[idx], goal[idx], net), y[idx],
+                                          self._relative_flip(who[idx]))
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                nn.utils.clip_grad_norm_(net.parameters(), self.grad_clip)
+                optimizer.step()
 
     @staticmethod
     def _typical(flips: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
@@ -208,15 +254,14 @@ class GoalSelector:
         modelled = self.reliability and len(self.annotators) > 0
         if modelled:
             self._fit_flips(left, right, goal, y, who)
+        if modelled:
+            self._train_fold_nets(left, right, goal, y, who, rng)
         losses = []
         for _ in range(self.steps_per_update):
             loss = torch.zeros((), device=self.device)
             for net in self.nets:  # each member on its own batch
                 idx = torch.as_tensor(rng.integers(0, len(y), size=min(self.batch_size, len(y))), device=self.device)
-                flip = None
-                if modelled:
-                    # labels without an annotator count as the typical annotator's (relative flip 0)
-                    flip = torch.where(who[idx] >= 0, self.relative_flips[who[idx].clamp(min=0)], 0.0)
+                flip = self._relative_flip(who[idx]) if modelled else None
                 loss = loss + bradley_terry_loss(*self._f_pair(left[idx], right[idx], goal[idx], net), y[idx], flip)
             loss = loss / len(self.nets)
             for optimizer in self.optimizers:
@@ -238,6 +283,8 @@ class GoalSelector:
     def state_dict(self) -> dict:
         return {"nets": [net.state_dict() for net in self.nets],
                 "optimizers": [optimizer.state_dict() for optimizer in self.optimizers],
+                "fold_nets": [net.state_dict() for net in self.fold_nets],
+                "fold_optimizers": [optimizer.state_dict() for optimizer in self.fold_optimizers],
                 "pairs": list(self.pairs), "skipped": self.skipped, "annotators": dict(self.annotators),
                 "label_counts": dict(self.label_counts), "flips": self.flips.cpu(),
                 "relative_flips": self.relative_flips.cpu()}
@@ -248,6 +295,12 @@ class GoalSelector:
         if len(nets) != len(self.nets):
             raise ValueError(f"the checkpoint's goal selector has {len(nets)} nets, this run's {len(self.nets)}")
         for net, optimizer, net_state, optimizer_state in zip(self.nets, self.optimizers, nets, optimizers, strict=True):
+            net.load_state_dict(net_state)
+            optimizer.load_state_dict(optimizer_state)
+        # (checkpoints before the cross-fitted E step have no fold nets: theirs start afresh)
+        for net, optimizer, net_state, optimizer_state in zip(self.fold_nets, self.fold_optimizers,
+                                                               state.get("fold_nets", []),
+                                                               state.get("fold_optimizers", []), strict=False):
             net.load_state_dict(net_state)
             optimizer.load_state_dict(optimizer_state)
         self.pairs = [p if len(p) == 6 else (*p, -1) for p in state["pairs"]]  # older checkpoints: no annotators

@@ -129,6 +129,27 @@ def test_a_crowd_of_many_annotators_with_few_answers_each_does_not_learn_the_tas
     assert agreement_with_the_truth(env, selector, random_queries(env, 400, seed=5)) > 0.5
 
 
+def test_adversaries_are_found_within_the_first_few_hundred_labels_as_they_arrive(env):
+    # as in the loop: ten answers at a time, an update after each batch, and the E step judging each
+    # answer by a fold net that never trained on it (f itself learns the answers by heart: in a
+    # FourRooms run it found this crowd's adversaries only after several hundred labels)
+    torch.manual_seed(2)
+    crowd = SyntheticCrowdFeedback(env, annotators=20, mix={"oracle": 0.7, "adversarial": 0.3}, seed=2)
+    space = env.observation_space
+    selector = GoalSelector(space["observation"].low, space["observation"].high, space["desired_goal"].low,
+                            space["desired_goal"].high, device=torch.device("cpu"))
+    rng = np.random.default_rng(2)
+    queries = random_queries(env, 300, seed=102)
+    for start in range(0, len(queries), 10):
+        selector.add(crowd.request(queries[start:start + 10]), rng)
+        selector.update(rng)
+    estimates = selector.reliabilities()
+    adversaries = [estimates[a] for a, p in crowd.profiles.items() if p == "adversarial" and a in estimates]
+    honest = [estimates[a] for a, p in crowd.profiles.items() if p == "oracle" and a in estimates]
+    assert len(adversaries) == 6 and max(adversaries) < min(honest)
+    assert np.median(adversaries) < np.median(honest) - 0.1
+
+
 def test_lazy_and_random_annotators_are_estimated_near_a_coin(env):
     crowd = SyntheticCrowdFeedback(env, annotators=10, mix={"oracle": 0.6, "lazy": 0.2, "random": 0.2}, seed=6)
     selector = fitted_selector(env, crowd.request(random_queries(env, 1500, seed=7)), reliability=True)
