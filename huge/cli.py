@@ -347,6 +347,8 @@ def bench_labels(
     set_: BenchOverrides = None,
     reuse: BenchReuse = False,
     ray_address: BenchRayAddress = None,
+    table: Annotated[str | None, typer.Option(help="The table's name: its runs are kept in labels-NAME/ and its "
+                                                   "page section is labels:NAME (default: the env's name).")] = None,
 ) -> None:
     """HuGE under uneven labels: conditions x variants x seeds, each run to success; a table in BENCHMARKS.md."""
     from huge.bench.labels import CONDITIONS, VARIANTS, run_labels_bench
@@ -358,12 +360,14 @@ def bench_labels(
         unknown = [name for name in chosen[kind] if name not in known]
         if unknown or not chosen[kind]:
             fail(f"unknown {kind} {', '.join(unknown) or '(none given)'}; expected some of: {', '.join(known)}")
+    if table is not None and not re.fullmatch(r"[a-z0-9][a-z0-9_.-]*", table):
+        fail(f"--table must be a name of lower-case letters, digits, '.', '_' or '-' (it names a folder); got {table!r}")
     try:
         seed_list = _parse_seeds(seeds)
     except ValueError as exc:
         fail(str(exc))
     try:
-        run_labels_bench(env=env, conditions=chosen["conditions"], variants=chosen["variants"], seeds=seed_list,
+        run_labels_bench(env=env, table=table, conditions=chosen["conditions"], variants=chosen["variants"], seeds=seed_list,
                          max_env_steps=max_env_steps, jobs=jobs, out=out, kept=kept, benchmarks_file=benchmarks_file,
                          overrides=_parse_overrides(set_ or []), console=console, reuse=reuse, ray_address=ray_address)
     except ClusterError as exc:

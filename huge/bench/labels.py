@@ -67,10 +67,14 @@ def expected_config(record: dict, condition: str, variant: str, seed: int) -> Tr
 
 def run_labels_bench(*, env: str, conditions: list[str], variants: list[str], seeds: list[int], max_env_steps: int,
                      jobs: int, out: Path, kept: Path, benchmarks_file: Path, overrides: dict, console,
-                     reuse: bool = False, ray_address: str | None = None) -> None:
-    table = f"labels-{env}"
+                     reuse: bool = False, ray_address: str | None = None, table: str | None = None) -> None:
+    """``table`` names the kept folder (labels-NAME) and the page's section (labels:NAME): a second
+    table of the same env (default: the env's name)."""
+    name = table or env
+    folder = f"labels-{name}"
     command = (f"huge bench labels --env {env} --conditions {','.join(conditions)} --variants {','.join(variants)} "
                f"--seeds {','.join(map(str, seeds))} --max-env-steps {max_env_steps} --jobs {jobs}"
+               + (f" --table {name}" if name != env else "")
                + "".join(f" --set {k}={json.dumps(v)}" for k, v in overrides.items()))
     record = {"bench": "labels", "command": command, "env": env, "conditions": conditions, "variants": variants,
               "seeds": seeds, "max_env_steps": max_env_steps, "overrides": overrides, "jobs": jobs}
@@ -78,7 +82,7 @@ def run_labels_bench(*, env: str, conditions: list[str], variants: list[str], se
     for condition in conditions:
         for variant in (v for v in variants if runs_on_its_own(condition, v)):
             for seed in seeds:
-                run_dir = out / table / f"{condition}-{variant}-s{seed}"
+                run_dir = out / folder / f"{condition}-{variant}-s{seed}"
                 cmd = [sys.executable, "-m", "huge.cli", "train", "--env", env, "--mode", "huge", "--seed", str(seed),
                        "--max-env-steps", str(max_env_steps), "--stop-on-success", "--out", str(run_dir), "--quiet"]
                 for key, value in {**run_config(condition, variant), **overrides}.items():
@@ -88,9 +92,9 @@ def run_labels_bench(*, env: str, conditions: list[str], variants: list[str], se
     console.print(f"bench labels: {len(runs)} runs ({len(conditions)} conditions x {len(variants)} variants x "
                   f"seeds {seeds}, less the model's variants of one synthetic human, which are the plain ones), "
                   f"{jobs} at a time, budget {max_env_steps:,} env steps")
-    train_and_keep(runs, kept / table, record, jobs=jobs, reuse=reuse, console=console, ray_address=ray_address)
-    section = labels_table(kept / table)
-    update_section(benchmarks_file, f"labels:{env}", section)
+    train_and_keep(runs, kept / folder, record, jobs=jobs, reuse=reuse, console=console, ray_address=ray_address)
+    section = labels_table(kept / folder)
+    update_section(benchmarks_file, f"labels:{name}", section)
     console.print(section)
 
 

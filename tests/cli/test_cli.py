@@ -222,6 +222,24 @@ def test_bench_labels_writes_a_table_of_conditions_and_variants(tmp_path):
     assert bad.exit_code == 2 and "unknown conditions noisy" in " ".join(bad.output.split())
 
 
+def test_bench_labels_keeps_a_second_table_of_the_same_env_under_its_own_name(tmp_path):
+    from huge.bench.report import rebuild
+
+    bench_file = tmp_path / "BENCH.md"
+    result = run("bench", "labels", "--table", "four_rooms-selection", "--conditions", "clean",
+                 "--variants", "plain-disagreement", "--seeds", "0", "--max-env-steps", "300", "--jobs", "1",
+                 "--out", tmp_path / "bench", "--benchmarks-file", bench_file, "--keep", tmp_path / "kept", *TINY)
+    assert result.exit_code == 0, result.output
+    kept = tmp_path / "kept" / "labels-four_rooms-selection"
+    assert (kept / "clean-plain-disagreement-s0" / "summary.json").exists()
+    assert "--table four_rooms-selection" in json.loads((kept / "bench.json").read_text())["command"]
+    text = bench_file.read_text()
+    assert "<!-- bench:labels:four_rooms-selection -->" in text and "| clean | plain-disagreement |" in text
+    assert rebuild(bench_file, tmp_path / "kept") == text, "the report rebuilds the section from the kept runs"
+    bad = run("bench", "labels", "--table", "../up", "--out", tmp_path / "x")
+    assert bad.exit_code == 2 and "--table must be a name" in " ".join(bad.output.split())
+
+
 def test_bench_nav_runs_a_map_of_ones_own_and_reports_how_steady_the_policy_stayed(tmp_path):
     bench_file = tmp_path / "BENCH.md"
     layout = tmp_path / "tiny.txt"
