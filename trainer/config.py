@@ -133,7 +133,9 @@ class TrainConfig:
     """Learn each annotator's reliability with the goal selector, wherever labels carry annotator ids."""
     query_selection: str = "random"
     """Which pairs to ask: random (pairs of recent states) or disagreement (of query_candidates times as
-    many random pairs, those where the goal selector's ensemble disagrees most: B-Pref)."""
+    many random pairs, those where the goal selector's ensemble disagrees most: B-Pref). Random is the
+    default: on FourRooms disagreement saved labels only when they were clean, and cost up to 2x
+    under noise and adversaries (BENCHMARKS.md, the uneven-labels tables)."""
     query_candidates: int = 10
     selector_ensemble: int | None = None
     """Nets in the goal selector (f is their mean); None: 3 with disagreement selection, else 1."""

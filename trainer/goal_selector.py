@@ -14,13 +14,18 @@ judged by one of two small nets (``fold_nets``, trained as f is, each on its own
 pairs) that never trained on it. Judged by f itself, an adversary looked honest: f had learnt its
 answers by heart (at 200 labels of a crowd with 30% adversaries every e was near 0), so the
 adversaries were found only after several hundred labels, and runs needed several times the labels
-of runs given the true reliabilities (FourRooms: 1280 and 820 labels against 120 and 260). Measured against f, every e_a also holds f's own mistakes, which are the same for everyone:
-f then trains on the mixture likelihood with each annotator's flip probability *relative to the
-crowd's typical one* (the label-weighted median e_ref; two flips in a row, e_a = e_ref (1 - r_a) +
-(1 - e_ref) r_a, give r_a = (e_a - e_ref) / (1 - 2 e_ref)). So a crowd of careful annotators, or a
-single one, trains f as plain Bradley-Terry does; one who answers backwards ends near r = 1, and one
-whose answers carry nothing (a coin, or always the same side) near 1/2, where its labels pull f
-neither way. The reported reliability is 1 - r_a.
+of runs given the true reliabilities (FourRooms: 1280 and 820 labels against 120 and 260).
+
+Measured against a judge, every e_a also holds the judge's own mistakes, which are the same for
+everyone: f then trains on the mixture likelihood with each annotator's flip probability
+*relative to the crowd's typical one* (the label-weighted median e_ref; two flips in a row,
+e_a = e_ref (1 - r_a) + (1 - e_ref) r_a, give r_a = (e_a - e_ref) / (1 - 2 e_ref)), less
+SIGNIFICANCE standard errors of an e from that annotator's number of answers: out of sample, the
+judge is often wrong early (e_ref 0.3-0.45), and 1 / (1 - 2 e_ref) would amplify the noise in e up
+to 10x (an honest annotator came out at r = 1). So a crowd of careful annotators, or a single one,
+trains f as plain Bradley-Terry does; one who answers backwards ends near r = 1, and one whose
+answers carry nothing (a coin, or always the same side) toward 1/2, where its labels pull f neither
+way. The reported reliability is 1 - r_a.
 
 Why EM and not gradient: fitted by gradient beside f (an earlier version), the flip probabilities
 of a crowd of many annotators with few answers each could outrun f at the start and settle on the
@@ -253,8 +258,7 @@ class GoalSelector:
         left, right, goal, y, who = train
         modelled = self.reliability and len(self.annotators) > 0
         if modelled:
-            self._fit_flips(left, right, goal, y, who)
-        if modelled:
+            self._fit_flips(left, right, goal, y, who)  # (judged by the fold nets as they were)
             self._train_fold_nets(left, right, goal, y, who, rng)
         losses = []
         for _ in range(self.steps_per_update):
