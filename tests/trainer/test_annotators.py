@@ -109,6 +109,19 @@ def test_the_reliability_model_ranks_the_adversaries_last_and_learns_the_task_th
     assert agreement_with_the_truth(env, modelled, test) > agreement_with_the_truth(env, plain, test)
 
 
+def fed_as_in_the_loop(env, crowd, queries, *, seed: int) -> GoalSelector:
+    """A default goal selector given the crowd's answers as the loop gives them: ten at a time, an
+    update after each batch."""
+    space = env.observation_space
+    selector = GoalSelector(space["observation"].low, space["observation"].high, space["desired_goal"].low,
+                            space["desired_goal"].high, device=torch.device("cpu"))
+    rng = np.random.default_rng(seed)
+    for start in range(0, len(queries), 10):
+        selector.add(crowd.request(queries[start:start + 10]), rng)
+        selector.update(rng)
+    return selector
+
+
 def test_a_crowd_of_many_annotators_with_few_answers_each_does_not_learn_the_task_backwards(env):
     # as in the loop: 20 careful annotators (noise 0.3, skips 0.1), ten answers at a time and an update
     # after each batch. Fitted by gradient beside f, this seed's flip probabilities outran f at the
@@ -117,14 +130,7 @@ def test_a_crowd_of_many_annotators_with_few_answers_each_does_not_learn_the_tas
     # Bradley-Terry orders 63% of these unseen pairs right; the model must not be backwards
     torch.manual_seed(1)
     crowd = SyntheticCrowdFeedback(env, annotators=20, mix={"oracle": 1.0}, noise_std=0.3, skip_prob=0.1, seed=1)
-    space = env.observation_space
-    selector = GoalSelector(space["observation"].low, space["observation"].high, space["desired_goal"].low,
-                            space["desired_goal"].high, device=torch.device("cpu"))
-    rng = np.random.default_rng(1)
-    queries = random_queries(env, 600, seed=101)
-    for start in range(0, len(queries), 10):
-        selector.add(crowd.request(queries[start:start + 10]), rng)
-        selector.update(rng)
+    selector = fed_as_in_the_loop(env, crowd, random_queries(env, 600, seed=101), seed=1)
     assert min(selector.reliabilities().values()) > 0.5
     assert agreement_with_the_truth(env, selector, random_queries(env, 400, seed=5)) > 0.5
 
@@ -135,14 +141,7 @@ def test_adversaries_are_found_within_the_first_few_hundred_labels_as_they_arriv
     # FourRooms run it found this crowd's adversaries only after several hundred labels)
     torch.manual_seed(2)
     crowd = SyntheticCrowdFeedback(env, annotators=20, mix={"oracle": 0.7, "adversarial": 0.3}, seed=2)
-    space = env.observation_space
-    selector = GoalSelector(space["observation"].low, space["observation"].high, space["desired_goal"].low,
-                            space["desired_goal"].high, device=torch.device("cpu"))
-    rng = np.random.default_rng(2)
-    queries = random_queries(env, 300, seed=102)
-    for start in range(0, len(queries), 10):
-        selector.add(crowd.request(queries[start:start + 10]), rng)
-        selector.update(rng)
+    selector = fed_as_in_the_loop(env, crowd, random_queries(env, 300, seed=102), seed=2)
     estimates = selector.reliabilities()
     adversaries = [estimates[a] for a, p in crowd.profiles.items() if p == "adversarial" and a in estimates]
     honest = [estimates[a] for a, p in crowd.profiles.items() if p == "oracle" and a in estimates]
