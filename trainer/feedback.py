@@ -114,17 +114,18 @@ and noise); what an annotator's estimated reliability is ranked against."""
 
 
 def annotator_table(selector, feedback: FeedbackSource | None, profiles: dict[str, str] | None = None) -> dict:
-    """summary.json's ``annotators`` (each one's id, labels and estimated reliability, and its
-    profile where it is synthetic, or ``profiles`` gives it: simulated annotators over HTTP) and,
+    """summary.json's ``annotators`` (each one's id, labels, estimated reliability and the interval
+    around it (the goal selector's ``reliability_intervals``), and its profile where it is synthetic, or ``profiles`` gives it: simulated annotators over HTTP) and,
     for those, ``reliability_ranking``: the
     Spearman correlation of the estimates with the profiles' true reliabilities, and the share of
     the non-oracle annotators found among as many lowest estimates. Empty when no label carried an
     annotator."""
     if not selector.label_counts:
         return {}
-    estimates = selector.reliabilities()
+    estimates, intervals = selector.reliabilities(), selector.reliability_intervals()
     profiles = feedback.profiles if isinstance(feedback, SyntheticCrowdFeedback) else dict(profiles or {})
     rows = [{"id": a, "labels": n, "estimated_reliability": round(estimates[a], 4) if a in estimates else None,
+             **({"reliability_interval": [round(x, 4) for x in intervals[a]]} if a in intervals else {}),
              **({"profile": profiles[a]} if a in profiles else {})}
             for a, n in sorted(selector.label_counts.items())]
     out: dict = {"annotators": rows}

@@ -25,7 +25,12 @@ judge is often wrong early (e_ref 0.3-0.45), and 1 / (1 - 2 e_ref) would amplify
 to 10x (an honest annotator came out at r = 1). So a crowd of careful annotators, or a single one,
 trains f as plain Bradley-Terry does; one who answers backwards ends near r = 1, and one whose
 answers carry nothing (a coin, or always the same side) toward 1/2, where its labels pull f neither
-way. The reported reliability is 1 - r_a.
+way. The reported reliability is 1 - r_a with r_a the point estimate, unpenalised (clipped to
+[0, 1]), beside an interval from e_a + and - SIGNIFICANCE standard errors. The top of the interval
+is what f trains with: the benefit of the doubt. Reported alone, that top tied every careless
+annotator with few answers with the careful ones at 1.0, so a ranking by it could not tell them
+apart; the point estimate alone, early or when the judge is weak (e_ref near 0.45), can put a
+careful annotator near 0, which only the interval shows to be a guess.
 
 Why EM and not gradient: fitted by gradient beside f (an earlier version), the flip probabilities
 of a crowd of many annotators with few answers each could outrun f at the start and settle on the
@@ -99,6 +104,8 @@ class GoalSelector:
         self.label_counts: dict[str, int] = {}  # every label each annotator gave, "I don't know" included
         self.flips = torch.zeros(0, device=device)  # e_a against f, by annotator index
         self.relative_flips = torch.zeros(0, device=device)  # r_a, against the typical annotator
+        self.estimated_flips = torch.zeros(0, device=device)  # r_a's point estimate, unpenalised (reported)
+        self.upper_flips = torch.zeros(0, device=device)  # r_a from e_a + SIGNIFICANCE standard errors
         self.skipped = 0
         # the pairs as tensors, grown as pairs arrive: {held_out: (pairs seen, tensors or None)}
         self._cached: dict[bool, tuple[int, tuple[torch.Tensor, ...] | None]] = {False: (0, None), True: (0, None)}
@@ -131,15 +138,25 @@ class GoalSelector:
             self.annotators[annotator] = len(self.annotators)
             self.flips = torch.cat([self.flips, torch.full((1,), FLIP_PRIOR, device=self.device)])
             self.relative_flips = torch.cat([self.relative_flips, torch.zeros(1, device=self.device)])
+            self.estimated_flips = torch.cat([self.estimated_flips, torch.zeros(1, device=self.device)])
+            self.upper_flips = torch.cat([self.upper_flips, torch.zeros(1, device=self.device)])
         return self.annotators[annotator]
 
     def reliabilities(self) -> dict[str, float]:
-        """Each annotator's estimated reliability, 1 - its flip probability relative to the crowd's
-        typical annotator (1 until fitted); none without the reliability model."""
+        """Each annotator's estimated reliability, 1 - the point estimate of its flip probability
+        relative to the crowd's typical annotator (1 until fitted); none without the reliability model."""
         if not self.reliability:
             return {}
-        flips = self.relative_flips.cpu().numpy()
+        flips = self.estimated_flips.cpu().numpy()
         return {a: float(1.0 - flips[i]) for a, i in self.annotators.items()}
+
+    def reliability_intervals(self) -> dict[str, tuple[float, float]]:
+        """Each annotator's reliability from its e + and - SIGNIFICANCE standard errors: (low, high);
+        f trains with the high end. None without the reliability model."""
+        if not self.reliability:
+            return {}
+        upper, lower = self.upper_flips.cpu().numpy(), self.relative_flips.cpu().numpy()
+        return {a: (float(1.0 - upper[i]), float(1.0 - lower[i])) for a, i in self.annotators.items()}
 
     def distances(self, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """f(s, g) for states (N, state_dim) and one goal: (N,). Lower means closer."""
@@ -217,8 +234,10 @@ class GoalSelector:
             # believed less only as far as its answers show beyond chance: the excess over the typical
             # e, less SIGNIFICANCE standard errors of an e estimated from this many answers
             chance = SIGNIFICANCE * torch.sqrt(typical * (1 - typical) / (counts + PRIOR_LABELS))
-            relative = ((flips - typical - chance) / (1 - 2 * typical)).clamp(0.0, 1.0)
+            relative, estimated, upper = (((flips - typical + k * chance) / (1 - 2 * typical)).clamp(0.0, 1.0)
+                                          for k in (-1, 0, 1))
         self.flips, self.relative_flips = flips.clone(), relative.clone()
+        self.estimated_flips, self.upper_flips = estimated.clone(), upper.clone()
 
     def _relative_flip(self, who: torch.Tensor) -> torch.Tensor:
         """The answers' annotators' relative flips; labels without an annotator count as the
@@ -291,7 +310,8 @@ class GoalSelector:
                 "fold_optimizers": [optimizer.state_dict() for optimizer in self.fold_optimizers],
                 "pairs": list(self.pairs), "skipped": self.skipped, "annotators": dict(self.annotators),
                 "label_counts": dict(self.label_counts), "flips": self.flips.cpu(),
-                "relative_flips": self.relative_flips.cpu()}
+                "relative_flips": self.relative_flips.cpu(), "estimated_flips": self.estimated_flips.cpu(),
+                "upper_flips": self.upper_flips.cpu()}
 
     def load_state_dict(self, state: dict) -> None:
         nets = state["nets"] if "nets" in state else [state["net"]]  # older checkpoints: one net
@@ -318,4 +338,7 @@ class GoalSelector:
         self.flips = flips.to(self.device).clone()
         # checkpoints of the earlier models used the absolute flips; the next update refits both
         self.relative_flips = torch.as_tensor(state.get("relative_flips", flips)).to(self.device).clone()
+        # (checkpoints before the unpenalised estimate reported the penalised one)
+        self.estimated_flips = torch.as_tensor(state.get("estimated_flips", self.relative_flips)).to(self.device).clone()
+        self.upper_flips = torch.as_tensor(state.get("upper_flips", self.estimated_flips)).to(self.device).clone()
         self._cached = {False: (0, None), True: (0, None)}
