@@ -114,12 +114,11 @@ and noise); what an annotator's estimated reliability is ranked against."""
 
 
 def annotator_table(selector, feedback: FeedbackSource | None, profiles: dict[str, str] | None = None) -> dict:
-    """summary.json's ``annotators`` (each one's id, labels, estimated reliability and the interval
-    around it (the goal selector's ``reliability_intervals``), and its profile where it is synthetic, or ``profiles`` gives it: simulated annotators over HTTP) and,
-    for those, ``reliability_ranking``: the
-    Spearman correlation of the estimates with the profiles' true reliabilities, and the share of
-    the non-oracle annotators found among as many lowest estimates. Empty when no label carried an
-    annotator."""
+    """summary.json's ``annotators`` (each one's id, labels, estimated reliability with the interval
+    around it, and its profile where it is synthetic, or ``profiles`` gives it: simulated annotators
+    over HTTP) and, for those, ``reliability_ranking``: the Spearman correlation of the estimates
+    with the profiles' true reliabilities, and the share of the non-oracle annotators found among as
+    many lowest estimates. Empty when no label carried an annotator."""
     if not selector.label_counts:
         return {}
     estimates, intervals = selector.reliabilities(), selector.reliability_intervals()
