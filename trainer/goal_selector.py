@@ -19,22 +19,22 @@ of runs given the true reliabilities (FourRooms: 1280 and 820 labels against 120
 Measured against a judge, every e_a also holds the judge's own mistakes, which are the same for
 everyone: f then trains on the mixture likelihood with each annotator's flip probability
 *relative to the crowd's typical one* (the label-weighted median e_ref; two flips in a row,
-e_a = e_ref (1 - r_a) + (1 - e_ref) r_a, give r_a = (e_a - e_ref) / (1 - 2 e_ref), clipped to
-[0, 1]). Out of sample, the judge is often wrong early (e_ref 0.3-0.45), and 1 / (1 - 2 e_ref)
-amplifies the noise in an e from a few dozen answers up to 10x (a careful annotator's r came out
-at 1). So f trains with r_a's *posterior mean*: the clipped r averaged over e_a's uncertainty (a
-normal of e_a's binomial standard deviation, from its answers and the prior's), in closed form
-(``expected_clipped``). An annotator whose e is within noise of the typical one is believed
-nearly in full, one who answers backwards ends near r = 1, and one whose answers carry nothing (a
-coin, or always the same side) toward 1/2, where its labels pull f neither way. An earlier rule
-took SIGNIFICANCE standard errors off e before clipping: it kept the careful annotators at r = 0,
-but also the adversaries, for as long as each had a few dozen answers (offline, a crowd with 30%
-adversaries, 200 labels ten at a time: f ordered 75% of unseen pairs right, against 93% with the
-posterior mean and 98% given the true reliabilities).
-
-The reported reliability is 1 - r_a's point estimate (the clipped r at e_a), beside the interval
-from e_a -+ SIGNIFICANCE standard deviations. Early or with a weak judge the interval is wide,
-and the point estimate alone can put a careful annotator near 0.
+e_a = e_ref (1 - r_a) + (1 - e_ref) r_a, give r_a = (e_a - e_ref) / (1 - 2 e_ref)), less
+SIGNIFICANCE standard errors of an e from that annotator's number of answers: out of sample, the
+judge is often wrong early (e_ref 0.3-0.45), and 1 / (1 - 2 e_ref) would amplify the noise in e up
+to 10x (an honest annotator came out at r = 1). So a crowd of careful annotators, or a single one,
+trains f as plain Bradley-Terry does; one who answers backwards ends near r = 1, and one whose
+answers carry nothing (a coin, or always the same side) toward 1/2, where its labels pull f neither
+way. (Tried instead: r_a's posterior mean, the clipped r averaged over e_a's uncertainty. Offline
+it found a crowd's adversaries far sooner, yet in the loop it cost labels, FourRooms with 30%
+adversaries 730 and 690 against 490 and 400 (seeds 0 and 1): it leaves every careful annotator a
+small flip, which probably caps how sharp f gets and so how greedy the breadcrumbs are.) The
+reported reliability is 1 - r_a with r_a the point estimate, unpenalised (clipped to
+[0, 1]), beside an interval from e_a + and - SIGNIFICANCE standard errors. The top of the interval
+is what f trains with: the benefit of the doubt. Reported alone, that top tied every careless
+annotator with few answers with the careful ones at 1.0, so a ranking by it could not tell them
+apart; the point estimate alone, early or when the judge is weak (e_ref near 0.45), can put a
+careful annotator near 0, which only the interval shows to be a guess.
 
 Why EM and not gradient: fitted by gradient beside f (an earlier version), the flip probabilities
 of a crowd of many annotators with few answers each could outrun f at the start and settle on the
@@ -72,22 +72,9 @@ def bradley_terry_loss(f_left: torch.Tensor, f_right: torch.Tensor, right_closer
 FLIP_PRIOR = 0.1  # a new annotator's e, before any fit: annotators are mostly right
 PRIOR_LABELS = 10.0  # the prior's weight, in answers: an annotator's e is pulled toward the crowd's typical one
 EM_ROUNDS = 3  # E and M steps per update (cheap: the fold nets are evaluated once)
-SIGNIFICANCE = 2.0  # the reported interval: this many standard deviations of an annotator's e either side
+SIGNIFICANCE = 2.0  # standard errors an annotator's e must exceed the typical one by before it counts
 FOLDS = 2  # the E step's cross-fitting: a training pair's fold is its place among them, modulo FOLDS
 FOLD_HIDDEN = (64, 64)  # the fold nets' layers: they only judge answers, f ranks states
-
-
-def expected_clipped(mean: torch.Tensor, sd: torch.Tensor) -> torch.Tensor:
-    """E[clip(Y, 0, 1)] for Y ~ Normal(mean, sd), elementwise: E[max(Y, 0)] - E[max(Y - 1, 0)], with
-    E[max(Y - k, 0)] = (mean - k) Phi((mean - k) / sd) + sd phi((mean - k) / sd)."""
-    normal = torch.distributions.Normal(0.0, 1.0)
-    sd = sd.clamp(min=1e-6)
-
-    def above(k: float) -> torch.Tensor:
-        z = (mean - k) / sd
-        return (mean - k) * normal.cdf(z) + sd * normal.log_prob(z).exp()
-
-    return (above(0.0) - above(1.0)).clamp(0.0, 1.0)
 
 
 class GoalSelector:
@@ -120,10 +107,9 @@ class GoalSelector:
         self.annotators: dict[str, int] = {}  # annotator id -> index into the flip probabilities
         self.label_counts: dict[str, int] = {}  # every label each annotator gave, "I don't know" included
         self.flips = torch.zeros(0, device=device)  # e_a against f, by annotator index
-        self.relative_flips = torch.zeros(0, device=device)  # r_a's posterior mean, what f trains with
-        self.estimated_flips = torch.zeros(0, device=device)  # r_a's point estimate (reported)
-        self.lower_flips = torch.zeros(0, device=device)  # r_a at e_a - SIGNIFICANCE standard deviations
-        self.upper_flips = torch.zeros(0, device=device)  # and at e_a + SIGNIFICANCE
+        self.relative_flips = torch.zeros(0, device=device)  # r_a, against the typical annotator
+        self.estimated_flips = torch.zeros(0, device=device)  # r_a's point estimate, unpenalised (reported)
+        self.upper_flips = torch.zeros(0, device=device)  # r_a from e_a + SIGNIFICANCE standard errors
         self.skipped = 0
         # the pairs as tensors, grown as pairs arrive: {held_out: (pairs seen, tensors or None)}
         self._cached: dict[bool, tuple[int, tuple[torch.Tensor, ...] | None]] = {False: (0, None), True: (0, None)}
@@ -157,7 +143,6 @@ class GoalSelector:
             self.flips = torch.cat([self.flips, torch.full((1,), FLIP_PRIOR, device=self.device)])
             self.relative_flips = torch.cat([self.relative_flips, torch.zeros(1, device=self.device)])
             self.estimated_flips = torch.cat([self.estimated_flips, torch.zeros(1, device=self.device)])
-            self.lower_flips = torch.cat([self.lower_flips, torch.zeros(1, device=self.device)])
             self.upper_flips = torch.cat([self.upper_flips, torch.zeros(1, device=self.device)])
         return self.annotators[annotator]
 
@@ -170,11 +155,11 @@ class GoalSelector:
         return {a: float(1.0 - flips[i]) for a, i in self.annotators.items()}
 
     def reliability_intervals(self) -> dict[str, tuple[float, float]]:
-        """Each annotator's reliability from its e + and - SIGNIFICANCE standard deviations: (low,
-        high). None without the reliability model."""
+        """Each annotator's reliability from its e + and - SIGNIFICANCE standard errors: (low, high);
+        f trains with the high end. None without the reliability model."""
         if not self.reliability:
             return {}
-        upper, lower = self.upper_flips.cpu().numpy(), self.lower_flips.cpu().numpy()
+        upper, lower = self.upper_flips.cpu().numpy(), self.relative_flips.cpu().numpy()
         return {a: (float(1.0 - upper[i]), float(1.0 - lower[i])) for a, i in self.annotators.items()}
 
     def distances(self, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -250,15 +235,13 @@ class GoalSelector:
                 total = torch.zeros_like(flips).index_add_(0, index, flipped)
                 flips = (typical * PRIOR_LABELS + total) / (PRIOR_LABELS + counts)  # M, with the crowd as prior
             typical = self._typical(flips, counts)
-            # r = (e - e_ref) / (1 - 2 e_ref), with e's binomial standard deviation from its answers and the prior's
-            spread = 1 - 2 * typical
-            mean = (flips - typical) / spread
-            sd = torch.sqrt(flips * (1 - flips) / (counts + PRIOR_LABELS + 1)) / spread
-            believed, point = expected_clipped(mean, sd), mean.clamp(0.0, 1.0)
-            low, high = ((mean + k * SIGNIFICANCE * sd).clamp(0.0, 1.0) for k in (-1, 1))
-        # (copied out of inference mode: f's loss needs tensors autograd can save)
-        self.flips, self.relative_flips, self.estimated_flips = flips.clone(), believed.clone(), point.clone()
-        self.lower_flips, self.upper_flips = low.clone(), high.clone()
+            # believed less only as far as its answers show beyond chance: the excess over the typical
+            # e, less SIGNIFICANCE standard errors of an e estimated from this many answers
+            chance = SIGNIFICANCE * torch.sqrt(typical * (1 - typical) / (counts + PRIOR_LABELS))
+            relative, estimated, upper = (((flips - typical + k * chance) / (1 - 2 * typical)).clamp(0.0, 1.0)
+                                          for k in (-1, 0, 1))
+        self.flips, self.relative_flips = flips.clone(), relative.clone()
+        self.estimated_flips, self.upper_flips = estimated.clone(), upper.clone()
 
     def _relative_flip(self, who: torch.Tensor) -> torch.Tensor:
         """The answers' annotators' relative flips; labels without an annotator count as the
@@ -332,7 +315,7 @@ class GoalSelector:
                 "pairs": list(self.pairs), "skipped": self.skipped, "annotators": dict(self.annotators),
                 "label_counts": dict(self.label_counts), "flips": self.flips.cpu(),
                 "relative_flips": self.relative_flips.cpu(), "estimated_flips": self.estimated_flips.cpu(),
-                "lower_flips": self.lower_flips.cpu(), "upper_flips": self.upper_flips.cpu()}
+                "upper_flips": self.upper_flips.cpu()}
 
     def load_state_dict(self, state: dict) -> None:
         nets = state["nets"] if "nets" in state else [state["net"]]  # older checkpoints: one net
@@ -361,6 +344,5 @@ class GoalSelector:
         self.relative_flips = torch.as_tensor(state.get("relative_flips", flips)).to(self.device).clone()
         # (checkpoints before the unpenalised estimate reported the penalised one)
         self.estimated_flips = torch.as_tensor(state.get("estimated_flips", self.relative_flips)).to(self.device).clone()
-        self.lower_flips = torch.as_tensor(state.get("lower_flips", self.estimated_flips)).to(self.device).clone()
         self.upper_flips = torch.as_tensor(state.get("upper_flips", self.estimated_flips)).to(self.device).clone()
         self._cached = {False: (0, None), True: (0, None)}

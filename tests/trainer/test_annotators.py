@@ -131,8 +131,8 @@ def test_a_crowd_of_many_annotators_with_few_answers_each_does_not_learn_the_tas
     torch.manual_seed(1)
     crowd = SyntheticCrowdFeedback(env, annotators=20, mix={"oracle": 1.0}, noise_std=0.3, skip_prob=0.1, seed=1)
     selector = fed_as_in_the_loop(env, crowd, random_queries(env, 600, seed=101), seed=1)
-    # the point estimates, from about 30 answers each judged by a weak judge, are a guess, and the
-    # intervals say so: every one reaches above 1/2
+    # f believes every one of them (the top of each interval is what it trains with); the point
+    # estimates, from about 30 answers each judged by a weak judge, are a guess that the interval shows
     assert min(high for _, high in selector.reliability_intervals().values()) > 0.5
     assert all(low <= selector.reliabilities()[a] <= high for a, (low, high) in selector.reliability_intervals().items())
     assert agreement_with_the_truth(env, selector, random_queries(env, 400, seed=5)) > 0.5

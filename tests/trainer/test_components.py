@@ -9,7 +9,7 @@ from tests.utils.factories import traceable_trajectory
 from trainer.breadcrumbs import BreadcrumbSampler, Mode, softmax_sample
 from trainer.buffer import ReplayBuffer
 from trainer.explorer import is_stuck
-from trainer.goal_selector import GoalSelector, bradley_terry_loss, expected_clipped
+from trainer.goal_selector import GoalSelector, bradley_terry_loss
 from trainer.policy import make_policy
 from trainer.types import Label, PolicyBatch
 
@@ -22,16 +22,6 @@ def test_bradley_terry_loss_direction():
     tie = bradley_terry_loss(torch.tensor([1.0]), torch.tensor([1.0]), left_closer)
     assert good < tie < bad
     assert tie.item() == pytest.approx(np.log(2))
-
-
-def test_the_believed_flip_is_the_clipped_flip_averaged_over_its_uncertainty():
-    mean = torch.tensor([-0.5, 0.0, 0.3, 0.5, 0.9, 1.4, 0.2])
-    sd = torch.tensor([0.3, 0.2, 0.0, 0.5, 0.1, 0.4, 1.0])
-    draws = mean[:, None] + sd[:, None] * torch.randn(len(mean), 200_000, generator=torch.Generator().manual_seed(0))
-    assert torch.allclose(expected_clipped(mean, sd), draws.clamp(0, 1).mean(1), atol=3e-3)
-    # certain: the clipped value itself; within noise of the typical annotator (mean 0): a little above 0
-    assert expected_clipped(mean, sd)[2].item() == pytest.approx(0.3)
-    assert 0.05 < expected_clipped(mean, sd)[1].item() < 0.1
 
 
 def test_bradley_terry_gradient_pulls_the_chosen_state_closer():
