@@ -27,7 +27,8 @@ trains f as plain Bradley-Terry does; one who answers backwards ends near r = 1,
 answers carry nothing (a coin, or always the same side) toward 1/2, where its labels pull f neither
 way. (Tried instead: r_a's posterior mean, the clipped r averaged over e_a's uncertainty. Offline
 it found a crowd's adversaries far sooner, yet in the loop it cost labels, FourRooms with 30%
-adversaries 730 and 690 against 490 and 400 (seeds 0 and 1), for reasons not yet known: journal.) The
+adversaries a median of 690 labels over five seeds against 570, and 840 and 540 against 220 and 200
+on a careless crowd, for reasons not yet known: journal.) The
 reported reliability is 1 - r_a with r_a the point estimate, unpenalised (clipped to
 [0, 1]), beside an interval from e_a + and - SIGNIFICANCE standard errors. The top of the interval
 is what f trains with: the benefit of the doubt. Reported alone, that top tied every careless
