@@ -25,16 +25,19 @@ judge is often wrong early (e_ref 0.3-0.45), and 1 / (1 - 2 e_ref) would amplify
 to 10x (an honest annotator came out at r = 1). So a crowd of careful annotators, or a single one,
 trains f as plain Bradley-Terry does; one who answers backwards ends near r = 1, and one whose
 answers carry nothing (a coin, or always the same side) toward 1/2, where its labels pull f neither
-way. (Tried instead: r_a's posterior mean, the clipped r averaged over e_a's uncertainty. Offline
-it found a crowd's adversaries far sooner, yet in the loop it cost labels, FourRooms with 30%
-adversaries a median of 690 labels over five seeds against 570, and 840 and 540 against 220 and 200
-on a careless crowd, for reasons not yet known: journal.) The
-reported reliability is 1 - r_a with r_a the point estimate, unpenalised (clipped to
-[0, 1]), beside an interval from e_a + and - SIGNIFICANCE standard errors. The top of the interval
-is what f trains with: the benefit of the doubt. Reported alone, that top tied every careless
-annotator with few answers with the careful ones at 1.0, so a ranking by it could not tell them
-apart; the point estimate alone, early or when the judge is weak (e_ref near 0.45), can put a
-careful annotator near 0, which only the interval shows to be a guess.
+way.
+
+The reported reliability is 1 - r_a with r_a the point estimate, unpenalised (clipped to [0, 1]),
+beside an interval from e_a + and - SIGNIFICANCE standard errors. The top of the interval is what f
+trains with: the benefit of the doubt. Reported alone, that top tied every careless annotator with
+few answers with the careful ones at 1.0, so a ranking by it could not tell them apart; the point
+estimate alone, early or when the judge is weak (e_ref near 0.45), can put a careful annotator
+near 0, which only the interval shows to be a guess.
+
+Tried instead of the penalty: r_a's posterior mean, the clipped r averaged over e_a's uncertainty.
+Offline it found a crowd's adversaries far sooner, yet in the loop it cost labels (FourRooms, 30%
+adversaries: a median of 690 labels over five seeds against 570; a careless crowd: 840 and 540
+against 220 and 200), for reasons not yet known (journal).
 
 Why EM and not gradient: fitted by gradient beside f (an earlier version), the flip probabilities
 of a crowd of many annotators with few answers each could outrun f at the start and settle on the
@@ -156,7 +159,7 @@ class GoalSelector:
 
     def reliability_intervals(self) -> dict[str, tuple[float, float]]:
         """Each annotator's reliability from its e + and - SIGNIFICANCE standard errors: (low, high);
-        f trains with the high end. None without the reliability model."""
+        f trains with the high end. Empty without the reliability model."""
         if not self.reliability:
             return {}
         upper, lower = self.upper_flips.cpu().numpy(), self.relative_flips.cpu().numpy()
