@@ -37,6 +37,7 @@ from trainer.feedback import (
     parse_crowd_mix,
 )
 from trainer.goal_selector import GoalSelector
+from trainer.heap import release_free_memory
 from trainer.metrics import MetricsLogger
 from trainer.plots import MapPlot, RunPlots, write_run_plots
 from trainer.rollouts import Start, build_explorer, build_policy, make_rollouts, stuck_threshold
@@ -233,6 +234,7 @@ class HuGE:
                 c.wall_seconds = time.perf_counter() - started
                 with self._timed("eval"):
                     self._evaluate()
+                    release_free_memory()  # or the C heap grows without bound (trainer/heap.py)
             if self._crossed(cfg.checkpoint_every, episodes):
                 c.wall_seconds = time.perf_counter() - started
                 with self._timed("checkpoint"):
