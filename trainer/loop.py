@@ -234,7 +234,7 @@ class HuGE:
                 c.wall_seconds = time.perf_counter() - started
                 with self._timed("eval"):
                     self._evaluate()
-                    release_free_memory()  # or the C heap grows without bound (trainer/heap.py)
+                release_free_memory()  # or the C heap grows without bound (trainer/heap.py)
             if self._crossed(cfg.checkpoint_every, episodes):
                 c.wall_seconds = time.perf_counter() - started
                 with self._timed("checkpoint"):
