@@ -134,6 +134,7 @@ class KitchenEnv(HuGEEnv):
         self.model = kitchen_model()
         self.data = mujoco.MjData(self.model)
         self._scratch = mujoco.MjData(self.model)
+        self._plan = mujoco.MjData(self.model)  # the expert's copy of the physics, to try actions on
         self.max_episode_steps = int(max_episode_steps)
         self.start_noise = float(start_noise)
         self.image_size = int(image_size)
@@ -142,6 +143,7 @@ class KitchenEnv(HuGEEnv):
         self.stuck_threshold = 0.005
         self._hand = self.model.body("panda0_link7").id
         self._ee_site = self.model.site("end_effector").id
+        self._bar = self.model.site(HANDLES["hinge_cabinet"]).id
         self._joint_adr = np.array([self.model.jnt_qposadr[self.model.joint(JOINTS[t]).id] for t in OBS_JOINTS])
         self._arm_limits = self.model.jnt_range[:7].T.copy()
         self._grip = FINGER_OPEN
@@ -181,39 +183,7 @@ class KitchenEnv(HuGEEnv):
     def step(self, action):
         if not self.action_space.contains(action):
             raise ValueError(f"action must be an int in [0, {NUM_ACTIONS}), got {action!r}")
-        action = int(action)
-        if action == GRIP_CLOSE:
-            self._grip = 0.0
-        elif action == GRIP_OPEN:
-            self._grip = FINGER_OPEN
-        m, d = self.model, self.data
-        d.ctrl[7:9] = self._grip
-        lead = np.zeros(3)
-        if action < 6:
-            lead[action // 2] = MOCAP_LEAD * (1 - 2 * (action % 2))
-        # a rotation action's orientation: the hand's at the step's start turned by ROTATION_TARGET
-        # about a world axis; each substep the mocap leads the hand ROTATION_GAIN of the way there
-        # (the reference's quat_delta * 0.05). A move action leaves the orientation to the arm.
-        target = None
-        if 6 <= action < 12:
-            target = d.xquat[self._hand].copy()
-            axis = np.zeros(3)
-            axis[(action - 6) // 2] = 1 - 2 * (action % 2)
-            turn = np.zeros(4)
-            mujoco.mju_axisAngle2Quat(turn, axis, ROTATION_TARGET)
-            mujoco.mju_mulQuat(target, turn, d.xquat[self._hand].copy())
-        for _ in range(FRAME_SKIP):
-            # the mocap back on the hand, then led along the action (the reference's reset_mocap2body_xpos)
-            d.mocap_pos[0] = np.clip(d.xpos[self._hand] + lead, *WORKSPACE)
-            quat = d.xquat[self._hand]
-            if target is None:
-                d.mocap_quat[0] = quat
-            else:
-                aim = target if np.dot(target, quat) >= 0 else -target
-                lead_quat = quat + ROTATION_GAIN * (aim - quat)
-                d.mocap_quat[0] = lead_quat / np.linalg.norm(lead_quat)
-            mujoco.mj_step(m, d)
-        mujoco.mj_forward(m, d)  # positions (and so the state) of the configuration after the step
+        self._grip = self._advance(self.data, int(action), self._grip)
         self._t += 1
         state = self.state  # built once per step: the observation, the reward and the info share it
         info = self._info(state)
@@ -269,6 +239,12 @@ class KitchenEnv(HuGEEnv):
         return self._state_of(self._scratch)
 
     def expert_action(self, obs: dict[str, np.ndarray]) -> int:
+        """The scripted expert for the env's current state (``obs`` is its observation): the rules
+        of ``scripted_action`` for the slide cabinet and the microwave, then the hinge door pushed
+        open by a short-horizon planner on a copy of the physics (``_plan_push``). It solves the
+        task from the start in about 420 steps (tests/envs/test_kitchen.py)."""
+        if next_task(obs["observation"]) == "hinge_cabinet":
+            return self._plan_push()
         return scripted_action(obs["observation"])
 
     def render_state(self, state: np.ndarray, goal: np.ndarray | None = None) -> np.ndarray:
@@ -281,6 +257,63 @@ class KitchenEnv(HuGEEnv):
         return renderer.render().copy()
 
     # ---- internals ----------------------------------------------------------------------------------
+    def _advance(self, d: mujoco.MjData, action: int, grip: float) -> float:
+        """One action's physics on ``d`` (the live data, or the expert's copy of it) with the gripper
+        at ``grip``; returns the gripper's command after it."""
+        if action == GRIP_CLOSE:
+            grip = 0.0
+        elif action == GRIP_OPEN:
+            grip = FINGER_OPEN
+        m = self.model
+        d.ctrl[7:9] = grip
+        lead = np.zeros(3)
+        if action < 6:
+            lead[action // 2] = MOCAP_LEAD * (1 - 2 * (action % 2))
+        # a rotation action's orientation: the hand's at the step's start turned by ROTATION_TARGET
+        # about a world axis; each substep the mocap leads the hand ROTATION_GAIN of the way there
+        # (the reference's quat_delta * 0.05). A move action leaves the orientation to the arm.
+        target = None
+        if 6 <= action < 12:
+            target = d.xquat[self._hand].copy()
+            axis = np.zeros(3)
+            axis[(action - 6) // 2] = 1 - 2 * (action % 2)
+            turn = np.zeros(4)
+            mujoco.mju_axisAngle2Quat(turn, axis, ROTATION_TARGET)
+            mujoco.mju_mulQuat(target, turn, d.xquat[self._hand].copy())
+        for _ in range(FRAME_SKIP):
+            # the mocap back on the hand, then led along the action (the reference's reset_mocap2body_xpos)
+            d.mocap_pos[0] = np.clip(d.xpos[self._hand] + lead, *WORKSPACE)
+            quat = d.xquat[self._hand]
+            if target is None:
+                d.mocap_quat[0] = quat
+            else:
+                aim = target if np.dot(target, quat) >= 0 else -target
+                lead_quat = quat + ROTATION_GAIN * (aim - quat)
+                d.mocap_quat[0] = lead_quat / np.linalg.norm(lead_quat)
+            mujoco.mj_step(m, d)
+        mujoco.mj_forward(m, d)  # positions (and so the state) of the configuration after the step
+        return grip
+
+    def _plan_push(self) -> int:
+        """The hinge door, pushed open by a planner: each of PUSH_PLANS (a few actions each) is
+        simulated on a copy of the live physics, scored PUSH_WEIGHT x the hinge's angle less the
+        hand's distance from the spot beside the bar (PUSH_SPOT, from the bar's centre where it is
+        now), and the best plan's first action taken (receding horizon)."""
+        if self._grip:
+            return GRIP_CLOSE  # a fist pushes the bar
+        m, plan = self.model, self._plan
+        best, best_score = NO_OP, -np.inf
+        for actions in PUSH_PLANS:
+            mujoco.mj_copyData(plan, m, self.data)
+            grip = self._grip
+            for action in actions:
+                grip = self._advance(plan, int(action), grip)
+            spot = plan.site_xpos[self._bar] + PUSH_SPOT
+            score = PUSH_WEIGHT * plan.qpos[self._joint_adr[1]] - np.linalg.norm(plan.site_xpos[self._ee_site] - spot)
+            if score > best_score:
+                best, best_score = int(actions[0]), score
+        return best
+
     def _reset_scene(self, qpos: np.ndarray) -> None:
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)  # also clears the solver's warm start: same seed, same run
@@ -354,6 +387,12 @@ HANDLES = {"slide_cabinet": "slide_site", "microwave": "microhandle_site", "hing
 AXES = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.float64)
 EXPERT_FINISH = {"slide_cabinet": 0.33, "microwave": -0.6, "hinge_cabinet": 0.9}  # joint values it works to
 _HANDLE_TABLES: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+PUSH_HORIZON = 4  # actions per plan the hinge's planner tries
+_STEPS = np.array([*range(6), NO_OP])  # the six moves and staying
+PUSH_PLANS = np.concatenate([np.repeat(_STEPS[:, None], PUSH_HORIZON, axis=1),  # each held throughout,
+                             np.random.default_rng(0).choice(_STEPS, size=(12, PUSH_HORIZON))])  # and 12 mixed
+PUSH_SPOT = np.array([-0.05, 0.0, -0.15])  # beside the bar's lower end, from its centre: a +x push opens the door
+PUSH_WEIGHT = 3.0  # the plan's score per radian of the hinge, against metres of the hand from PUSH_SPOT
 
 
 def handle_position(task: str, joint: float) -> np.ndarray:
@@ -383,20 +422,19 @@ def toward(error: np.ndarray, tolerance: float = 0.015) -> int:
 
 
 def scripted_action(state: np.ndarray) -> int:
-    """A scripted expert, a function of the state only: the slide cabinet is pushed open from its
-    handle's left; the microwave and hinge-cabinet handles are grasped (or hooked by a finger) from
-    the front and pulled along their opening arcs (the handle one step further along, from a table
-    of handle positions). It opens the slide cabinet and the microwave in about 400 steps. It does
-    not open the hinge cabinet: the hand stops about 9 cm short of that handle (about 1.1 m from the
-    arm's base) and the door is pushed shut instead."""
+    """The expert's rules, a function of the state only: the slide cabinet is pushed open from its
+    handle's left; the microwave's handle is grasped (or hooked by a finger) from the front and
+    pulled along its opening arc (the handle one step further along, from a table of handle
+    positions). They open the slide cabinet and the microwave in about 370 steps. For the hinge
+    cabinet the same grasp does not hold (the journal's probes): ``KitchenEnv.expert_action``
+    pushes that door open with a planner instead, which needs the live physics."""
     state = np.asarray(state, np.float64)
     joints, hand = state[:3], state[HAND]
     fingers = state[GOAL_DIM + 7:GOAL_DIM + 9]
     closed = fingers.sum() < 0.06
-    todo = [t for t in TASKS if not _finished(t, joints[OBS_JOINTS.index(t)])]
-    if not todo:
+    task = next_task(state)
+    if task is None:
         return GRIP_OPEN if closed else NO_OP
-    task = todo[0]
     joint = joints[OBS_JOINTS.index(task)]
     handle = handle_position(task, joint)
     if task == "slide_cabinet":
@@ -416,6 +454,12 @@ def scripted_action(state: np.ndarray) -> int:
     if abs(off[0]) < 0.012 and abs(off[2]) < 0.03 and off[1] < 0.05:  # as deep as the fingers go
         return GRIP_CLOSE
     return _approach(hand, grasp)
+
+
+def next_task(state: np.ndarray) -> str | None:
+    """The first task in TASKS' order the expert has not finished (None when all are)."""
+    joints = np.asarray(state, np.float64)[:3]
+    return next((t for t in TASKS if not _finished(t, joints[OBS_JOINTS.index(t)])), None)
 
 
 def _finished(task: str, joint: float) -> bool:

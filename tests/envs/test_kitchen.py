@@ -115,11 +115,28 @@ def test_the_distance_is_the_references_staged_one():
     assert KitchenEnv.is_success(None, np.r_[point[:3], np.zeros(40)], goal)
 
 
-def test_the_scripted_expert_opens_the_slide_cabinet_and_the_microwave(env):
-    """The expert pushes the slide cabinet open and hooks the microwave's handle open; it does not
-    reach the hinge cabinet's handle (the note in its docstring)."""
+def test_the_scripted_expert_solves_the_task(env):
+    """The rules open the slide cabinet and then the microwave; the planner then pushes the hinge
+    door open, and the task stays solved while the expert waits."""
     obs, info = env.reset(seed=0)
     assert info["distance"] > 2 * STAGE_BONUS
+    done, solved_at = [], None
+    for t in range(600):
+        obs, _, _, _, info = env.step(env.expert_action(obs))
+        done.append(info["tasks_done"])
+        if info["is_success"]:
+            solved_at = t + 1
+            break
+    assert solved_at is not None, f"not solved in 600 steps: joints {obs['observation'][:3]}"
+    assert done.index(1) < done.index(2) < solved_at - 1  # the slide, the microwave, then the hinge
+    for _ in range(20):
+        obs, _, _, _, info = env.step(env.expert_action(obs))
+    assert info["is_success"]
+
+
+def test_the_rules_alone_open_the_slide_cabinet_and_the_microwave(env):
+    """``scripted_action``, a function of the state only, does the first two tasks."""
+    obs, info = env.reset(seed=0)
     done = []
     for _ in range(450):
         obs, _, _, _, info = env.step(scripted_action(obs["observation"]))
