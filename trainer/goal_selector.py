@@ -19,25 +19,29 @@ of runs given the true reliabilities (FourRooms: 1280 and 820 labels against 120
 Measured against a judge, every e_a also holds the judge's own mistakes, which are the same for
 everyone: f then trains on the mixture likelihood with each annotator's flip probability
 *relative to the crowd's typical one* (the label-weighted median e_ref; two flips in a row,
-e_a = e_ref (1 - r_a) + (1 - e_ref) r_a, give r_a = (e_a - e_ref) / (1 - 2 e_ref)), less
-SIGNIFICANCE standard errors of an e from that annotator's number of answers: out of sample, the
-judge is often wrong early (e_ref 0.3-0.45), and 1 / (1 - 2 e_ref) would amplify the noise in e up
-to 10x (an honest annotator came out at r = 1). So a crowd of careful annotators, or a single one,
-trains f as plain Bradley-Terry does; one who answers backwards ends near r = 1, and one whose
-answers carry nothing (a coin, or always the same side) toward 1/2, where its labels pull f neither
-way.
+e_a = e_ref (1 - r_a) + (1 - e_ref) r_a, give r_a = (e_a - e_ref) / (1 - 2 e_ref)). Out of sample,
+the judge is often wrong early (e_ref 0.3-0.45), and 1 / (1 - 2 e_ref) amplifies the noise in an e
+from a few dozen answers up to 10x (a careful annotator's r came out at 1). So f trains with r_a's
+*excess over a careful annotator's*: E[clip(Y)] - E[clip(Y0)], Y ~ Normal(r_a, s_a), Y0 ~ Normal(0,
+s_a), with s_a the standard error of r for an annotator of the typical e with a's number of answers
+(and the prior's), in closed form (``expected_clipped``). A careful annotator then sits at 0 on
+average, so its answers pull f in full, the frontier's corrections included: with r above 0 the
+mixture likelihood is bounded, and an answer f gets badly wrong (P = p, much below r) pulls on it
+with a gradient near p / r instead of 1. An annotator who answers backwards is believed backwards
+as far as its answers show (about 0.23 at 5 answers, 0.86 at 30), and one whose answers carry
+nothing (a coin, or always the same side) goes toward 1/2, where its labels pull f neither way. So a
+crowd of careful annotators, or a single one, trains f as plain Bradley-Terry does.
 
-The reported reliability is 1 - r_a with r_a the point estimate, unpenalised (clipped to [0, 1]),
-beside an interval from e_a + and - SIGNIFICANCE standard errors. The top of the interval is what f
-trains with: the benefit of the doubt. Reported alone, that top tied every careless annotator with
-few answers with the careful ones at 1.0, so a ranking by it could not tell them apart; the point
-estimate alone, early or when the judge is weak (e_ref near 0.45), can put a careful annotator
-near 0, which only the interval shows to be a guess.
+Tried before it (journal), on FourRooms with the labels bench's five seeds, labels to success: the
+clipped r less SIGNIFICANCE standard errors (the default until 2026-12-18: careful annotators at
+exactly 0, but adversaries too until each had a few dozen answers; 30% adversaries, median 570
+against 440 now; the careless crowd 390 both), and r's posterior mean E[clip(Y)] alone (above 0 for
+careful annotators too; 690 with adversaries, 840 and 540 on two careless seeds).
 
-Tried instead of the penalty: r_a's posterior mean, the clipped r averaged over e_a's uncertainty.
-Offline it found a crowd's adversaries far sooner, yet in the loop it cost labels (FourRooms, 30%
-adversaries: a median of 690 labels over five seeds against 570; a careless crowd: 840 and 540
-against 220 and 200), for reasons not yet known (journal).
+The reported reliability is 1 - r_a with r_a the point estimate (clipped to [0, 1]), beside an
+interval from e_a + and - SIGNIFICANCE standard errors. Early or when the judge is weak (e_ref near
+0.45), the point estimate alone can put a careful annotator near 0, which only the interval shows
+to be a guess.
 
 Why EM and not gradient: fitted by gradient beside f (an earlier version), the flip probabilities
 of a crowd of many annotators with few answers each could outrun f at the start and settle on the
@@ -75,9 +79,22 @@ def bradley_terry_loss(f_left: torch.Tensor, f_right: torch.Tensor, right_closer
 FLIP_PRIOR = 0.1  # a new annotator's e, before any fit: annotators are mostly right
 PRIOR_LABELS = 10.0  # the prior's weight, in answers: an annotator's e is pulled toward the crowd's typical one
 EM_ROUNDS = 3  # E and M steps per update (cheap: the fold nets are evaluated once)
-SIGNIFICANCE = 2.0  # standard errors an annotator's e must exceed the typical one by before it counts
+SIGNIFICANCE = 2.0  # the reported interval: this many standard errors of an annotator's e either side
 FOLDS = 2  # the E step's cross-fitting: a training pair's fold is its place among them, modulo FOLDS
 FOLD_HIDDEN = (64, 64)  # the fold nets' layers: they only judge answers, f ranks states
+
+
+def expected_clipped(mean: torch.Tensor, sd: torch.Tensor) -> torch.Tensor:
+    """E[clip(Y, 0, 1)] for Y ~ Normal(mean, sd), elementwise: E[max(Y, 0)] - E[max(Y - 1, 0)], with
+    E[max(Y - k, 0)] = (mean - k) Phi((mean - k) / sd) + sd phi((mean - k) / sd)."""
+    normal = torch.distributions.Normal(0.0, 1.0)
+    sd = sd.clamp(min=1e-6)
+
+    def above(k: float) -> torch.Tensor:
+        z = (mean - k) / sd
+        return (mean - k) * normal.cdf(z) + sd * normal.log_prob(z).exp()
+
+    return (above(0.0) - above(1.0)).clamp(0.0, 1.0)
 
 
 class GoalSelector:
@@ -110,9 +127,10 @@ class GoalSelector:
         self.annotators: dict[str, int] = {}  # annotator id -> index into the flip probabilities
         self.label_counts: dict[str, int] = {}  # every label each annotator gave, "I don't know" included
         self.flips = torch.zeros(0, device=device)  # e_a against f, by annotator index
-        self.relative_flips = torch.zeros(0, device=device)  # r_a, against the typical annotator
-        self.estimated_flips = torch.zeros(0, device=device)  # r_a's point estimate, unpenalised (reported)
-        self.upper_flips = torch.zeros(0, device=device)  # r_a from e_a + SIGNIFICANCE standard errors
+        self.relative_flips = torch.zeros(0, device=device)  # r_a as f believes it: the excess over a careful annotator's
+        self.estimated_flips = torch.zeros(0, device=device)  # r_a's point estimate (reported)
+        self.lower_flips = torch.zeros(0, device=device)  # r_a from e_a - SIGNIFICANCE standard errors
+        self.upper_flips = torch.zeros(0, device=device)  # and from e_a + SIGNIFICANCE
         self.skipped = 0
         # the pairs as tensors, grown as pairs arrive: {held_out: (pairs seen, tensors or None)}
         self._cached: dict[bool, tuple[int, tuple[torch.Tensor, ...] | None]] = {False: (0, None), True: (0, None)}
@@ -146,6 +164,7 @@ class GoalSelector:
             self.flips = torch.cat([self.flips, torch.full((1,), FLIP_PRIOR, device=self.device)])
             self.relative_flips = torch.cat([self.relative_flips, torch.zeros(1, device=self.device)])
             self.estimated_flips = torch.cat([self.estimated_flips, torch.zeros(1, device=self.device)])
+            self.lower_flips = torch.cat([self.lower_flips, torch.zeros(1, device=self.device)])
             self.upper_flips = torch.cat([self.upper_flips, torch.zeros(1, device=self.device)])
         return self.annotators[annotator]
 
@@ -158,11 +177,11 @@ class GoalSelector:
         return {a: float(1.0 - flips[i]) for a, i in self.annotators.items()}
 
     def reliability_intervals(self) -> dict[str, tuple[float, float]]:
-        """Each annotator's reliability from its e + and - SIGNIFICANCE standard errors: (low, high);
-        f trains with the high end. Empty without the reliability model."""
+        """Each annotator's reliability from its e + and - SIGNIFICANCE standard errors: (low, high).
+        Empty without the reliability model."""
         if not self.reliability:
             return {}
-        upper, lower = self.upper_flips.cpu().numpy(), self.relative_flips.cpu().numpy()
+        upper, lower = self.upper_flips.cpu().numpy(), self.lower_flips.cpu().numpy()
         return {a: (float(1.0 - upper[i]), float(1.0 - lower[i])) for a, i in self.annotators.items()}
 
     def distances(self, states: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -238,13 +257,16 @@ class GoalSelector:
                 total = torch.zeros_like(flips).index_add_(0, index, flipped)
                 flips = (typical * PRIOR_LABELS + total) / (PRIOR_LABELS + counts)  # M, with the crowd as prior
             typical = self._typical(flips, counts)
-            # believed less only as far as its answers show beyond chance: the excess over the typical
-            # e, less SIGNIFICANCE standard errors of an e estimated from this many answers
-            chance = SIGNIFICANCE * torch.sqrt(typical * (1 - typical) / (counts + PRIOR_LABELS))
-            relative, estimated, upper = (((flips - typical + k * chance) / (1 - 2 * typical)).clamp(0.0, 1.0)
-                                          for k in (-1, 0, 1))
-        self.flips, self.relative_flips = flips.clone(), relative.clone()
-        self.estimated_flips, self.upper_flips = estimated.clone(), upper.clone()
+            # r = (e - e_ref) / (1 - 2 e_ref), and its standard error for a typical annotator with
+            # this many answers; f believes the excess over a careful annotator's (module docstring)
+            spread = 1 - 2 * typical
+            mean = (flips - typical) / spread
+            sd = torch.sqrt(typical * (1 - typical) / (counts + PRIOR_LABELS)) / spread
+            believed = (expected_clipped(mean, sd) - expected_clipped(torch.zeros_like(mean), sd)).clamp(0.0, 1.0)
+            lower, point, upper = ((mean + k * SIGNIFICANCE * sd).clamp(0.0, 1.0) for k in (-1, 0, 1))
+        # (copied out of inference mode: f's loss needs tensors autograd can save)
+        self.flips, self.relative_flips, self.estimated_flips = flips.clone(), believed.clone(), point.clone()
+        self.lower_flips, self.upper_flips = lower.clone(), upper.clone()
 
     def _relative_flip(self, who: torch.Tensor) -> torch.Tensor:
         """The answers' annotators' relative flips; labels without an annotator count as the
@@ -318,7 +340,7 @@ class GoalSelector:
                 "pairs": list(self.pairs), "skipped": self.skipped, "annotators": dict(self.annotators),
                 "label_counts": dict(self.label_counts), "flips": self.flips.cpu(),
                 "relative_flips": self.relative_flips.cpu(), "estimated_flips": self.estimated_flips.cpu(),
-                "upper_flips": self.upper_flips.cpu()}
+                "lower_flips": self.lower_flips.cpu(), "upper_flips": self.upper_flips.cpu()}
 
     def load_state_dict(self, state: dict) -> None:
         nets = state["nets"] if "nets" in state else [state["net"]]  # older checkpoints: one net
@@ -347,5 +369,7 @@ class GoalSelector:
         self.relative_flips = torch.as_tensor(state.get("relative_flips", flips)).to(self.device).clone()
         # (checkpoints before the unpenalised estimate reported the penalised one)
         self.estimated_flips = torch.as_tensor(state.get("estimated_flips", self.relative_flips)).to(self.device).clone()
+        # (checkpoints before the excess rule trained f with the interval's lower end)
+        self.lower_flips = torch.as_tensor(state.get("lower_flips", self.relative_flips)).to(self.device).clone()
         self.upper_flips = torch.as_tensor(state.get("upper_flips", self.estimated_flips)).to(self.device).clone()
         self._cached = {False: (0, None), True: (0, None)}

@@ -131,8 +131,8 @@ def test_a_crowd_of_many_annotators_with_few_answers_each_does_not_learn_the_tas
     torch.manual_seed(1)
     crowd = SyntheticCrowdFeedback(env, annotators=20, mix={"oracle": 1.0}, noise_std=0.3, skip_prob=0.1, seed=1)
     selector = fed_as_in_the_loop(env, crowd, random_queries(env, 600, seed=101), seed=1)
-    # f believes every one of them (the top of each interval is what it trains with); the point
-    # estimates, from about 30 answers each judged by a weak judge, are a guess that the interval shows
+    # every one of them could be a careful annotator (the top of each interval); the point estimates,
+    # from about 30 answers each judged by a weak judge, are a guess that the interval shows
     assert min(high for _, high in selector.reliability_intervals().values()) > 0.5
     assert all(low <= selector.reliabilities()[a] <= high for a, (low, high) in selector.reliability_intervals().items())
     assert agreement_with_the_truth(env, selector, random_queries(env, 400, seed=5)) > 0.5
@@ -150,12 +150,22 @@ def test_adversaries_are_found_within_the_first_few_hundred_labels_as_they_arriv
     honest = [estimates[a] for a, p in crowd.profiles.items() if p == "oracle" and a in estimates]
     assert len(adversaries) == 6 and max(adversaries) < min(honest)
     assert np.median(adversaries) < np.median(honest) - 0.1
+    # what f believes (trainer/goal_selector.py): a careful annotator in full, the frontier's
+    # corrections included (r at 0, where the mixture likelihood is Bradley-Terry's); an adversary
+    # as far as its dozen answers show, beyond the interval's end the previous rule trained with
+    believed = {a: float(selector.relative_flips[i]) for a, i in selector.annotators.items()}
+    lower = {a: float(selector.lower_flips[i]) for a, i in selector.annotators.items()}
+    careful = [believed[a] for a, p in crowd.profiles.items() if p == "oracle" and a in believed]
+    assert np.median(careful) < 0.01 and max(careful) < 0.1
+    for a, p in crowd.profiles.items():
+        if p == "adversarial":
+            assert lower[a] < believed[a] <= 1 - estimates[a], (a, lower[a], believed[a], estimates[a])
 
 
 def test_careless_annotators_with_few_answers_each_rank_below_the_careful_ones(env):
     # as in the loop, 400 labels from 20 annotators, 40% of them lazy or a coin. The estimate reported
-    # is the point estimate: the one f trains with (less two standard errors) left most of them tied
-    # with the careful annotators at 1.0 (Spearman 0.51 on this seed; 0.44 in the kept FourRooms runs)
+    # is the point estimate: the interval's top (what f trained with until 2026-12-18) left most of them
+    # tied with the careful annotators at 1.0 (Spearman 0.51 on this seed; 0.44 in kept FourRooms runs)
     torch.manual_seed(3)
     crowd = SyntheticCrowdFeedback(env, annotators=20, mix={"oracle": 0.6, "lazy": 0.2, "random": 0.2}, seed=3)
     selector = fed_as_in_the_loop(env, crowd, random_queries(env, 400, seed=103), seed=3)
