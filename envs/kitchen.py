@@ -145,6 +145,7 @@ class KitchenEnv(HuGEEnv):
         self._ee_site = self.model.site("end_effector").id
         self._bar = self.model.site(HANDLES["hinge_cabinet"]).id
         self._joint_adr = np.array([self.model.jnt_qposadr[self.model.joint(JOINTS[t]).id] for t in OBS_JOINTS])
+        self._hinge_adr = self._joint_adr[OBS_JOINTS.index("hinge_cabinet")]
         self._arm_limits = self.model.jnt_range[:7].T.copy()
         self._grip = FINGER_OPEN
 
@@ -242,7 +243,7 @@ class KitchenEnv(HuGEEnv):
         """The scripted expert for the env's current state (``obs`` is its observation): the rules
         of ``scripted_action`` for the slide cabinet and the microwave, then the hinge door pushed
         open by a short-horizon planner on a copy of the physics (``_plan_push``). It solves the
-        task from the start in about 420 steps (tests/envs/test_kitchen.py)."""
+        task from the start in 402 steps (tests/envs/test_kitchen.py)."""
         if next_task(obs["observation"]) == "hinge_cabinet":
             return self._plan_push()
         return scripted_action(obs["observation"])
@@ -309,7 +310,7 @@ class KitchenEnv(HuGEEnv):
             for action in actions:
                 grip = self._advance(plan, int(action), grip)
             spot = plan.site_xpos[self._bar] + PUSH_SPOT
-            score = PUSH_WEIGHT * plan.qpos[self._joint_adr[1]] - np.linalg.norm(plan.site_xpos[self._ee_site] - spot)
+            score = PUSH_WEIGHT * plan.qpos[self._hinge_adr] - np.linalg.norm(plan.site_xpos[self._ee_site] - spot)
             if score > best_score:
                 best, best_score = int(actions[0]), score
         return best
