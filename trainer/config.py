@@ -102,6 +102,10 @@ class TrainConfig:
     policy_average: float = 0.0
     """Greedy (evaluation) actions from an exponential moving average of the policy's weights with
     this decay per update (0: the last weights)."""
+    greedy_avoids_loops: bool = True
+    """Greedy acting (evaluation) with a discrete policy never repeats a choice that brought the
+    episode back to a state it had already been in: there it takes the most likely action not yet
+    taken from that state (trainer.policy.LoopFreeGreedy). False: the plain argmax at every step."""
     buffer_trajectories: int = 20_000
 
     # ---- goal selector (Bradley-Terry) and feedback ---------------------------------------------

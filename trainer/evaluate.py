@@ -39,14 +39,15 @@ class EvalEpisode:
 
 def evaluate_episode(env: HuGEEnvLike, policy: GoalConditionedPolicy, *, seed: int, horizon: int,
                      reach_threshold: float) -> EvalEpisode:
-    """One greedy episode toward the true goal; it ends when the agent is there (the env's stop rule
-    ``reached`` with ``reach_threshold``, as in exploration) or at the horizon. Success and distance
-    are then judged by the env's shaped distance."""
+    """One greedy episode toward the true goal (the policy's ``greedy_actor``); it ends when the
+    agent is there (the env's stop rule ``reached`` with ``reach_threshold``, as in exploration) or
+    at the horizon. Success and distance are then judged by the env's shaped distance."""
     obs, _ = env.reset(seed=seed)
     goal = obs["desired_goal"]
+    act = policy.greedy_actor()
     steps = 0
     for _ in range(horizon):
-        obs, *_ = env.step(policy.act(obs["observation"], goal, None))
+        obs, *_ = env.step(act(obs["observation"], goal))
         steps += 1
         if env.reached(obs["achieved_goal"], goal, reach_threshold):
             break

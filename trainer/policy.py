@@ -6,13 +6,17 @@ reference code's block tasks. ``make_policy`` picks one from the env's action sp
 
 Greedy actions (evaluation) can come from an exponential moving average of the weights
 (``average_decay`` > 0, Polyak averaging): the last weights of a GCSL policy can swing between
-updates, and the average is the steadier policy to report.
+updates, and the average is the steadier policy to report. An episode's greedy actions come from
+``greedy_actor()``; for a discrete policy that is, by default, ``LoopFreeGreedy``: the argmax, except
+that a choice which brought the episode back to a state it had been in is not made again there.
 """
 
 from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -27,6 +31,7 @@ def make_policy(action_space: spaces.Space, state_low, state_high, goal_low, goa
     if isinstance(action_space, spaces.Discrete):
         return GoalConditionedPolicy(state_low, state_high, goal_low, goal_high, int(action_space.n), **kwargs)
     if isinstance(action_space, spaces.Box) and len(action_space.shape) == 1:
+        kwargs.pop("avoid_loops", None)  # (a continuous action is never repeated exactly: plain greedy)
         return GaussianPolicy(state_low, state_high, goal_low, goal_high, action_space.low, action_space.high, **kwargs)
     raise ValueError(f"the trainer needs a Discrete or a 1-d Box action space, got {action_space}")
 
@@ -63,6 +68,10 @@ class _Policy:
                                      1.0 - self.average_decay)
         return float(loss.detach())
 
+    def greedy_actor(self) -> Callable[[np.ndarray, np.ndarray], Any]:
+        """A fresh episode's greedy actor: ``actor(state, goal)`` -> the action (evaluation)."""
+        return lambda state, goal: self.act(state, goal, None)
+
     def acting_weights(self, greedy: bool) -> dict[str, torch.Tensor]:
         """The weights that act (greedy: the average's), on the CPU, for a rollout worker's copy."""
         return {k: v.detach().cpu() for k, v in self._net(greedy).state_dict().items()}
@@ -89,11 +98,12 @@ class GoalConditionedPolicy(_Policy):
 
     def __init__(self, state_low, state_high, goal_low, goal_high, num_actions: int, *,
                  hidden=(256, 256), fourier=True, fourier_scale=1.0, lr=5e-4, grad_clip=5.0,
-                 average_decay=0.0, device: torch.device):
+                 average_decay=0.0, avoid_loops=True, device: torch.device):
         super().__init__(np.concatenate([state_low, goal_low]), np.concatenate([state_high, goal_high]),
                          num_actions, hidden=hidden, fourier=fourier, fourier_scale=fourier_scale, lr=lr,
                          grad_clip=grad_clip, average_decay=average_decay, device=device)
         self.num_actions = num_actions
+        self.avoid_loops = avoid_loops
 
     def probabilities(self, state: np.ndarray, goal: np.ndarray, greedy: bool = False) -> np.ndarray:
         """pi(. | s, g) for one state: (num_actions,); greedy=True: of the averaged weights."""
@@ -108,10 +118,45 @@ class GoalConditionedPolicy(_Policy):
             return int(np.argmax(p))
         return int(min(np.searchsorted(np.cumsum(p), rng.random() * p.sum()), self.num_actions - 1))
 
+    def greedy_actor(self) -> Callable[[np.ndarray, np.ndarray], int]:
+        """A fresh episode's greedy actor: ``LoopFreeGreedy`` (or the plain argmax without avoid_loops)."""
+        if not self.avoid_loops:
+            return super().greedy_actor()
+        return LoopFreeGreedy(lambda state, goal: self.probabilities(state, goal, greedy=True))
+
     def update(self, batch: PolicyBatch) -> float:
         x = torch.as_tensor(np.concatenate([batch.observations, batch.goals], axis=1), device=self.device)
         y = torch.as_tensor(batch.actions, device=self.device)
         return self._step(nn.functional.cross_entropy(self.net(x), y))
+
+
+class LoopFreeGreedy:
+    """One episode's greedy actions that never make the same choice twice from the same state.
+
+    In a deterministic env a deterministic policy that comes back to a state it has been in goes
+    round the same loop until the horizon; a push into a wall, which leaves the state as it was, is
+    a loop of one step. (FourRooms seed 1 flipped this way: its greedy action at the cell in front
+    of the goal room's doorway pushed into the wall for the rest of the episode.) So this actor
+    remembers, per exact state of the episode, the actions it took there, and in a state it has
+    been in before takes the most likely action it has not taken there yet (all taken: it starts
+    that state's list again). Until a state repeats it is the plain argmax, so in a deterministic
+    env it only changes an episode that plain greedy acting had already lost to a loop.
+    """
+
+    def __init__(self, probabilities: Callable[[np.ndarray, np.ndarray], np.ndarray]):
+        self.probabilities = probabilities
+        self.taken: dict[bytes, set[int]] = {}
+
+    def __call__(self, state: np.ndarray, goal: np.ndarray) -> int:
+        p = np.array(self.probabilities(state, goal), dtype=np.float64)
+        taken = self.taken.setdefault(np.ascontiguousarray(state).tobytes(), set())
+        if len(taken) >= len(p):
+            taken.clear()
+        if taken:
+            p[list(taken)] = -np.inf
+        action = int(np.argmax(p))
+        taken.add(action)
+        return action
 
 
 class GaussianPolicy(_Policy):

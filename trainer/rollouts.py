@@ -65,7 +65,7 @@ def build_policy(env: HuGEEnvLike, cfg: TrainConfig, device: torch.device, *, av
         space["desired_goal"].low, space["desired_goal"].high, hidden=cfg.policy_hidden,
         fourier=cfg.policy_fourier, fourier_scale=cfg.policy_fourier_scale, lr=cfg.policy_lr,
         grad_clip=cfg.grad_clip, average_decay=cfg.policy_average if average_decay is None else average_decay,
-        device=device)
+        avoid_loops=cfg.greedy_avoids_loops, device=device)
 
 
 @dataclass(frozen=True)

@@ -218,3 +218,41 @@ def test_a_pick_that_finds_nothing_is_never_trained_on():
         assert np.any(np.all(np.isclose(batch.actions, actions[1]), axis=1))
     finally:
         env.close()
+
+
+class _FixedPreferences:
+    """A policy stub whose action probabilities are the same everywhere: right, then down, then up."""
+
+    def __init__(self, avoid_loops: bool):
+        self.avoid_loops = avoid_loops
+        self.p = np.full(9, 0.01)
+        self.p[[5, 1, 7]] = [0.5, 0.3, 0.15]  # right, down, up (action = (dy + 1) * 3 + dx + 1)
+
+    def greedy_actor(self):
+        from trainer.policy import LoopFreeGreedy
+
+        if self.avoid_loops:
+            return LoopFreeGreedy(lambda state, goal: self.p)
+        return lambda state, goal: int(np.argmax(self.p))
+
+
+def test_greedy_acting_never_repeats_a_choice_that_came_back():
+    """Plain argmax pushes into the first wall until the horizon; the loop-free actor, whose first
+    choice is the same, takes the next most likely action where the push left it in place, and
+    reaches the goal round the wall. Until a state repeats, its actions are the argmax's."""
+    from envs.nav2d import Nav2DEnv
+    from trainer.evaluate import evaluate_episode
+    from trainer.policy import LoopFreeGreedy
+
+    layout = "#####\n#S#.#\n#..G#\n#####\n"  # right is a wall; the goal is down, then right
+    env = Nav2DEnv(layout, cell_size=1.0, step_size=1.0, success_threshold=0.5, start_noise=0.0, goal_noise=0.0,
+                   max_episode_steps=30, render_mode=None)
+    plain = evaluate_episode(env, _FixedPreferences(False), seed=0, horizon=30, reach_threshold=0.5)
+    assert not plain.success and plain.env_steps == 30  # pushing into the wall right of the start
+    loop_free = evaluate_episode(env, _FixedPreferences(True), seed=0, horizon=30, reach_threshold=0.5)
+    assert loop_free.success and loop_free.env_steps == 5  # right, right (still), down, right, right
+
+    actor = LoopFreeGreedy(lambda state, goal: np.array([0.2, 0.5, 0.3]))
+    a, b = np.zeros(2), np.ones(2)
+    assert [actor(a, b), actor(b, b)] == [1, 1]  # new states: the argmax
+    assert [actor(a, b), actor(a, b), actor(a, b)] == [2, 0, 1]  # back at a: untried ones, by likelihood, then anew
