@@ -32,6 +32,7 @@ from huge.bench.common import (
     update_section,
     wait_ready,
 )
+from huge.bench.training import acting_note
 from server import db
 
 CLI = [sys.executable, "-m", "huge.cli"]
@@ -151,7 +152,8 @@ def crowd_table(folder: Path) -> str:
         "0.25-0.75 s per answer; every run stops on success. distributed = `huge serve` "
         f"(--workers {record['workers']}) + `huge crowd` + `huge train --feedback crowd` as separate processes on "
         "PostgreSQL and Redis; embedded = `huge up --crowd N` (one process, SQLite, in-process broker). Label "
-        "latency: label committed to SQL (the moment before the 201) -> ingested by the trainer.",
+        "latency: label committed to SQL (the moment before the 201) -> ingested by the trainer."
+        + acting_note(list(read_kept_runs(folder).values())),
         "",
         "| mode | seed | solved | final success | env steps to success | env steps | labels used (left/right, "
         "don't know) | wall-clock (s) | latency p50 (ms) | latency p99 (ms) |",

@@ -16,7 +16,7 @@ from huge.bench.common import (
     read_record,
     update_section,
 )
-from huge.bench.training import TrainingRun, check_config, train_and_keep
+from huge.bench.training import TrainingRun, acting_note, check_config, train_and_keep
 from trainer.config import TrainConfig
 
 CONDITIONS: dict[str, dict] = {
@@ -118,7 +118,8 @@ def labels_table(folder: Path) -> str:
              f"{record['elapsed_s']} s in all). Each run stops on success (budget {record['max_env_steps']:,} env "
              "steps); medians over the seeds that got there; x clean: against the clean condition's median in the "
              "same variant (the plain one's where the model's clean cell is plain's); ranking: the Spearman "
-             "correlation of the reliability estimates with the true profiles (median over seeds) and the share of non-oracle annotators among as many lowest estimates.", "",
+             "correlation of the reliability estimates with the true profiles (median over seeds) and the share of non-oracle annotators among as many lowest estimates."
+             + acting_note([r for runs in cells.values() for r in runs]), "",
              "| condition | variant | reached success >= 0.9 | labels to success (x clean) "
              "| env steps to success (x clean) | ranking: Spearman, careless at bottom |",
              "|---|---|---|---|---|---|"]

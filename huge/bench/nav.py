@@ -18,7 +18,7 @@ from huge.bench.common import (
     read_record,
     update_section,
 )
-from huge.bench.training import TrainingRun, check_config, train_and_keep
+from huge.bench.training import TrainingRun, acting_note, check_config, train_and_keep
 from trainer.config import TrainConfig
 from trainer.metrics import read_metrics
 from trainer.plots import plot_curves
@@ -104,7 +104,8 @@ def nav_table(folder: Path, *, page: Path) -> str:
         f"`{record['command']}` ({record['date']}; {record['machine']}; {record['jobs']} runs side by side, "
         f"1 torch thread each; about {record['elapsed_s']} s in all). Budget {record['max_env_steps']:,} env steps "
         "per run; 'to success' is at the first evaluation with success rate >= 0.9 (medians over the seeds "
-        "that got there)." + (f" {record['note']}." if record.get("note") else ""),
+        "that got there)." + (f" {record['note']}." if record.get("note") else "")
+        + acting_note(list(summaries.values())),
         "",
         "| mode | reached success >= 0.9 | solved (final eval) | final distance (mean +- std) "
         "| env steps to success (median, max) | labels to success (median, max) "

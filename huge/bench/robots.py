@@ -20,7 +20,7 @@ from huge.bench.common import (
     read_record,
     update_section,
 )
-from huge.bench.training import TrainingRun, check_config, train_all
+from huge.bench.training import TrainingRun, acting_note, check_config, train_all
 from trainer.config import TrainConfig
 from trainer.metrics import read_metrics
 from trainer.plots import plot_curves
@@ -141,7 +141,8 @@ def robots_table(kept: Path, *, page: Path) -> str:
                 runs.append(s)
             notes.append(f"- {env}: `{record['command']}` ({record['date']}; {record['machine']}; "
                          f"{record['jobs']} runs side by side){'. ' + record['note'] if record.get('note') else ''}; "
-                         f"[curves]({picture(page, kept, f'{env}-curves.png')})")
+                         f"[curves]({picture(page, kept, f'{env}-curves.png')})"
+                         + ("." + acting_note(runs) if acting_note(runs) else ""))
             if unchecked:
                 notes.append(f"- {env}: configuration not checked for {', '.join(sorted(unchecked))} "
                              f"({'; '.join(sorted(set(unchecked.values())))})")

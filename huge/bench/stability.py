@@ -12,7 +12,7 @@ from pathlib import Path
 
 from huge.bench.common import median, number, read_kept_runs, read_record, update_section
 from huge.bench.robots import PROTOCOL
-from huge.bench.training import TrainingRun, check_config, train_and_keep
+from huge.bench.training import TrainingRun, acting_note, check_config, train_and_keep
 from trainer.config import TrainConfig
 
 TASKS: dict[str, dict] = {
@@ -91,7 +91,7 @@ def stability_table(kept: Path) -> str:
     folder = kept / FOLDER
     record = read_record(folder)
     lines = ["### stability: does the greedy policy stay solved after it first passes?", ""]
-    rows = []
+    rows, notes = [], []
     if record is not None:
         by_task: dict[str, list[dict]] = {}
         for name, s in read_kept_runs(folder).items():
@@ -99,16 +99,19 @@ def stability_table(kept: Path) -> str:
             check_config(folder / name, s.get("config"), expected_config(record, task, s["seed"]))
             by_task.setdefault(task, []).append(s)
         lines.append(f"`{record['command']}` ({record['date']}; {record['machine']}; {record['jobs']} runs side by "
-                     f"side; about {record['elapsed_s']} s in all).")
+                     f"side; about {record['elapsed_s']} s in all)."
+                     + acting_note([s for runs in by_task.values() for s in runs]))
         rows += [_row(task, by_task.get(task, []), f"{record['budgets'][task]:,} env steps") for task in record["tasks"]]
     for env in ROBOT_ROWS:
         robot = read_record(kept / env)
         if robot is not None and robot.get("protocol") == PROTOCOL:
-            rows.append(_row(env, list(read_kept_runs(kept / env).values()), "the robot table's"))
+            robot_runs = list(read_kept_runs(kept / env).values())
+            rows.append(_row(env, robot_runs, "the robot table's"))
+            notes.append(acting_note(robot_runs).replace(" Its runs", f" The {env}'s runs"))
     if not rows:
         return lines[0] + f"\n\nNo kept runs in `{folder}`.\n"
     lines += ["", "A pass: an evaluation's success rate >= 0.9 (greedy, fresh episodes). No early stop. Target: on "
-              f"every seed, >= {TARGET_SHARE:.0%} of the evaluations after the first pass pass too.", "",
+              f"every seed, >= {TARGET_SHARE:.0%} of the evaluations after the first pass pass too." + "".join(notes), "",
               "| task | seeds | budget | episodes per evaluation | first pass, env steps (median) "
               "| later evaluations passing, per seed | lowest share | target |", "|---|---|---|---|---|---|---|---|", *rows]
     return "\n".join(lines) + "\n"

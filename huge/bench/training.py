@@ -18,12 +18,28 @@ from trainer.config import TrainConfig
 from trainer.loop import CHECKPOINT, checkpoint_config
 
 WHERE_NOT_WHAT = ("ray_address",)  # fields that say where a run went, not what it learned
+ACTING_ONLY = {"greedy_avoids_loops": False}
+"""Fields that change only how a run's evaluations act, not what it trains on, each with the value
+a run that predates the field acted with. A kept run that differs from its bench's command only
+there is not refused; its table says how its evaluations acted (``acting_note``)."""
+
+
+def acting_note(runs: list[dict]) -> str:
+    """The sentence a table adds when some of its runs' evaluations acted plainly greedy (they
+    predate ``greedy_avoids_loops`` or turned it off); '' when none did."""
+    plain = [r for r in runs if not (r.get("config") or {}).get("greedy_avoids_loops", ACTING_ONLY["greedy_avoids_loops"])]
+    if not plain:
+        return ""
+    share = "Its runs" if len(plain) == len(runs) else f"{len(plain)} of its {len(runs)} runs"
+    return (f" {share} predate `greedy_avoids_loops` (docs/architecture.md): a discrete policy's evaluations "
+            "there acted plainly greedy, so a rerun may pass earlier and more steadily.")
 
 
 def config_differences(saved: dict, expected: TrainConfig) -> list[str]:
     """Fields where a run's saved configuration differs from ``expected``, as "name: saved (bench: expected)".
     A field the run does not record (it predates the field) counts as its default."""
-    want = {k: v for k, v in json.loads(json.dumps(expected.to_dict())).items() if k not in WHERE_NOT_WHAT}
+    want = {k: v for k, v in json.loads(json.dumps(expected.to_dict())).items()
+            if k not in WHERE_NOT_WHAT and k not in ACTING_ONLY}
     defaults = json.loads(json.dumps(TrainConfig(env=expected.env).to_dict()))
     have = json.loads(json.dumps(saved, default=str))
     return [f"{name}: {have.get(name, defaults[name])!r} (bench: {value!r})" for name, value in want.items()
