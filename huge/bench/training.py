@@ -35,23 +35,27 @@ def acting_note(runs: list[dict]) -> str:
             "there acted plainly greedy, so a rerun may pass earlier and more steadily.")
 
 
-def config_differences(saved: dict, expected: TrainConfig) -> list[str]:
+def config_differences(saved: dict, expected: TrainConfig, *, acting: bool = False) -> list[str]:
     """Fields where a run's saved configuration differs from ``expected``, as "name: saved (bench: expected)".
-    A field the run does not record (it predates the field) counts as its default."""
+    A field the run does not record (it predates the field) counts as its default, except that an
+    ``ACTING_ONLY`` field counts as the value such a run acted with. Those fields are compared only
+    with ``acting`` (a run to reuse must act as the bench's command would; a kept run for a table
+    need not, since its table says how it acted)."""
     want = {k: v for k, v in json.loads(json.dumps(expected.to_dict())).items()
-            if k not in WHERE_NOT_WHAT and k not in ACTING_ONLY}
-    defaults = json.loads(json.dumps(TrainConfig(env=expected.env).to_dict()))
+            if k not in WHERE_NOT_WHAT and (acting or k not in ACTING_ONLY)}
+    defaults = {**json.loads(json.dumps(TrainConfig(env=expected.env).to_dict())), **ACTING_ONLY}
     have = json.loads(json.dumps(saved, default=str))
     return [f"{name}: {have.get(name, defaults[name])!r} (bench: {value!r})" for name, value in want.items()
             if have.get(name, defaults[name]) != value]
 
 
-def check_config(where: Path, saved: dict | None, expected: TrainConfig) -> None:
-    """Refuse a run for a table when it was not trained with the configuration the table's command gives."""
+def check_config(where: Path, saved: dict | None, expected: TrainConfig, *, acting: bool = False) -> None:
+    """Refuse a run for a table when it was not trained with the configuration the table's command
+    gives (with ``acting``: nor evaluated as it would be, ``config_differences``)."""
     if saved is None:
         raise KeptRunMismatch(f"{where} records no configuration (neither in summary.json nor in a checkpoint), so "
                               "no table can say which command made it; rerun it")
-    differences = config_differences(saved, expected)
+    differences = config_differences(saved, expected, acting=acting)
     if differences:
         raise KeptRunMismatch(
             f"{where} was trained under another configuration than its bench's command gives: "
@@ -121,7 +125,7 @@ def train_all(runs: list[TrainingRun], *, jobs: int, reuse: bool, console,
             path = run.run_dir / "summary.json"
             if path.exists():
                 saved = json.loads(path.read_text()).get("config") or checkpoint_config(run.run_dir)
-                check_config(run.run_dir, saved, run.expected)
+                check_config(run.run_dir, saved, run.expected, acting=True)
     cluster, remote = None, None
     if ray_address is not None and not reuse:
         from trainer.cluster import connect, ray_module

@@ -86,7 +86,8 @@ def test_a_section_no_bench_builds_is_named(tmp_path):
 
 def test_a_run_that_predates_the_loop_free_actor_is_kept_and_its_table_says_how_it_acted():
     """greedy_avoids_loops changes how evaluations act, not what a run trains on: a kept run
-    without it is not refused, and its table says its evaluations acted plainly greedy."""
+    without it is not refused, and its table says its evaluations acted plainly greedy; --reuse
+    does not take it as a run of the current command."""
     from huge.bench.training import acting_note, config_differences
     from trainer.config import TrainConfig
 
@@ -94,6 +95,8 @@ def test_a_run_that_predates_the_loop_free_actor_is_kept_and_its_table_says_how_
     old = {k: v for k, v in json.loads(json.dumps(expected.to_dict())).items() if k != "greedy_avoids_loops"}
     assert config_differences(old, expected) == []
     assert config_differences({**old, "policy_lr": 1.0}, expected) == ["policy_lr: 1.0 (bench: 0.00025)"]
+    # but --reuse, which would report the run as the command's, refuses it
+    assert config_differences(old, expected, acting=True) == ["greedy_avoids_loops: False (bench: True)"]
     new = {**old, "greedy_avoids_loops": True}
     assert acting_note([{"config": new}]) == ""
     assert "Its runs predate `greedy_avoids_loops`" in acting_note([{"config": old}, {"config": old}])
