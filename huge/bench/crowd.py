@@ -140,7 +140,8 @@ def crowd_table(folder: Path) -> str:
     if record is None:
         return f"### crowd: FourRooms learned from simulated annotators over HTTP\n\nNo kept runs in `{folder}`.\n"
     results: dict[str, list[dict]] = {m: [] for m in record["modes"]}
-    for name, summary in read_kept_runs(folder).items():
+    kept = read_kept_runs(folder)
+    for name, summary in kept.items():
         mode = name.rsplit("-s", 1)[0]
         results[mode].append({"seed": summary["seed"], **{k: summary.get(k) for k in FIELDS}})
     lines = [
@@ -153,7 +154,7 @@ def crowd_table(folder: Path) -> str:
         f"(--workers {record['workers']}) + `huge crowd` + `huge train --feedback crowd` as separate processes on "
         "PostgreSQL and Redis; embedded = `huge up --crowd N` (one process, SQLite, in-process broker). Label "
         "latency: label committed to SQL (the moment before the 201) -> ingested by the trainer."
-        + acting_note(list(read_kept_runs(folder).values())),
+        + acting_note(list(kept.values())),
         "",
         "| mode | seed | solved | final success | env steps to success | env steps | labels used (left/right, "
         "don't know) | wall-clock (s) | latency p50 (ms) | latency p99 (ms) |",

@@ -142,7 +142,7 @@ def robots_table(kept: Path, *, page: Path) -> str:
             notes.append(f"- {env}: `{record['command']}` ({record['date']}; {record['machine']}; "
                          f"{record['jobs']} runs side by side){'. ' + record['note'] if record.get('note') else ''}; "
                          f"[curves]({picture(page, kept, f'{env}-curves.png')})"
-                         + ("." + acting_note(runs) if acting_note(runs) else ""))
+                         + ("." + note if (note := acting_note(runs)) else ""))
             if unchecked:
                 notes.append(f"- {env}: configuration not checked for {', '.join(sorted(unchecked))} "
                              f"({'; '.join(sorted(set(unchecked.values())))})")

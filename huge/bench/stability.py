@@ -107,7 +107,7 @@ def stability_table(kept: Path) -> str:
         if robot is not None and robot.get("protocol") == PROTOCOL:
             robot_runs = list(read_kept_runs(kept / env).values())
             rows.append(_row(env, robot_runs, "the robot table's"))
-            notes.append(acting_note(robot_runs).replace(" Its runs", f" The {env}'s runs"))
+            notes.append(acting_note(robot_runs, whose=f"the {env}'s"))
     if not rows:
         return lines[0] + f"\n\nNo kept runs in `{folder}`.\n"
     lines += ["", "A pass: an evaluation's success rate >= 0.9 (greedy, fresh episodes). No early stop. Target: on "

@@ -24,13 +24,13 @@ a run that predates the field acted with. A kept run that differs from its bench
 there is not refused; its table says how its evaluations acted (``acting_note``)."""
 
 
-def acting_note(runs: list[dict]) -> str:
-    """The sentence a table adds when some of its runs' evaluations acted plainly greedy (they
+def acting_note(runs: list[dict], whose: str = "its") -> str:
+    """The sentence a table adds when some of ``whose`` runs' evaluations acted plainly greedy (they
     predate ``greedy_avoids_loops`` or turned it off); '' when none did."""
     plain = [r for r in runs if not (r.get("config") or {}).get("greedy_avoids_loops", ACTING_ONLY["greedy_avoids_loops"])]
     if not plain:
         return ""
-    share = "Its runs" if len(plain) == len(runs) else f"{len(plain)} of its {len(runs)} runs"
+    share = f"{whose.capitalize()} runs" if len(plain) == len(runs) else f"{len(plain)} of {whose} {len(runs)} runs"
     return (f" {share} predate `greedy_avoids_loops` (docs/architecture.md): a discrete policy's evaluations "
             "there acted plainly greedy, so a rerun may pass earlier and more steadily.")
 
