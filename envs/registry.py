@@ -7,6 +7,7 @@ holds only what differs from ``trainer.config.TrainConfig``'s own defaults.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,12 +27,38 @@ class EnvSpec:
     description: str
     kwargs: dict[str, Any] = field(default_factory=dict)
     train_defaults: dict[str, Any] = field(default_factory=dict)
+    scaled_defaults: Callable[[dict[str, Any]], dict[str, Any]] | None = None
+    """Defaults that depend on the run's own settings (a user's map): given the config fields set
+    so far, returns fields to use where neither train_defaults nor the user set them."""
+
+    def defaults_for(self, overrides: dict[str, Any]) -> dict[str, Any]:
+        """train_defaults, then what scaled_defaults derives from the user's settings."""
+        scaled = self.scaled_defaults(overrides) if self.scaled_defaults else {}
+        return {**scaled, **self.train_defaults}
 
 
 # Named 2-D layouts: the map is data (envs/layouts/*.txt), these are its units.
 FOUR_ROOMS_KWARGS = {"cell_size": 0.05, "step_size": 0.05, "success_threshold": 0.05, "max_episode_steps": 70,
                      "start_noise": 0.0}
 MAZE_KWARGS = {"cell_size": 1.0, "step_size": 0.25, "success_threshold": 0.5, "max_episode_steps": 250}
+
+EXPLORE_SHARE_OF_HORIZON = 0.2
+"""A user's map explores at random for this share of its episode: FourRooms explores 15 of its 70
+steps, the maze 40 of its 250. A map's horizon grows with its shortest path (``envs.nav2d``), so a
+fixed 15 steps were too few to move the frontier along a long corridor (a corridor map of 385-step
+episodes had not reached its goal at 300k env steps; with 77 it passed at 160k: journal)."""
+
+
+def nav2d_map_defaults(settings: dict[str, Any]) -> dict[str, Any]:
+    """env nav2d: random exploration scaled to the map's horizon (the run's ``horizon`` if set, else
+    the map's own episode length)."""
+    layout = settings.get("layout")
+    if layout is None:
+        return {}  # (make_env says that nav2d needs a map)
+    horizon = settings.get("horizon") or Nav2DEnv(
+        layout, **{**settings.get("env_kwargs", {}), "render_mode": None}).max_episode_steps
+    return {"explore_steps": max(1, round(EXPLORE_SHARE_OF_HORIZON * horizon))}
+
 
 # The reference settings of the block tasks: 2 random steps, a frontier from 4 (+2 every 200
 # episodes), a goal-selector update every episode (the true goal 10% of the time, as by default).
@@ -147,6 +174,7 @@ ENVS: dict[str, EnvSpec] = {
         name="nav2d",
         gym_id="huge/Nav2D-v0",
         description="2-D point on any ASCII map given with --layout FILE",
+        scaled_defaults=nav2d_map_defaults,
     ),
 }
 

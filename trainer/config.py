@@ -171,7 +171,7 @@ class TrainConfig:
         unknown = sorted(set(overrides) - names)
         if unknown:
             raise KeyError(f"unknown config field(s): {', '.join(unknown)}")
-        defaults = ENVS[env].train_defaults if env in ENVS else task_defaults(env)
+        defaults = ENVS[env].defaults_for(overrides) if env in ENVS else task_defaults(env)
         values = {**defaults, **{k: v for k, v in overrides.items() if v is not None}}
         values["mode"] = Mode(values.get("mode", Mode.HUGE))
         return cls(env=env, **values)

@@ -166,3 +166,21 @@ def test_the_example_maps_load_and_their_goal_is_reachable(name):
     distance = env.goal_distance(obs["observation"], obs["desired_goal"])
     assert 20 < distance < 60 and np.isfinite(distance)
     assert env.render_state(obs["observation"], obs["desired_goal"]).shape == (192, 192, 3)
+
+
+def test_a_users_map_explores_for_a_fifth_of_its_horizon():
+    """The random exploration of env nav2d scales with the map's episode length (a long corridor
+    needs longer walks than FourRooms to move its frontier); what the user sets still wins."""
+    from pathlib import Path
+
+    from trainer.config import TrainConfig
+
+    corridor = Path("examples/maps/corridor.txt").read_text()
+    horizon = Nav2DEnv(corridor).max_episode_steps
+    assert horizon > 300  # a long map: the fixed 15 steps would be 4% of it
+    assert TrainConfig.for_env("nav2d", layout=corridor).explore_steps == round(0.2 * horizon)
+    assert TrainConfig.for_env("nav2d", layout=corridor, horizon=100).explore_steps == 20
+    assert TrainConfig.for_env("nav2d", layout=corridor, env_kwargs={"max_episode_steps": 50}).explore_steps == 10
+    assert TrainConfig.for_env("nav2d", layout=corridor, explore_steps=3).explore_steps == 3
+    # the shipped maps keep their own settings
+    assert TrainConfig.for_env("four_rooms").explore_steps == 15 and TrainConfig.for_env("maze").explore_steps == 40
