@@ -7,6 +7,7 @@ which are no-stop runs of a fixed budget already."""
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -79,7 +80,8 @@ def _row(task: str, runs: list[dict], budget: str) -> str:
         for r in sorted(runs, key=lambda r: r["seed"]))
     known = [s for s in shares if s is not None]
     met = bool(runs) and len(known) == len(runs) and min(known) >= TARGET_SHARE
-    low = f"{min(known):.0%}" if known else "-"
+    # (rounded down, to a tenth of a percent: 78 of 87 is 89.6%, which "90%" would hide)
+    low = f"{math.floor(min(known) * 1000) / 10:g}%" if known else "-"
     episodes = sorted({r["last_evaluations"]["episodes_each"] for r in runs if r.get("last_evaluations")})
     return (f"| {task} | {len(runs)} | {budget} | {', '.join(map(str, episodes)) or '-'} "
             f"| {number(median(f for f in firsts if f is not None))} | {per_seed or '-'} "
