@@ -138,8 +138,8 @@ class TrainConfig:
     query_selection: str = "random"
     """Which pairs to ask: random (pairs of recent states) or disagreement (of query_candidates times as
     many random pairs, those where the goal selector's ensemble disagrees most: B-Pref). Random is the
-    default: on FourRooms disagreement saved labels only when they were clean, and cost up to 2x
-    under noise and adversaries (BENCHMARKS.md, the uneven-labels tables)."""
+    default: on FourRooms disagreement saved labels only when they were clean (160 against 200), and
+    cost 1.2-2.3x of them under noise, mistakes, adversaries and careless crowds (BENCHMARKS.md)."""
     query_candidates: int = 10
     selector_ensemble: int | None = None
     """Nets in the goal selector (f is their mean); None: 3 with disagreement selection, else 1."""
