@@ -32,7 +32,7 @@ class EnvSpec:
     so far, returns fields to use where neither train_defaults nor the user set them."""
 
     def defaults_for(self, overrides: dict[str, Any]) -> dict[str, Any]:
-        """train_defaults, then what scaled_defaults derives from the user's settings."""
+        """What scaled_defaults derives from the user's settings, with train_defaults over it."""
         scaled = self.scaled_defaults(overrides) if self.scaled_defaults else {}
         return {**scaled, **self.train_defaults}
 

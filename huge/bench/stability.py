@@ -81,7 +81,7 @@ def _row(task: str, runs: list[dict], budget: str) -> str:
     known = [s for s in shares if s is not None]
     met = bool(runs) and len(known) == len(runs) and min(known) >= TARGET_SHARE
     # (rounded down, to a tenth of a percent: 78 of 87 is 89.6%, which "90%" would hide)
-    low = f"{math.floor(min(known) * 1000) / 10:g}%" if known else "-"
+    low = f"{math.floor(min(known) * 1000 + 1e-9) / 10:g}%" if known else "-"
     episodes = sorted({r["last_evaluations"]["episodes_each"] for r in runs if r.get("last_evaluations")})
     return (f"| {task} | {len(runs)} | {budget} | {', '.join(map(str, episodes)) or '-'} "
             f"| {number(median(f for f in firsts if f is not None))} | {per_seed or '-'} "
