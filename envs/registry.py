@@ -55,8 +55,10 @@ def nav2d_map_defaults(settings: dict[str, Any]) -> dict[str, Any]:
     layout = settings.get("layout")
     if layout is None:
         return {}  # (make_env says that nav2d needs a map)
+    # (None means "not set", as in TrainConfig.for_env; the map's own horizon comes from the env,
+    # the one place its rule lives)
     horizon = settings.get("horizon") or Nav2DEnv(
-        layout, **{**settings.get("env_kwargs", {}), "render_mode": None}).max_episode_steps
+        layout, **{**(settings.get("env_kwargs") or {}), "render_mode": None}).max_episode_steps
     return {"explore_steps": max(1, round(EXPLORE_SHARE_OF_HORIZON * horizon))}
 
 
