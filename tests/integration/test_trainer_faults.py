@@ -66,8 +66,10 @@ def test_trainer_uses_every_sql_label_exactly_once_after_a_fault(tmp_path, fault
     budget = 100_000 if fault == "trainer_kill" else 5_000
     train = cli + ["train", "--env", "four_rooms", "--feedback", "crowd", "--experiment", EXPERIMENT,
                    "--redis-url", FAULT_REDIS, "--server-url", base, "--seed", "0", "--max-env-steps", str(budget),
-                   "--label-timeout", "1", "--out", str(out), "--quiet",
-                   "--set", f"key_prefix={prefix}", "--set", "checkpoint_every=7"]
+                   "--label-timeout", "0.5", "--out", str(out), "--quiet",
+                   "--set", f"key_prefix={prefix}", "--set", "checkpoint_every=7",
+                   # what is checked is the labels' accounting, not learning: fewer policy updates
+                   "--set", "policy_updates_per_episode=10"]
     log = open(tmp_path / "trainer.log", "w")  # noqa: SIM115 - closed in finally
     server = start_serve(env, port)
     crowd = trainer = None
@@ -75,7 +77,7 @@ def test_trainer_uses_every_sql_label_exactly_once_after_a_fault(tmp_path, fault
         wait_ready(base)
         crowd = subprocess.Popen(cli + ["crowd", "--url", base, "--experiment", EXPERIMENT, "--annotators", "10",
                                         "--noise", "0.3", "--skip-prob", "0.1", "--seconds", "3600",
-                                        "--think-s", "1.5",  # slower than the trainer waits: labels queue up
+                                        "--think-s", "0.75",  # slower than the trainer waits: labels queue up
                                         "--admin-token", ADMIN_TOKEN], env=env,
                                  stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
         trainer = subprocess.Popen(train, env=env, stdout=log, stderr=subprocess.STDOUT)
