@@ -6,6 +6,7 @@ which are no-stop runs of a fixed budget already."""
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import sys
@@ -71,12 +72,35 @@ def run_stability_bench(*, tasks: list[str], seeds: list[int], jobs: int, out: P
     console.print(section)
 
 
-def _row(task: str, runs: list[dict], budget: str) -> str:
+def held_from(run_dir: Path, target: float) -> int | None:
+    """The env steps of the evaluation from which every later one of the run passed too (read from
+    its metrics.csv); None when its last evaluation failed or nothing was kept. It tells a policy that
+    was still learning after a lucky first pass from one that flips once solved."""
+    path = run_dir / "metrics.csv"
+    if not path.exists():
+        return None
+    with path.open() as f:
+        rows = [(int(float(r["time/env_steps"])), float(r["eval/success_rate"]))
+                for r in csv.DictReader(f) if r.get("eval/success_rate")]
+    since = None
+    for steps, rate in rows:
+        since = None if rate < target else (since if since is not None else steps)
+    return since
+
+
+def _seed_cell(run: dict, held: int | None) -> str:
+    steady = run["after_first_pass"]
+    if steady["share"] is None:
+        return f"s{run['seed']}: never passed"
+    tail = f"all from {held / 1000:.0f}k" if held is not None else "the last failed"
+    return f"s{run['seed']}: {steady['passed']}/{steady['later_evaluations']} ({tail})"
+
+
+def _row(task: str, runs: list[dict], budget: str, folder: Path) -> str:
     shares = [r["after_first_pass"]["share"] for r in runs if r.get("after_first_pass")]
     firsts = [r["after_first_pass"]["first_pass_env_steps"] for r in runs if r.get("after_first_pass")]
     per_seed = ", ".join(
-        f"s{r['seed']}: " + ("never passed" if r["after_first_pass"]["share"] is None else
-                             f"{r['after_first_pass']['passed']}/{r['after_first_pass']['later_evaluations']}")
+        _seed_cell(r, held_from(folder / r["_name"], (r.get("config") or {}).get("success_rate_target", 0.9)))
         for r in sorted(runs, key=lambda r: r["seed"]))
     known = [s for s in shares if s is not None]
     met = bool(runs) and len(known) == len(runs) and min(known) >= TARGET_SHARE
@@ -99,21 +123,23 @@ def stability_table(kept: Path) -> str:
         for name, s in read_kept_runs(folder).items():
             task = name.rsplit("-s", 1)[0]
             check_config(folder / name, s.get("config"), expected_config(record, task, s["seed"]))
-            by_task.setdefault(task, []).append(s)
+            by_task.setdefault(task, []).append({**s, "_name": name})
         lines.append(f"`{record['command']}` ({record['date']}; {record['machine']}; {record['jobs']} runs side by "
                      f"side; about {record['elapsed_s']} s in all)."
                      + acting_note([s for runs in by_task.values() for s in runs]))
-        rows += [_row(task, by_task.get(task, []), f"{record['budgets'][task]:,} env steps") for task in record["tasks"]]
+        rows += [_row(task, by_task.get(task, []), f"{record['budgets'][task]:,} env steps", folder)
+                 for task in record["tasks"]]
     for env in ROBOT_ROWS:
         robot = read_record(kept / env)
         if robot is not None and robot.get("protocol") == PROTOCOL:
-            robot_runs = list(read_kept_runs(kept / env).values())
-            rows.append(_row(env, robot_runs, "the robot table's"))
+            robot_runs = [{**s, "_name": name} for name, s in read_kept_runs(kept / env).items()]
+            rows.append(_row(env, robot_runs, "the robot table's", kept / env))
             notes.append(acting_note(robot_runs, whose=f"the {env}'s"))
     if not rows:
         return lines[0] + f"\n\nNo kept runs in `{folder}`.\n"
     lines += ["", "A pass: an evaluation's success rate >= 0.9 (greedy, fresh episodes). No early stop. Target: on "
-              f"every seed, >= {TARGET_SHARE:.0%} of the evaluations after the first pass pass too." + "".join(notes), "",
+              f"every seed, >= {TARGET_SHARE:.0%} of the evaluations after the first pass pass too. \"All from 215k\": "
+              "every evaluation from 215k env steps to the end passed." + "".join(notes), "",
               "| task | seeds | budget | episodes per evaluation | first pass, env steps (median) "
-              "| later evaluations passing, per seed | lowest share | target |", "|---|---|---|---|---|---|---|---|", *rows]
+              "| later evaluations passing, per seed (and from where every one passed) | lowest share | target |", "|---|---|---|---|---|---|---|---|", *rows]
     return "\n".join(lines) + "\n"

@@ -267,6 +267,9 @@ def test_bench_stability_runs_without_a_stop_and_reads_the_pushers_row_from_the_
     pusher = next(line for line in text.splitlines() if line.startswith("| pusher |"))
     assert "| 4 | the robot table's | 5 |" in pusher and "not met" in pusher  # 65-85% after the first pass
     assert "| 64.5% | not met |" in pusher  # 80 of 124 (64.52%): the lowest share, rounded down
+    # and from where every evaluation passed, read from the kept metrics: a policy still learning
+    # after a lucky first pass, not one that flips once solved
+    assert "s3: 80/124 (all from 848k)" in pusher
     for name in ("four_rooms-s0", "corridor-s0"):
         summary = json.loads((kept / "stability" / name / "summary.json").read_text())
         assert summary["config"]["stop_on_success"] is False
