@@ -49,9 +49,16 @@ fixed 15 steps were too few to move the frontier along a long corridor (a corrid
 episodes had not reached its goal at 300k env steps; with 77 it passed at 160k: journal)."""
 
 
+POLICY_UPDATES_PER_STEP = 0.35
+"""A user's map makes this many GCSL updates per env step of an episode (horizon plus exploration),
+GCSL's own unit (its ``policy_updates_per_step``): the maze makes 100 per 250 + 40 steps. A fixed 50
+per episode were 0.09 per step on a spiral map of 448-step episodes, where the sampled policy fell
+behind its own frontier (journal, 2026-12-18)."""
+
+
 def nav2d_map_defaults(settings: dict[str, Any]) -> dict[str, Any]:
-    """env nav2d: random exploration scaled to the map's horizon (the run's ``horizon`` if set, else
-    the map's own episode length)."""
+    """env nav2d: random exploration and GCSL updates scaled to the map's horizon (the run's
+    ``horizon`` if set, else the map's own episode length)."""
     layout = settings.get("layout")
     if layout is None:
         return {}  # (make_env says that nav2d needs a map)
@@ -59,7 +66,11 @@ def nav2d_map_defaults(settings: dict[str, Any]) -> dict[str, Any]:
     # the one place its rule lives)
     horizon = settings.get("horizon") or Nav2DEnv(
         layout, **{**(settings.get("env_kwargs") or {}), "render_mode": None}).max_episode_steps
-    return {"explore_steps": max(1, round(EXPLORE_SHARE_OF_HORIZON * horizon))}
+    explore = settings.get("explore_steps")
+    if explore is None:
+        explore = max(1, round(EXPLORE_SHARE_OF_HORIZON * horizon))
+    return {"explore_steps": explore,
+            "policy_updates_per_episode": max(1, round(POLICY_UPDATES_PER_STEP * (horizon + explore)))}
 
 
 # The reference settings of the block tasks: 2 random steps, a frontier from 4 (+2 every 200

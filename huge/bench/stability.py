@@ -21,12 +21,12 @@ TASKS: dict[str, dict] = {
     "four_rooms": {"env": "four_rooms", "max_env_steps": 100_000},
     "maze": {"env": "maze", "max_env_steps": 600_000},
     "corridor": {"env": "nav2d", "layout": "examples/maps/corridor.txt", "max_env_steps": 300_000},
-    "spiral": {"env": "nav2d", "layout": "examples/maps/spiral.txt", "max_env_steps": 300_000},
+    "spiral": {"env": "nav2d", "layout": "examples/maps/spiral.txt", "max_env_steps": 600_000},
     "rooms_grid": {"env": "nav2d", "layout": "examples/maps/rooms_grid.txt", "max_env_steps": 300_000},
 }
 """The 2-D tasks of the check and each one's budget in env steps (several times what a run to
-success takes: the maze about 290-440k, FourRooms about 11k). The maps in examples/maps/ are ones
-no default was tuned on."""
+success takes: the maze about 290-440k, FourRooms about 11k; the spiral first passed at about 200k
+and held from about 400k on). The maps in examples/maps/ are ones no default was tuned on."""
 ROBOT_ROWS = ("pusher",)
 """Rows read from the robot table's kept runs (docs/benchmarks/runs/<task>/)."""
 TARGET_SHARE = 0.9

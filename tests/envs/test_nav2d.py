@@ -169,8 +169,9 @@ def test_the_example_maps_load_and_their_goal_is_reachable(name):
 
 
 def test_a_users_map_explores_for_a_fifth_of_its_horizon():
-    """The random exploration of env nav2d scales with the map's episode length (a long corridor
-    needs longer walks than FourRooms to move its frontier); what the user sets still wins."""
+    """The random exploration and the GCSL updates of env nav2d scale with the map's episode length
+    (a long corridor needs longer walks than FourRooms to move its frontier); what the user sets
+    still wins."""
     from pathlib import Path
 
     from trainer.config import TrainConfig
@@ -182,5 +183,10 @@ def test_a_users_map_explores_for_a_fifth_of_its_horizon():
     assert TrainConfig.for_env("nav2d", layout=corridor, horizon=100).explore_steps == 20
     assert TrainConfig.for_env("nav2d", layout=corridor, env_kwargs={"max_episode_steps": 50}).explore_steps == 10
     assert TrainConfig.for_env("nav2d", layout=corridor, explore_steps=3).explore_steps == 3
+    # and so do its GCSL updates, per step of an episode as on the maze (100 per 250 + 40 steps)
+    updates = lambda **settings: TrainConfig.for_env("nav2d", layout=corridor, **settings).policy_updates_per_episode  # noqa: E731
+    assert updates() == round(0.35 * (horizon + round(0.2 * horizon)))
+    assert updates(horizon=100) == 42 and updates(horizon=100, explore_steps=0) == 35
+    assert updates(policy_updates_per_episode=7) == 7
     # the shipped maps keep their own settings
     assert TrainConfig.for_env("four_rooms").explore_steps == 15 and TrainConfig.for_env("maze").explore_steps == 40
