@@ -6,7 +6,6 @@ which are no-stop runs of a fixed budget already."""
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import sys
@@ -16,6 +15,7 @@ from huge.bench.common import median, number, read_kept_runs, read_record, updat
 from huge.bench.robots import PROTOCOL
 from huge.bench.training import TrainingRun, acting_note, check_config, train_and_keep
 from trainer.config import TrainConfig
+from trainer.metrics import read_metrics
 
 TASKS: dict[str, dict] = {
     "four_rooms": {"env": "four_rooms", "max_env_steps": 100_000},
@@ -79,29 +79,33 @@ def held_from(run_dir: Path, target: float) -> int | None:
     path = run_dir / "metrics.csv"
     if not path.exists():
         return None
-    with path.open() as f:
-        rows = [(int(float(r["time/env_steps"])), float(r["eval/success_rate"]))
-                for r in csv.DictReader(f) if r.get("eval/success_rate")]
     since = None
-    for steps, rate in rows:
-        since = None if rate < target else (since if since is not None else steps)
+    for row in read_metrics(path):
+        if "eval/success_rate" in row:  # (an evaluation's row)
+            passed = row["eval/success_rate"] >= target
+            since = None if not passed else (since if since is not None else int(row["time/env_steps"]))
     return since
 
 
-def _seed_cell(run: dict, held: int | None) -> str:
-    steady = run["after_first_pass"]
+def _with_held_from(run_dir: Path, summary: dict) -> dict:
+    """A kept run's summary with ``held_from`` beside it, at the run's own pass mark."""
+    target = (summary.get("config") or {}).get("success_rate_target", 0.9)
+    return {**summary, "held_from": held_from(run_dir, target)}
+
+
+def _seed_cell(run: dict) -> str:
+    steady, held = run["after_first_pass"], run["held_from"]
     if steady["share"] is None:
         return f"s{run['seed']}: never passed"
     tail = f"all from {held / 1000:.0f}k" if held is not None else "the last failed"
     return f"s{run['seed']}: {steady['passed']}/{steady['later_evaluations']} ({tail})"
 
 
-def _row(task: str, runs: list[dict], budget: str, folder: Path) -> str:
+def _row(task: str, runs: list[dict], budget: str) -> str:
     shares = [r["after_first_pass"]["share"] for r in runs if r.get("after_first_pass")]
     firsts = [r["after_first_pass"]["first_pass_env_steps"] for r in runs if r.get("after_first_pass")]
     per_seed = ", ".join(
-        _seed_cell(r, held_from(folder / r["_name"], (r.get("config") or {}).get("success_rate_target", 0.9)))
-        for r in sorted(runs, key=lambda r: r["seed"]))
+        _seed_cell(r) for r in sorted(runs, key=lambda r: r["seed"]))
     known = [s for s in shares if s is not None]
     met = bool(runs) and len(known) == len(runs) and min(known) >= TARGET_SHARE
     # (rounded down, to a tenth of a percent: 78 of 87 is 89.6%, which "90%" would hide)
@@ -123,17 +127,16 @@ def stability_table(kept: Path) -> str:
         for name, s in read_kept_runs(folder).items():
             task = name.rsplit("-s", 1)[0]
             check_config(folder / name, s.get("config"), expected_config(record, task, s["seed"]))
-            by_task.setdefault(task, []).append({**s, "_name": name})
+            by_task.setdefault(task, []).append(_with_held_from(folder / name, s))
         lines.append(f"`{record['command']}` ({record['date']}; {record['machine']}; {record['jobs']} runs side by "
                      f"side; about {record['elapsed_s']} s in all)."
                      + acting_note([s for runs in by_task.values() for s in runs]))
-        rows += [_row(task, by_task.get(task, []), f"{record['budgets'][task]:,} env steps", folder)
-                 for task in record["tasks"]]
+        rows += [_row(task, by_task.get(task, []), f"{record['budgets'][task]:,} env steps") for task in record["tasks"]]
     for env in ROBOT_ROWS:
         robot = read_record(kept / env)
         if robot is not None and robot.get("protocol") == PROTOCOL:
-            robot_runs = [{**s, "_name": name} for name, s in read_kept_runs(kept / env).items()]
-            rows.append(_row(env, robot_runs, "the robot table's", kept / env))
+            robot_runs = [_with_held_from(kept / env / name, s) for name, s in read_kept_runs(kept / env).items()]
+            rows.append(_row(env, robot_runs, "the robot table's"))
             notes.append(acting_note(robot_runs, whose=f"the {env}'s"))
     if not rows:
         return lines[0] + f"\n\nNo kept runs in `{folder}`.\n"
