@@ -702,11 +702,24 @@ def bench_robots(
     benchmarks_file: Annotated[Path, typer.Option()] = Path("BENCHMARKS.md"),
     kept: BenchKept = Path("docs/benchmarks/runs"),
     ray_address: BenchRayAddress = None,
+    crowd: Annotated[str | None, typer.Option(
+        help="Train under a condition of `huge bench labels` (e.g. adversarial30, careless40, sigma1) instead of "
+             "the clean synthetic human: the runs go to the page's robots:crowd table.", show_default=False)] = None,
+    variant: Annotated[str | None, typer.Option(
+        help="With --crowd: the reliability model and query selection, plain-random, model-random, "
+             "plain-disagreement or model-disagreement (default: model-random for a crowd of annotators, "
+             "plain-random for one synthetic human).", show_default=False)] = None,
 ) -> None:
     """HuGE (oracle labels) on the robot tasks under the robot table's protocol (the paper's budget as the
     reference counts steps, or --max-minutes, whichever ends first; no early stop), beside the paper."""
     from huge.bench.common import KeptRunMismatch
-    from huge.bench.robots import PAPER_BUDGET, run_robot_bench
+    from huge.bench.robots import (
+        PAPER_BUDGET,
+        UnknownLabels,
+        check_labels,
+        default_variant,
+        run_robot_bench,
+    )
     from trainer.cluster import ClusterError
 
     names = [e.strip() for e in envs.split(",") if e.strip()]
@@ -717,10 +730,16 @@ def bench_robots(
         seed_list = _parse_seeds(seeds)
     except ValueError as exc:
         fail(str(exc))
+    if crowd is not None and variant is None:
+        variant = default_variant(crowd)
+    try:
+        check_labels(crowd, variant)
+    except UnknownLabels as exc:
+        fail(str(exc))
     try:
         run_robot_bench(envs=names, seeds=seed_list, max_minutes=max_minutes, jobs=jobs, out=out, kept=kept,
                         benchmarks_file=benchmarks_file, console=console, reuse=reuse, workers=workers,
-                        ray_address=ray_address)
+                        ray_address=ray_address, crowd=crowd, variant=variant)
     except (KeptRunMismatch, ClusterError) as exc:
         fail(str(exc))
 

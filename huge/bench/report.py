@@ -21,6 +21,8 @@ def build_section(key: str, kept: Path, page: Path) -> str:
         return nav.nav_table(kept / key.removeprefix("nav:"), page=page)
     if key == "robots":
         return robots.robots_table(kept, page=page)
+    if key == "robots:crowd":
+        return robots.robots_crowd_table(kept, page=page)
     if key == "server" or key.startswith("server-think"):
         return server.server_table(kept / key)
     if key == "crowd":
@@ -36,7 +38,7 @@ def build_section(key: str, kept: Path, page: Path) -> str:
     if key.startswith("labels:"):
         return labels.labels_table(kept / f"labels-{key.removeprefix('labels:')}")
     raise UnknownSection(f"{page} marks a section 'bench:{key}' that no bench builds; expected nav:<env>-noise<sigma>, "
-                         "robots, server, server-think<seconds>, crowd, crowd-abuse, envs, rollouts:<env>, labels:<env> or stability")
+                         "robots, robots:crowd, server, server-think<seconds>, crowd, crowd-abuse, envs, rollouts:<env>, labels:<env> or stability")
 
 
 def rebuild(page: Path, kept: Path) -> str:
@@ -63,4 +65,10 @@ def draw_pictures(page: Path, kept: Path) -> list[Path]:
                 if (kept / env / "bench.json").exists():
                     drawn.append(kept.parent / f"{env}-curves.png")
                     robots.draw(kept / env, drawn[-1])
+        elif key == "robots:crowd":
+            for folder in sorted(kept.iterdir()):
+                if "-" in folder.name and folder.name.split("-", 1)[0] in robots.PAPER_HUGE \
+                        and (folder / "bench.json").exists():
+                    drawn.append(kept.parent / f"{folder.name}-curves.png")
+                    robots.draw(folder, drawn[-1])
     return drawn

@@ -89,3 +89,60 @@ def test_kept_runs_of_an_older_protocol_leave_the_row_waiting(tmp_path):
     table = robots_table(tmp_path / "kept", page=tmp_path / "BENCHMARKS.md")
     assert "| pusher | 0.11 (1,000,000) | no runs under this protocol yet |" in table
     assert "predate this protocol; the row waits for a rerun" in table
+
+
+def test_a_crowds_runs_are_checked_against_its_labels_and_shown_beside_the_clean_ones(tmp_path):
+    from huge.bench.labels import run_config
+    from huge.bench.report import build_section
+
+    benchmarks = tmp_path / "BENCHMARKS.md"
+    benchmarks.write_text("# Benchmarks\n")
+    crowd = run_config("adversarial30", "model-random")
+    console = Console(file=StringIO())
+    metrics = ("time/env_steps,time/wall_seconds,eval/success_rate,eval/final_distance,explore/breadcrumb_distance\n"
+               "7000,700,0.0,0.5,0.3\n15000,1500,1.0,0.02,0.01\n")
+    ranking = {"spearman": 0.8, "careless_at_bottom": 1.0}
+    for name, config in [("pusher-s0", bench_config()), ("pusher-adversarial30-model-random-s0", bench_config(**crowd))]:
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "summary.json").write_text(json.dumps(
+            {**summary(0, 0.09, 1.0, 15_000, 0.9), "success_threshold": 0.03, "reliability_ranking": ranking,
+             "config": config}))
+        (tmp_path / name / "metrics.csv").write_text(metrics)
+    run_robot_bench(envs=["pusher"], seeds=[0], max_minutes=60, jobs=1, out=tmp_path, kept=tmp_path / "kept",
+                    benchmarks_file=benchmarks, console=console, reuse=True)
+    run_robot_bench(envs=["pusher"], seeds=[0], max_minutes=60, jobs=1, out=tmp_path, kept=tmp_path / "kept",
+                    benchmarks_file=benchmarks, console=console, reuse=True, crowd="adversarial30",
+                    variant="model-random")
+    page = benchmarks.read_text()
+    assert "<!-- bench:robots:crowd -->" in page and "<!-- bench:robots -->" in page
+    assert "| pusher | clean, plain-random (the robot table's runs) | 0.090 +- 0.000 (0.090) | 90% |" in page
+    assert ("| pusher | adversarial30, model-random | 0.090 +- 0.000 (0.090) | 90% | 0.80 (0.80), 1.00 |"
+            in page)
+    assert "mean <= 0.11 over >= 3 seeds: too few seeds (1)" in page
+    assert "--crowd adversarial30 --variant model-random" in page
+    kept = tmp_path / "kept" / "pusher-adversarial30-model-random"
+    assert (kept / "s0" / "summary.json").exists()
+    assert build_section("robots:crowd", tmp_path / "kept", benchmarks) in page  # the report rebuilds it as it is
+
+    # a run made with the clean synthetic human is not the crowd's, and the bench says so
+    (tmp_path / "pusher-adversarial30-model-random-s0" / "summary.json").write_text(json.dumps(
+        {**summary(0, 0.09, 1.0, 15_000), "success_threshold": 0.03, "config": bench_config()}))
+    with pytest.raises(KeptRunMismatch) as caught:
+        run_robot_bench(envs=["pusher"], seeds=[0], max_minutes=60, jobs=1, out=tmp_path, kept=tmp_path / "kept",
+                        benchmarks_file=benchmarks, console=console, reuse=True, crowd="adversarial30",
+                        variant="model-random")
+    assert "annotators: 0 (bench: 20)" in str(caught.value)
+
+
+@pytest.mark.parametrize(("crowd", "variant", "message"), [
+    ("nope", "model-random", "unknown crowd condition 'nope'"),
+    ("adversarial30", "x", "unknown variant 'x'"),
+    ("sigma1", "model-random", "use --variant plain-random"),
+    (None, "plain-random", "--variant plain-random needs --crowd"),
+])
+def test_labels_the_bench_cannot_run_are_refused_with_what_to_do(crowd, variant, message):
+    from huge.bench.robots import UnknownLabels, check_labels, default_variant
+
+    with pytest.raises(UnknownLabels, match=message):
+        check_labels(crowd, variant)
+    assert default_variant("sigma1") == "plain-random" and default_variant("careless40") == "model-random"
