@@ -82,6 +82,7 @@ EM_ROUNDS = 3  # E and M steps per update (cheap: the fold nets are evaluated on
 SIGNIFICANCE = 2.0  # the reported interval: this many standard errors of an annotator's e either side
 FOLDS = 2  # the E step's cross-fitting: a training pair's fold is its place among them, modulo FOLDS
 FOLD_HIDDEN = (64, 64)  # the fold nets' layers: they only judge answers, f ranks states
+JUDGED_PER_UPDATE = 2048  # the E step judges the new pairs and, in turn, this many of the others per update
 
 
 def expected_clipped(mean: torch.Tensor, sd: torch.Tensor) -> torch.Tensor:
@@ -132,6 +133,10 @@ class GoalSelector:
         self.lower_flips = torch.zeros(0, device=device)  # r_a from e_a - SIGNIFICANCE standard errors
         self.upper_flips = torch.zeros(0, device=device)  # and from e_a + SIGNIFICANCE
         self.skipped = 0
+        # the E step's judgements, P(right) by the fold net that did not train on each training pair, and
+        # where the next update's turn of re-judging the older ones starts
+        self.judged = torch.zeros(0, device=device)
+        self.judge_from = 0
         # the pairs as tensors, grown as pairs arrive: {held_out: (pairs seen, tensors or None)}
         self._cached: dict[bool, tuple[int, tuple[torch.Tensor, ...] | None]] = {False: (0, None), True: (0, None)}
 
@@ -239,13 +244,7 @@ class GoalSelector:
         if not bool(mine.any()):
             return
         with torch.inference_mode():
-            p_right = torch.empty(len(y), device=self.device)
-            folds = self._folds(len(y))
-            for k in range(FOLDS):
-                judged = folds == k
-                f_left, f_right = self._f_pair(left[judged], right[judged], goal[judged],
-                                               self.fold_nets[(k + 1) % FOLDS])
-                p_right[judged] = torch.sigmoid(f_left - f_right)
+            p_right = self._judge(left, right, goal)
             p = torch.where(y[mine] == 1, p_right[mine], 1 - p_right[mine])  # BT's P(the answer given)
             index = who[mine]
             counts = torch.bincount(index, minlength=len(self.flips)).float()
@@ -267,6 +266,28 @@ class GoalSelector:
         # (copied out of inference mode: f's loss needs tensors autograd can save)
         self.flips, self.relative_flips, self.estimated_flips = flips.clone(), believed.clone(), point.clone()
         self.lower_flips, self.upper_flips = lower.clone(), upper.clone()
+
+    def _judge(self, left, right, goal) -> torch.Tensor:
+        """P(right) of every training pair by the fold net that did not train on it. Each update
+        judges the pairs added since the last and, in turn, up to JUDGED_PER_UPDATE of the others
+        (all of them while there are no more): judging 20k pairs at every update (the Pusher's, one
+        per episode) cost more than f's own training, and a judgement a few updates old differs
+        little."""
+        count, known = len(left), len(self.judged)
+        if known <= JUDGED_PER_UPDATE:
+            again = torch.arange(known, device=self.device)
+        else:
+            again = (self.judge_from + torch.arange(JUDGED_PER_UPDATE, device=self.device)) % known
+            self.judge_from = int(again[-1]) + 1
+        which = torch.cat([again, torch.arange(known, count, device=self.device)])
+        judged = torch.cat([self.judged, torch.empty(count - known, device=self.device)])
+        folds = self._folds(count)[which]
+        for k in range(FOLDS):
+            mine = which[folds == k]
+            f_left, f_right = self._f_pair(left[mine], right[mine], goal[mine], self.fold_nets[(k + 1) % FOLDS])
+            judged[mine] = torch.sigmoid(f_left - f_right)
+        self.judged = judged
+        return judged
 
     def _relative_flip(self, who: torch.Tensor) -> torch.Tensor:
         """The answers' annotators' relative flips; labels without an annotator count as the
@@ -340,7 +361,8 @@ class GoalSelector:
                 "pairs": list(self.pairs), "skipped": self.skipped, "annotators": dict(self.annotators),
                 "label_counts": dict(self.label_counts), "flips": self.flips.cpu(),
                 "relative_flips": self.relative_flips.cpu(), "estimated_flips": self.estimated_flips.cpu(),
-                "lower_flips": self.lower_flips.cpu(), "upper_flips": self.upper_flips.cpu()}
+                "lower_flips": self.lower_flips.cpu(), "upper_flips": self.upper_flips.cpu(),
+                "judged": self.judged.cpu(), "judge_from": self.judge_from}
 
     def load_state_dict(self, state: dict) -> None:
         nets = state["nets"] if "nets" in state else [state["net"]]  # older checkpoints: one net
@@ -372,4 +394,7 @@ class GoalSelector:
         # (checkpoints before the excess rule trained f with the interval's lower end)
         self.lower_flips = torch.as_tensor(state.get("lower_flips", self.relative_flips)).to(self.device).clone()
         self.upper_flips = torch.as_tensor(state.get("upper_flips", self.estimated_flips)).to(self.device).clone()
+        # (checkpoints before the judgements were kept: the next update judges every pair)
+        self.judged = torch.as_tensor(state.get("judged", torch.zeros(0))).to(self.device).clone()
+        self.judge_from = int(state.get("judge_from", 0))
         self._cached = {False: (0, None), True: (0, None)}

@@ -221,3 +221,40 @@ def test_disagreement_selection_asks_where_the_ensemble_is_least_sure(tmp_path):
         HuGE(tiny_config(query_selection="disagreement", selector_ensemble=1), tmp_path / "one")
     with pytest.raises(ConfigError, match="random, disagreement"):
         HuGE(tiny_config(query_selection="best"), tmp_path / "bad")
+
+
+def test_the_e_step_judges_the_new_pairs_and_the_others_in_turn(env, monkeypatch):
+    # judging every pair at every update cost more than f's own training on the Pusher (20k pairs,
+    # an update per episode): an update judges the new pairs and, in turn, a bounded number of the others
+    import trainer.goal_selector as module
+
+    monkeypatch.setattr(module, "JUDGED_PER_UPDATE", 8)
+    crowd = SyntheticCrowdFeedback(env, annotators=5, mix={"oracle": 1.0}, seed=4)
+    queries = random_queries(env, 200, seed=6)
+    space = env.observation_space
+    selector = GoalSelector(space["observation"].low, space["observation"].high, space["desired_goal"].low,
+                            space["desired_goal"].high, steps_per_update=2, device=torch.device("cpu"))
+    rng = np.random.default_rng(0)
+    selector.add(crowd.request(queries[:100]), rng)
+    selector.update(rng)
+    training = len(selector._tensors(held_out=False)[0])
+    assert len(selector.judged) == training > 8  # the first update judges every pair
+    sentinel = 0.123456
+    turns = 0
+    while True:
+        selector.judged = torch.full_like(selector.judged, sentinel) if turns == 0 else selector.judged
+        before = int((selector.judged == sentinel).sum())
+        selector.add(crowd.request(queries[100 + 2 * turns:102 + 2 * turns]), rng)
+        new = len(selector._tensors(held_out=False)[0]) - len(selector.judged)
+        selector.update(rng)
+        assert int((selector.judged == sentinel).sum()) == max(before - 8, 0)  # 8 older ones judged again
+        assert not bool((selector.judged[len(selector.judged) - new:] == sentinel).any())  # and every new one
+        turns += 1
+        if before <= 8:
+            break
+    assert turns == -(-training // 8)  # each older pair judged again within training / 8 updates
+    state = selector.state_dict()
+    again = GoalSelector(space["observation"].low, space["observation"].high, space["desired_goal"].low,
+                         space["desired_goal"].high, steps_per_update=2, device=torch.device("cpu"))
+    again.load_state_dict(state)
+    assert torch.equal(again.judged, selector.judged) and again.judge_from == selector.judge_from
