@@ -164,9 +164,9 @@ def _figures(env: str, runs: list[dict], fewest: int) -> list[str]:
     dist = np.array([r["last_evaluations"]["final_distance"] for r in runs])
     steady = [r["after_first_pass"] for r in runs]
     limit = TARGET[env][0]
+    # (with fewer seeds than the target counts, the seeds still to come could tip the mean either way)
     verdict = (f"mean <= {limit:g} over >= {fewest} seeds: "
-               + ("met" if dist.mean() <= limit and len(runs) >= fewest else
-                  "missed" if dist.mean() > limit else f"too few seeds ({len(runs)})"))
+               + (f"too few seeds ({len(runs)})" if len(runs) < fewest else "met" if dist.mean() <= limit else "missed"))
     ended = sorted({r.get("stopped_by") or "-" for r in runs})
     return [f"{dist.mean():.3f} +- {dist.std():.3f} ({_cell(list(dist), '{:.3f}')})",
             _cell([a["share"] for a in steady], "{:.0%}"),

@@ -30,7 +30,9 @@ def test_table_puts_the_paper_beside_each_seed_and_judges_the_targets_on_the_mea
     assert "0 (2,500,000)" in rows["block_stacking"] and "(0.000 / 0.200)" in rows["block_stacking"]
     assert "0.100 +- 0.100" in rows["block_stacking"] and "| 75% / - |" in rows["block_stacking"]
     assert "| 20,000 / 30,000 |" in rows["block_stacking"]  # real env steps beside the reference's count
-    assert "mean <= 0.05 over >= 4 seeds: missed" in rows["block_stacking"]
+    assert "mean <= 0.05 over >= 4 seeds: too few seeds (2)" in rows["block_stacking"]  # two more could tip it
+    four = robot_row("block_stacking", [summary(s, 0.1, 0.0, None) for s in range(4)])
+    assert "mean <= 0.05 over >= 4 seeds: missed" in four
     assert "0.67 (10,000,000)" in rows["kitchen"] and "too few seeds (1)" in rows["kitchen"]
     assert "max_paper_env_steps" in rows["kitchen"]
 
