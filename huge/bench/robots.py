@@ -140,9 +140,10 @@ def draw(folder: Path, png: Path) -> None:
     curves = {f"huge s{s['seed']}": read_metrics(folder / name / "metrics.csv") for name, s in runs.items()
               if (folder / name / "metrics.csv").exists()}
     record = read_record(folder) or {}
-    labels = f"{record['crowd']} labels, {record['variant']}" if record.get("crowd") else "oracle labels"
+    title = (f"{record['env']}: HuGE, {record['crowd']}, {record['variant']}" if record.get("crowd") else
+             f"{folder.name} (HuGE, oracle labels)")
     if curves:
-        plot_curves(curves, png, title=f"{folder.name} (HuGE, {labels})",
+        plot_curves(curves, png, title=title,
                     threshold=next(iter(runs.values()))["success_threshold"])
 
 
