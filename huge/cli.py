@@ -713,13 +713,7 @@ def bench_robots(
     """HuGE (oracle labels) on the robot tasks under the robot table's protocol (the paper's budget as the
     reference counts steps, or --max-minutes, whichever ends first; no early stop), beside the paper."""
     from huge.bench.common import KeptRunMismatch
-    from huge.bench.robots import (
-        PAPER_BUDGET,
-        UnknownLabels,
-        check_labels,
-        default_variant,
-        run_robot_bench,
-    )
+    from huge.bench.robots import PAPER_BUDGET, UnknownLabels, default_variant, run_robot_bench
     from trainer.cluster import ClusterError
 
     names = [e.strip() for e in envs.split(",") if e.strip()]
@@ -733,14 +727,10 @@ def bench_robots(
     if crowd is not None and variant is None:
         variant = default_variant(crowd)
     try:
-        check_labels(crowd, variant)
-    except UnknownLabels as exc:
-        fail(str(exc))
-    try:
         run_robot_bench(envs=names, seeds=seed_list, max_minutes=max_minutes, jobs=jobs, out=out, kept=kept,
                         benchmarks_file=benchmarks_file, console=console, reuse=reuse, workers=workers,
                         ray_address=ray_address, crowd=crowd, variant=variant)
-    except (KeptRunMismatch, ClusterError) as exc:
+    except (KeptRunMismatch, ClusterError, UnknownLabels) as exc:
         fail(str(exc))
 
 

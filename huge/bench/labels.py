@@ -98,6 +98,14 @@ def run_labels_bench(*, env: str, conditions: list[str], variants: list[str], se
     console.print(section)
 
 
+def rankings(runs: list[dict]) -> tuple[list[float], list[float]]:
+    """The runs' reliability rankings against the true profiles: each run's Spearman correlation and
+    share of careless annotators among as many lowest estimates (runs without a ranking left out)."""
+    ranks = [r["reliability_ranking"] for r in runs if r.get("reliability_ranking")]
+    return ([k["spearman"] for k in ranks if k.get("spearman") is not None],
+            [k["careless_at_bottom"] for k in ranks if k.get("careless_at_bottom") is not None])
+
+
 def labels_table(folder: Path) -> str:
     """The page's section, from the kept runs alone: per condition and variant, how many seeds got
     to success and what it took, beside the clean condition's figure of the same variant."""
@@ -136,10 +144,8 @@ def labels_table(folder: Path) -> str:
             labels, steps = to_success(runs, "labels_to_success"), to_success(runs, "env_steps_to_success")
             base_labels, base_steps = to_success(clean, "labels_to_success"), to_success(clean, "env_steps_to_success")
             ratio = lambda a, b: f" ({a / b:.2f}x)" if a is not None and b else ""  # noqa: E731
-            ranks = [r["reliability_ranking"] for r in runs if r.get("reliability_ranking")]
-            ranking = "-" if not ranks or all(k["careless_at_bottom"] is None for k in ranks) else (
-                f"{number(median(k['spearman'] for k in ranks if k['spearman'] is not None), 2)}, "
-                f"{number(median(k['careless_at_bottom'] for k in ranks if k['careless_at_bottom'] is not None), 2)}")
+            spearman, bottom = rankings(runs)
+            ranking = f"{number(median(spearman), 2)}, {number(median(bottom), 2)}" if bottom else "-"
             lines.append(f"| {condition} | {variant} | {reached}/{len(runs)} | {number(labels)}{ratio(labels, base_labels)} "
                          f"| {number(steps)}{ratio(steps, base_steps)} | {ranking} |")
     return "\n".join(lines) + "\n"

@@ -66,9 +66,9 @@ def draw_pictures(page: Path, kept: Path) -> list[Path]:
                     drawn.append(kept.parent / f"{env}-curves.png")
                     robots.draw(kept / env, drawn[-1])
         elif key == "robots:crowd":
-            for folder in sorted(kept.iterdir()):
-                if "-" in folder.name and folder.name.split("-", 1)[0] in robots.PAPER_HUGE \
-                        and (folder / "bench.json").exists():
-                    drawn.append(kept.parent / f"{folder.name}-curves.png")
-                    robots.draw(folder, drawn[-1])
+            for env in robots.PAPER_HUGE:
+                for condition, variant in robots.crowd_cells(kept, env):
+                    name = robots.folder_name(env, condition, variant)
+                    drawn.append(kept.parent / f"{name}-curves.png")
+                    robots.draw(kept / name, drawn[-1])
     return drawn

@@ -25,7 +25,7 @@ from huge.bench.common import (
     read_record,
     update_section,
 )
-from huge.bench.labels import CONDITIONS, VARIANTS, run_config, runs_on_its_own
+from huge.bench.labels import CONDITIONS, VARIANTS, rankings, run_config, runs_on_its_own
 from huge.bench.training import TrainingRun, acting_note, check_config, train_all
 from trainer.config import TrainConfig
 from trainer.metrics import read_metrics
@@ -187,9 +187,7 @@ def robot_row(env: str, runs: list[dict]) -> str:
 def _ranking(runs: list[dict]) -> str:
     """The reliability estimates against the true profiles: the median over seeds of the Spearman
     correlation and of the share of careless annotators among as many lowest estimates."""
-    ranks = [r["reliability_ranking"] for r in runs if r.get("reliability_ranking")]
-    spearman = [k["spearman"] for k in ranks if k.get("spearman") is not None]
-    bottom = [k["careless_at_bottom"] for k in ranks if k.get("careless_at_bottom") is not None]
+    spearman, bottom = rankings(runs)
     if not bottom:
         return "-"
     return f"{number(median(spearman), 2)} ({_cell(spearman, '{:.2f}')}), {number(median(bottom), 2)}"
@@ -260,13 +258,18 @@ CROWD_HEADER = ["| task | labels: condition, variant | final distance, mean of t
                 "|---|---|---|---|---|---|---|---|---|---|"]
 
 
+def crowd_cells(kept: Path, env: str) -> list[tuple[str, str]]:
+    """The (crowd, variant) pairs with runs kept for ``env`` under ``kept``, in the labels bench's order."""
+    return [(crowd, variant) for crowd in CONDITIONS for variant in VARIANTS
+            if (kept / folder_name(env, crowd, variant) / "bench.json").exists()]
+
+
 def robots_crowd_table(kept: Path, *, page: Path) -> str:
     """The robot tasks under uneven labels (issue 21), each beside its clean runs (the robot table's),
     from the runs kept under ``kept/<task>-<crowd>-<variant>/`` alone."""
     rows, notes, episodes = [], [], {}
     for env in PAPER_HUGE:
-        cells = [(crowd, variant) for crowd in CONDITIONS for variant in VARIANTS
-                 if (kept / folder_name(env, crowd, variant) / "bench.json").exists()]
+        cells = crowd_cells(kept, env)
         if not cells:
             continue
         clean = _protocol_runs(kept, env, notes, page)
