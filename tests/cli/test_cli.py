@@ -236,6 +236,9 @@ def test_bench_labels_keeps_a_second_table_of_the_same_env_under_its_own_name(tm
     text = bench_file.read_text()
     assert "<!-- bench:labels:four_rooms-selection -->" in text and "| clean | plain-disagreement |" in text
     assert rebuild(bench_file, tmp_path / "kept") == text, "the report rebuilds the section from the kept runs"
+    record = json.loads((kept / "bench.json").read_text())
+    (kept / "bench.json").write_text(json.dumps({**record, "note": "Seed 0 was reused from another table"}))
+    assert "Seed 0 was reused from another table." in rebuild(bench_file, tmp_path / "kept"), "a kept note is shown"
     bad = run("bench", "labels", "--table", "../up", "--out", tmp_path / "x")
     assert bad.exit_code == 2 and "--table must be a name" in " ".join(bad.output.split())
 
