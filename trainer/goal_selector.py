@@ -38,6 +38,12 @@ exactly 0, but adversaries too until each had a few dozen answers; 30% adversari
 against 440 now; the careless crowd 390 both), and r's posterior mean E[clip(Y)] alone (above 0 for
 careful annotators too; 690 with adversaries, 840 and 540 on two careless seeds).
 
+Over ten seeds (2026-12-24) the rule takes no fewer labels to success than plain Bradley-Terry
+(530 against 385 with 30% adversaries): f only ranks states, which plain Bradley-Terry on a mixed
+crowd learns too, and the adversaries are believed flipped only after a few hundred labels. Two
+rules that decide sooner (calibration pairs asked five times; an empirical-Bayes prior over r on
+a grid) did not help either (journal).
+
 The reported reliability is 1 - r_a with r_a the point estimate (clipped to [0, 1]), beside an
 interval from e_a + and - SIGNIFICANCE standard errors. Early or when the judge is weak (e_ref near
 0.45), the point estimate alone can put a careful annotator near 0, which only the interval shows
