@@ -38,11 +38,12 @@ exactly 0, but adversaries too until each had a few dozen answers; 30% adversari
 against 440 now; the careless crowd 390 both), and r's posterior mean E[clip(Y)] alone (above 0 for
 careful annotators too; 690 with adversaries, 840 and 540 on two careless seeds).
 
-Over ten seeds (2026-12-24) the rule takes no fewer labels to success than plain Bradley-Terry
-(530 against 385 with 30% adversaries): f only ranks states, which plain Bradley-Terry on a mixed
-crowd learns too, and the adversaries are believed flipped only after a few hundred labels. Two
+What it is worth (2026-12-24): on the Pusher under 30% adversaries, the task (final distance
+0.138, against 0.719 for plain Bradley-Terry, whose f learnt the flipped answers by heart); on
+FourRooms over ten seeds, no labels (530 to success against plain's 385): a few hundred labels
+rank poorly either way, and the adversaries are believed flipped only after a few hundred. Two
 rules that decide sooner (calibration pairs asked five times; an empirical-Bayes prior over r on
-a grid) did not help either (journal).
+a grid) did not help there either (journal).
 
 The reported reliability is 1 - r_a with r_a the point estimate (clipped to [0, 1]), beside an
 interval from e_a + and - SIGNIFICANCE standard errors. Early or when the judge is weak (e_ref near
