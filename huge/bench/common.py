@@ -142,6 +142,11 @@ def read_record(folder: Path) -> dict | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
+def record_note(record: dict) -> str:
+    """The sentence a table adds for its record's ``note`` (how its runs were made), '' without one."""
+    return f" {record['note']}." if record.get("note") else ""
+
+
 def read_kept_runs(folder: Path) -> dict[str, dict]:
     """run name -> summary, for every run kept in ``folder``, in name order."""
     return {p.parent.name: json.loads(p.read_text()) for p in sorted(folder.glob("*/summary.json"))}

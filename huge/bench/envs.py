@@ -10,7 +10,13 @@ import numpy as np
 
 from envs import make_env
 from envs.actions import random_action
-from huge.bench.common import machine_description, read_record, update_section, write_record
+from huge.bench.common import (
+    machine_description,
+    read_record,
+    record_note,
+    update_section,
+    write_record,
+)
 
 
 def measure(env_name: str, *, steps: int, renders: int, repeats: int) -> dict:
@@ -70,7 +76,7 @@ def envs_table(folder: Path) -> str:
         "stored states (MuJoCo: offscreen EGL, shadows and multisampling off; PyBullet: ER_TINY_RENDERER on the "
         "CPU). A block-task step is a whole pick or place (a place runs 0.25 s of physics); a kitchen step is 16 "
         "physics steps (0.032 s) with the hand's mocap led along the action, as in the reference."
-        + (f" {record['note']}." if record.get("note") else ""),
+        + record_note(record),
         "",
         "| env | env steps/s | images/s | image size |",
         "|---|---|---|---|",

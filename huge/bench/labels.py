@@ -14,6 +14,7 @@ from huge.bench.common import (
     number,
     read_kept_runs,
     read_record,
+    record_note,
     update_section,
 )
 from huge.bench.training import TrainingRun, acting_note, check_config, train_and_keep
@@ -127,7 +128,7 @@ def labels_table(folder: Path) -> str:
              "steps); medians over the seeds that got there; x clean: against the clean condition's median in the "
              "same variant (the plain one's where the model's clean cell is plain's); ranking: the Spearman "
              "correlation of the reliability estimates with the true profiles (median over seeds) and the share of non-oracle annotators among as many lowest estimates."
-             + (f" {record['note']}." if record.get("note") else "") + acting_note([r for runs in cells.values() for r in runs]), "",
+             + record_note(record) + acting_note([r for runs in cells.values() for r in runs]), "",
              "| condition | variant | reached success >= 0.9 | labels to success (x clean) "
              "| env steps to success (x clean) | ranking: Spearman, careless at bottom |",
              "|---|---|---|---|---|---|"]

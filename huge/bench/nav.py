@@ -16,6 +16,7 @@ from huge.bench.common import (
     picture,
     read_kept_runs,
     read_record,
+    record_note,
     update_section,
 )
 from huge.bench.training import TrainingRun, acting_note, check_config, train_and_keep
@@ -104,7 +105,7 @@ def nav_table(folder: Path, *, page: Path) -> str:
         f"`{record['command']}` ({record['date']}; {record['machine']}; {record['jobs']} runs side by side, "
         f"1 torch thread each; about {record['elapsed_s']} s in all). Budget {record['max_env_steps']:,} env steps "
         "per run; 'to success' is at the first evaluation with success rate >= 0.9 (medians over the seeds "
-        "that got there)." + (f" {record['note']}." if record.get("note") else "")
+        "that got there)." + record_note(record)
         + acting_note(list(summaries.values())),
         "",
         "| mode | reached success >= 0.9 | solved (final eval) | final distance (mean +- std) "

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from envs import make_env
-from huge.bench.common import machine_description, update_section
+from huge.bench.common import machine_description, record_note, update_section
 from trainer.config import TrainConfig
 from trainer.loop import HuGE
 from trainer.rollouts import LocalRollouts, RayRollouts, Start, build_explorer, build_policy
@@ -205,7 +205,7 @@ def rollout_section(record: dict) -> str:
         f"{record['episodes']} exploration and {record['episodes']} greedy evaluation episodes, untrained policy, no "
         "learning; ratios against 0 workers; a round's overhead is its time less its slowest episode: the weights' "
         "put, shipping, waiting). The last column is the model's (below), learning included."
-        + (f" {record['note']}." if record.get("note") else ""),
+        + record_note(record),
         "",
         "| workers | exploration env steps/s (ratio) | evaluation env steps/s (ratio) | start-up s "
         "| overhead per round ms (weights put) | weights / trajectories per round kB | learning run: episodes/s "
