@@ -7,6 +7,7 @@ from __future__ import annotations
 import logging
 import os
 import socket
+import sys
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -28,13 +29,19 @@ def ray_module():
     return ray
 
 
-_users = 0  # the Clusters open in this process: they share its one Ray connection
+# This process's one Ray connection, kept from its first connect to its exit (Ray's own exit handler
+# closes it): Ray cannot safely join again in the same process, since an object or actor handle
+# left from the first connection, freed later, lands in the new one (seen as "Tried to decrease
+# ref count for nonexistent object ID" in the test suite's Ray logs; the likely cause of a CI run
+# whose pytest quit with exit code 1 and no report)
+_joined: dict[str, Any] = {"address": None, "users": 0}
 
 
 @dataclass
 class Cluster:
-    """A connection to Ray: ``started`` when this process started a local Ray. The process's Ray
-    connection is shut down when the last Cluster open in it closes."""
+    """A use of this process's Ray connection: ``started`` when this process started a local Ray.
+    Closing it frees nothing of Ray's (the workers that used it stop their own actors); the
+    connection stays for the next use, until the process exits or ``disconnect()``."""
 
     address: str | None
     started: bool
@@ -47,30 +54,44 @@ class Cluster:
         return sum(1 for node in ray_module().nodes() if node.get("Alive"))
 
     def close(self) -> None:
-        global _users
-        if self.closed:
-            return
-        self.closed = True
-        _users -= 1
-        ray = ray_module()
-        if _users == 0 and ray.is_initialized():
-            ray.shutdown()
+        if not self.closed:
+            self.closed = True
+            _joined["users"] -= 1
 
 
 def connect(address: str | None = None, *, local_cpus: int | None = None, wait_s: float | None = None) -> Cluster:
     """Join the Ray cluster at ``address`` (HOST:PORT, or ``auto``), else at ``RAY_ADDRESS``, else
     start a local Ray with ``local_cpus`` CPUs (default: the machine's cores). A cluster that is
     not up yet (a head still starting, as in compose) is waited for ``wait_s`` seconds (default
-    ``HUGE_RAY_WAIT_S``, else 60). (Start a
+    ``HUGE_RAY_WAIT_S``, else 60). The connection is made once per process and kept; asking for
+    another cluster while a Cluster of the first is open is a ClusterError. (Start a
     cluster's nodes with ``RAY_worker_niceness=0`` where other work shares them: Ray's default runs
     workers at nice 15.)"""
-    global _users
     ray = ray_module()
     address = address or os.environ.get("RAY_ADDRESS") or None
+    wait_s = float(os.environ.get("HUGE_RAY_WAIT_S", 60)) if wait_s is None else wait_s
+    if ray.is_initialized() and _joined["address"] != address:
+        if _joined["users"] > 0:
+            raise ClusterError(f"this process is already joined to the Ray cluster at "
+                               f"{_joined['address'] or 'local'!s} and still uses it; it cannot also join "
+                               f"{address or 'a local Ray'}: run the second job in its own process")
+        if address is not None:
+            _wait_for_head(address, wait_s)  # (a head that is not there leaves the connection as it was)
+        disconnect()
     if not ray.is_initialized():
-        _init(ray, address, local_cpus, float(os.environ.get("HUGE_RAY_WAIT_S", 60)) if wait_s is None else wait_s)
-    _users += 1
+        _init(ray, address, local_cpus, wait_s)
+        _joined["address"] = address
+    _joined["users"] += 1
     return Cluster(address, started=address is None)
+
+
+def disconnect() -> None:
+    """Leave Ray now (a local Ray this process started stops with it): before the cluster this
+    process joined is stopped under it, which would otherwise end the process (Ray's core worker
+    quits when it loses its node)."""
+    if "ray" in sys.modules and sys.modules["ray"] is not None and sys.modules["ray"].is_initialized():
+        sys.modules["ray"].shutdown()
+    _joined.update(address=None, users=0)
 
 
 def _init(ray, address: str | None, local_cpus: int | None, wait_s: float) -> None:
@@ -81,8 +102,16 @@ def _init(ray, address: str | None, local_cpus: int | None, wait_s: float) -> No
                  log_to_driver=False, logging_level=logging.WARNING, runtime_env=worker_runtime_env(),
                  _system_config={"worker_niceness": 0})
         return
-    # ray.init waits without end for a head that is not there, so first wait (at most wait_s) for
-    # its port to answer, as a compose trainer must while the ray-head container starts
+    _wait_for_head(address, wait_s)
+    try:
+        ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING, runtime_env=worker_runtime_env())
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        raise ClusterError(f"could not join the Ray cluster at {address!r}: {exc}") from None
+
+
+def _wait_for_head(address: str, wait_s: float) -> None:
+    """ray.init waits without end for a head that is not there, so first wait (at most wait_s) for
+    its port to answer, as a compose trainer must while the ray-head container starts."""
     host, sep, port = address.rpartition(":")
     if address != "auto" and "://" not in address and (not sep or not port.isdigit()):
         raise ClusterError(f"--ray-address expects HOST:PORT (the head's 'ray start --head --port PORT'), "
@@ -94,10 +123,6 @@ def _init(ray, address: str | None, local_cpus: int | None, wait_s: float) -> No
                                "start one with 'ray start --head --port PORT' and pass --ray-address HOST:PORT, "
                                "or leave --ray-address out for a local Ray")
         time.sleep(1.0)
-    try:
-        ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING, runtime_env=worker_runtime_env())
-    except (ConnectionError, RuntimeError, ValueError) as exc:
-        raise ClusterError(f"could not join the Ray cluster at {address!r}: {exc}") from None
 
 
 def _unreachable(address: str) -> str | None:

@@ -12,7 +12,7 @@ import torch
 
 from envs import make_env
 from tests.utils.factories import tiny_config
-from trainer.cluster import ClusterError, ray_module
+from trainer.cluster import ClusterError, connect, ray_module
 from trainer.config import TrainConfig
 from trainer.loop import HuGE
 from trainer.rollouts import (
@@ -123,6 +123,23 @@ def test_more_workers_than_the_cluster_has_cpus_is_refused_before_anything_runs(
     workers = RayRollouts(cfg, 3, address=ray_cluster)
     with pytest.raises(ClusterError, match="--workers 3 needs 3 CPUs .* has 2"):
         workers.evaluate(policy, episodes=1, horizon=5, seed=0, reach_threshold=0.1)
+
+
+def test_the_process_joins_ray_once_and_keeps_the_connection(ray_cluster, setup):
+    """Closing the workers leaves the connection for the next use: Ray cannot join twice in one
+    process safely (a handle from the first connection freed later lands in the second)."""
+    ray = ray_module()
+    first = connect(ray_cluster)
+    job = ray.get_runtime_context().get_job_id()
+    first.close()
+    second = connect(ray_cluster)
+    try:
+        assert ray.is_initialized() and ray.get_runtime_context().get_job_id() == job
+        with pytest.raises(ClusterError, match="already joined to the Ray cluster at 127.0.0.1:.*its own process"):
+            connect("127.0.0.1:1")
+    finally:
+        second.close()
+    assert ray.is_initialized()
 
 
 def test_without_ray_installed_the_message_says_what_to_install(monkeypatch):

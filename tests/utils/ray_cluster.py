@@ -19,6 +19,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from huge.bench.common import free_port
+from trainer.cluster import disconnect
 
 RAY = str(Path(sys.executable).with_name("ray"))
 
@@ -65,6 +66,7 @@ def two_node_cluster(logs: Path, cpus_per_node: int = 1) -> Iterator[str]:
             time.sleep(1)
         yield address
     finally:
+        disconnect()  # this process first: Ray's core worker ends its process when its node goes
         for proc in reversed(procs):
             with contextlib.suppress(ProcessLookupError):
                 proc.send_signal(signal.SIGTERM)
