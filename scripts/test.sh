@@ -8,7 +8,9 @@ fi
 if command -v redis-server >/dev/null 2>&1 && ! (command -v redis-cli >/dev/null && redis-cli -h 127.0.0.1 ping >/dev/null 2>&1); then
     redis-server --daemonize yes --bind 127.0.0.1 --port 6379 --save "" --appendonly no || true
 fi
-export OMP_NUM_THREADS=1 MPLBACKEND=Agg
+# unbuffered: a process that quits at once (Ray's core worker ends its process with _exit(1) when it
+# loses its node) still shows which test it was in, where a buffered report was lost with it
+export OMP_NUM_THREADS=1 MPLBACKEND=Agg PYTHONUNBUFFERED=1
 # the layers (docs/architecture.md): each package imports only those below it, and no module cycles
 .venv/bin/lint-imports --no-cache
 # pytest's verdict is written before the interpreter exits: a crash in the GL library's teardown
