@@ -70,16 +70,15 @@ def connect(address: str | None = None, *, local_cpus: int | None = None, wait_s
     ray = ray_module()
     address = address or os.environ.get("RAY_ADDRESS") or None
     wait_s = float(os.environ.get("HUGE_RAY_WAIT_S", 60)) if wait_s is None else wait_s
-    if ray.is_initialized() and _joined["address"] != address:
-        if _joined["users"] > 0:
+    if not (ray.is_initialized() and _joined["address"] == address):
+        if ray.is_initialized() and _joined["users"] > 0:
             raise ClusterError(f"this process is already joined to the Ray cluster at "
                                f"{_joined['address'] or 'local'!s} and still uses it; it cannot also join "
                                f"{address or 'a local Ray'}: run the second job in its own process")
         if address is not None:
-            _wait_for_head(address, wait_s)  # (a head that is not there leaves the connection as it was)
+            _wait_for_head(address, wait_s)  # first: a head that is not there leaves the connection as it was
         disconnect()
-    if not ray.is_initialized():
-        _init(ray, address, local_cpus, wait_s)
+        _init(ray, address, local_cpus)
         _joined["address"] = address
     _joined["users"] += 1
     return Cluster(address, started=address is None)
@@ -89,12 +88,13 @@ def disconnect() -> None:
     """Leave Ray now (a local Ray this process started stops with it): before the cluster this
     process joined is stopped under it, which would otherwise end the process (Ray's core worker
     quits when it loses its node)."""
-    if "ray" in sys.modules and sys.modules["ray"] is not None and sys.modules["ray"].is_initialized():
-        sys.modules["ray"].shutdown()
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        ray.shutdown()
     _joined.update(address=None, users=0)
 
 
-def _init(ray, address: str | None, local_cpus: int | None, wait_s: float) -> None:
+def _init(ray, address: str | None, local_cpus: int | None) -> None:
     if address is None:
         # Ray runs its workers at nice 15 by default: beside any busy process (another run, a test)
         # they then get next to no CPU, and a worker took a minute to import torch
@@ -102,7 +102,6 @@ def _init(ray, address: str | None, local_cpus: int | None, wait_s: float) -> No
                  log_to_driver=False, logging_level=logging.WARNING, runtime_env=worker_runtime_env(),
                  _system_config={"worker_niceness": 0})
         return
-    _wait_for_head(address, wait_s)
     try:
         ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING, runtime_env=worker_runtime_env())
     except (ConnectionError, RuntimeError, ValueError) as exc:
