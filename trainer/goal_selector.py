@@ -112,7 +112,7 @@ class GoalSelector:
 
     def __init__(self, state_low, state_high, goal_low, goal_high, *, hidden=(128, 128), fourier=True,
                  fourier_scale=1.0, lr=1e-3, grad_clip=5.0, batch_size=64, steps_per_update=100,
-                 holdout_fraction=0.2, reliability: bool = True, ensemble: int = 1,
+                 holdout_fraction=0.2, reliability: bool = True, ensemble: int = 1, flip_floor: float = 0.0,
                  device: torch.device):
         low = np.concatenate([state_low, goal_low])
         high = np.concatenate([state_high, goal_high])
@@ -128,6 +128,10 @@ class GoalSelector:
         self.batch_size = batch_size
         self.steps_per_update = steps_per_update
         self.holdout_fraction = holdout_fraction
+        if not 0.0 <= flip_floor < 0.5:
+            raise ValueError(f"selector_flip_floor must be in [0, 0.5), got {flip_floor}: it is the share of "
+                             "answers f takes for slips, and at 0.5 the answers would carry nothing")
+        self.flip_floor = flip_floor
         self.device = device
         # labelled pairs: (left, right, goal, right_closer, held_out, annotator index or -1)
         self.pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray, int, bool, int]] = []
@@ -296,10 +300,15 @@ class GoalSelector:
         self.judged = judged
         return judged
 
-    def _relative_flip(self, who: torch.Tensor) -> torch.Tensor:
-        """The answers' annotators' relative flips; labels without an annotator count as the
-        typical annotator's (0)."""
-        return torch.where(who >= 0, self.relative_flips[who.clamp(min=0)], 0.0)
+    def _flip(self, who: torch.Tensor, modelled: bool) -> torch.Tensor | None:
+        """The flip probability f's likelihood gives each answer: the slip floor every answer has,
+        then, with the reliability model, its annotator's relative flip on top (two flips in a row:
+        e = floor (1 - r) + (1 - floor) r). Labels without an annotator count as the typical
+        annotator's (r = 0). None: plain Bradley-Terry."""
+        if not modelled:
+            return None if self.flip_floor == 0 else torch.full(who.shape, self.flip_floor, device=self.device)
+        r = torch.where(who >= 0, self.relative_flips[who.clamp(min=0)], 0.0)
+        return self.flip_floor + (1 - 2 * self.flip_floor) * r
 
     def _train_fold_nets(self, left, right, goal, y, who, rng: np.random.Generator) -> None:
         """Half of f's steps for each fold net, on its own fold's pairs, with the same likelihood."""
@@ -312,7 +321,7 @@ class GoalSelector:
                 idx = torch.as_tensor(own[rng.integers(0, len(own), size=min(self.batch_size, len(own)))],
                                       device=self.device)
                 loss = bradley_terry_loss(*self._f_pair(left[idx], right[idx], goal[idx], net), y[idx],
-                                          self._relative_flip(who[idx]))
+                                          self._flip(who[idx], modelled=True))
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 nn.utils.clip_grad_norm_(net.parameters(), self.grad_clip)
@@ -341,8 +350,8 @@ class GoalSelector:
             loss = torch.zeros((), device=self.device)
             for net in self.nets:  # each member on its own batch
                 idx = torch.as_tensor(rng.integers(0, len(y), size=min(self.batch_size, len(y))), device=self.device)
-                flip = self._relative_flip(who[idx]) if modelled else None
-                loss = loss + bradley_terry_loss(*self._f_pair(left[idx], right[idx], goal[idx], net), y[idx], flip)
+                loss = loss + bradley_terry_loss(*self._f_pair(left[idx], right[idx], goal[idx], net), y[idx],
+                                                 self._flip(who[idx], modelled))
             loss = loss / len(self.nets)
             for optimizer in self.optimizers:
                 optimizer.zero_grad(set_to_none=True)

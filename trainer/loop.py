@@ -132,7 +132,7 @@ class HuGE:
             fourier_scale=cfg.selector_fourier_scale, lr=cfg.selector_lr, grad_clip=cfg.grad_clip,
             batch_size=cfg.selector_batch, steps_per_update=cfg.selector_steps,
             holdout_fraction=cfg.holdout_fraction, reliability=cfg.reliability_model,
-            ensemble=ensemble_size(cfg), device=self.device)
+            ensemble=ensemble_size(cfg), flip_floor=cfg.selector_flip_floor, device=self.device)
         self.sampler = BreadcrumbSampler(cfg.mode, temperature=cfg.temperature,
                                          true_goal_prob=cfg.true_goal_prob, achieved_goal=env.achieved_goal)
         self.explorer = build_explorer(env, cfg)

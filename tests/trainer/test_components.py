@@ -53,6 +53,52 @@ def test_goal_selector_learns_an_ordering_from_comparisons():
     assert f[0] < f[1]
 
 
+def _near_pairs(rng, n, goal, mistakes):
+    """Pairs of neighbouring states (as pairs of recent states are), right_closer by the true distance,
+    flipped with probability ``mistakes``."""
+    a = rng.random((n, 2)).astype(np.float32)
+    b = np.clip(a + rng.normal(0, 0.05, (n, 2)), 0, 1).astype(np.float32)
+    right = np.linalg.norm(b - goal, axis=1) < np.linalg.norm(a - goal, axis=1)
+    return a, b, right ^ (rng.random(n) < mistakes)
+
+
+def _ranking_after_noisy_labels(flip_floor: float) -> float:
+    """Train as the loop does (a few labels, then an update, 60 times) on neighbouring pairs a fifth
+    of whose answers are wrong; the share of fresh pairs f then ranks as the true distance does."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    low, high, goal = np.zeros(2, np.float32), np.ones(2, np.float32), np.array([0.9, 0.9], np.float32)
+    selector = GoalSelector(low, high, low, high, steps_per_update=50, flip_floor=flip_floor, device=torch.device("cpu"))
+    for k in range(60):
+        a, b, right = _near_pairs(rng, 20, goal, mistakes=0.2)
+        selector.add([Label(f"{k}-{i}", a[i], b[i], goal, Choice.RIGHT if right[i] else Choice.LEFT)
+                      for i in range(len(a))], rng)
+        selector.update(rng)
+    a, b, right = _near_pairs(rng, 2000, goal, mistakes=0.0)
+    return float(((selector.distances(b, goal) < selector.distances(a, goal)) == right).mean())
+
+
+def test_a_slip_floor_keeps_the_goal_selector_from_learning_mistakes_by_heart():
+    # plain Bradley-Terry pulls on a wrong answer until f agrees with it; with the floor, an answer f
+    # finds very unlikely pulls little (measured on the Pusher: 0.65-0.69 of pairs ranked right
+    # against 0.85-0.89, journal 2026-12-25)
+    plain, floored = _ranking_after_noisy_labels(0.0), _ranking_after_noisy_labels(0.1)
+    assert floored > 0.83 and floored > plain + 0.04, (plain, floored)
+
+
+def test_the_slip_floor_and_an_annotators_flip_compose_as_two_flips_in_a_row():
+    low, high = np.zeros(2, np.float32), np.ones(2, np.float32)
+    selector = GoalSelector(low, high, low, high, flip_floor=0.1, device=torch.device("cpu"))
+    selector.relative_flips = torch.tensor([0.0, 1.0, 0.5])
+    flips = selector._flip(torch.tensor([-1, 0, 1, 2]), modelled=True)
+    assert flips.tolist() == pytest.approx([0.1, 0.1, 0.9, 0.5])  # no annotator: the typical one
+    assert selector._flip(torch.tensor([-1, 0]), modelled=False).tolist() == pytest.approx([0.1, 0.1])
+    plain = GoalSelector(low, high, low, high, device=torch.device("cpu"))
+    assert plain._flip(torch.tensor([-1]), modelled=False) is None  # plain Bradley-Terry
+    with pytest.raises(ValueError, match=r"selector_flip_floor must be in \[0, 0.5\)"):
+        GoalSelector(low, high, low, high, flip_floor=0.5, device=torch.device("cpu"))
+
+
 # ---- replay buffer and relabelling --------------------------------------------------------------
 def test_relabelling_picks_only_later_states_of_the_same_trajectory():
     buffer = ReplayBuffer(capacity=8, max_length=30, state_dim=2, goal_dim=2, achieved_goal=lambda s: s, visit_bin=1.0)
