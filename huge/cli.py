@@ -336,7 +336,7 @@ def bench_labels(
                                                  "adversarial30, careless40.")] =
         "clean,sigma0.5,sigma1,mistake0.2,adversarial30,careless40",
     variants: Annotated[str, typer.Option(help="Comma-separated: plain-random, model-random, plain-disagreement, "
-                                               "model-disagreement.")] =
+                                               "model-disagreement, plain-floor-random, model-floor-random.")] =
         "plain-random,model-random,plain-disagreement,model-disagreement",
     seeds: Annotated[str, typer.Option(help="Seeds: '0-4' or '0,1,2'.")] = "0-4",
     max_env_steps: Annotated[int, typer.Option("--max-env-steps", "--steps", "-n", min=1)] = 100_000,
@@ -706,8 +706,9 @@ def bench_robots(
         help="Train under a condition of `huge bench labels` (e.g. adversarial30, careless40, sigma1) instead of "
              "the clean synthetic human: the runs go to the page's robots:crowd table.", show_default=False)] = None,
     variant: Annotated[str | None, typer.Option(
-        help="With --crowd: the reliability model and query selection, plain-random, model-random, "
-             "plain-disagreement or model-disagreement (default: model-random for a crowd of annotators, "
+        help="With --crowd: the reliability model, query selection and slip floor, plain-random, model-random, "
+             "plain-disagreement, model-disagreement, plain-floor-random or model-floor-random (default: "
+             "model-random for a crowd of annotators, "
              "plain-random for one synthetic human).", show_default=False)] = None,
 ) -> None:
     """HuGE (oracle labels) on the robot tasks under the robot table's protocol (the paper's budget as the

@@ -29,13 +29,19 @@ CONDITIONS: dict[str, dict] = {
     "careless40": {"annotators": 20, "crowd_mix": "oracle:0.6,lazy:0.2,random:0.2"},
 }
 """What the labels are like. A condition without a crowd is one synthetic human."""
+SLIP_FLOOR = 0.1
+"""The floor variants' selector_flip_floor (trainer/goal_selector.py)."""
 VARIANTS: dict[str, dict] = {
     "plain-random": {"reliability_model": False, "query_selection": "random"},
     "model-random": {"reliability_model": True, "query_selection": "random"},
     "plain-disagreement": {"reliability_model": False, "query_selection": "disagreement"},
     "model-disagreement": {"reliability_model": True, "query_selection": "disagreement"},
+    "plain-floor-random": {"reliability_model": False, "query_selection": "random", "selector_flip_floor": SLIP_FLOOR},
+    "model-floor-random": {"reliability_model": True, "query_selection": "random", "selector_flip_floor": SLIP_FLOOR},
 }
-"""How the trainer takes them."""
+"""How the trainer takes them: with the reliability model or not (plain: Bradley-Terry alone), random
+or disagreement query selection, and with the floor variants a goal selector that takes a tenth of
+all answers for slips."""
 
 
 def runs_on_its_own(condition: str, variant: str) -> bool:

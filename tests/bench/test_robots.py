@@ -140,6 +140,7 @@ def test_a_crowds_runs_are_checked_against_its_labels_and_shown_beside_the_clean
     ("nope", "model-random", "unknown crowd condition 'nope'"),
     ("adversarial30", "x", "unknown variant 'x'"),
     ("sigma1", "model-random", "use --variant plain-random"),
+    ("mistake0.2", "model-floor-random", "use --variant plain-floor-random"),
     (None, "plain-random", "--variant plain-random needs --crowd"),
 ])
 def test_labels_the_bench_cannot_run_are_refused_with_what_to_do(crowd, variant, message):
@@ -148,3 +149,16 @@ def test_labels_the_bench_cannot_run_are_refused_with_what_to_do(crowd, variant,
     with pytest.raises(UnknownLabels, match=message):
         check_labels(crowd, variant)
     assert default_variant("sigma1") == "plain-random" and default_variant("careless40") == "model-random"
+
+
+def test_the_floor_variants_train_with_the_slip_floor_and_the_others_without():
+    from huge.bench.labels import SLIP_FLOOR, VARIANTS, run_config
+    from trainer.config import TrainConfig
+
+    assert run_config("mistake0.2", "plain-floor-random") == {
+        "mistake_prob": 0.2, "reliability_model": False, "query_selection": "random", "selector_flip_floor": SLIP_FLOOR}
+    assert run_config("adversarial30", "model-floor-random")["selector_flip_floor"] == SLIP_FLOOR
+    default = TrainConfig.for_env("pusher").selector_flip_floor
+    assert default == 0.0  # the kept runs of every other variant were made without it
+    assert all(TrainConfig.for_env("pusher", **config).selector_flip_floor == default
+               for name, config in VARIANTS.items() if "floor" not in name)
