@@ -138,7 +138,9 @@ class TrainConfig:
     selector_flip_floor: float = 0.0
     """The share of answers the goal selector takes for slips, whoever gave them: its likelihood is
     Bradley-Terry's mixed with its mirror image, (1 - e) BT + e (1 - BT), so an answer f finds very
-    unlikely pulls on f little instead of being learnt by heart (0: plain Bradley-Terry)."""
+    unlikely pulls on f little instead of being learnt by heart (0: plain Bradley-Terry). Worth it
+    with many labels from one noisy annotator (the Pusher); it costs labels where a few hundred
+    decide the run (FourRooms), so it is off by default (BENCHMARKS.md)."""
     query_selection: str = "random"
     """Which pairs to ask: random (pairs of recent states) or disagreement (of query_candidates times as
     many random pairs, those where the goal selector's ensemble disagrees most: B-Pref). Random is the

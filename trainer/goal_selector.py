@@ -50,6 +50,17 @@ interval from e_a + and - SIGNIFICANCE standard errors. Early or when the judge 
 0.45), the point estimate alone can put a careful annotator near 0, which only the interval shows
 to be a guess.
 
+The slip floor (``flip_floor``, config ``selector_flip_floor``, default 0): every answer, whoever
+gave it, is taken for a slip with this probability, composed with the annotator's relative flip as
+two flips in a row. It is for the slips the reliability model cannot see: one annotator (nothing
+to weigh it against) or labels without ids. Measured (2026-12-25, journal): with one synthetic
+human wrong 20% of the time on the Pusher, plain Bradley-Terry learns the slips by heart (training
+accuracy 0.89-0.97 against 0.59-0.64 held out) and ranks 0.65-0.69 of the pairs right; with a floor
+of 0.1, 0.83-0.88, and clean answers lose nothing. But on FourRooms, where a few hundred labels
+decide a run and f is underfit rather than overfit, the floor damps exactly the answers that
+correct f at the frontier and costs labels (clean 260 against 200; 20% mistakes 740 against 420),
+so it is off by default.
+
 Why EM and not gradient: fitted by gradient beside f (an earlier version), the flip probabilities
 of a crowd of many annotators with few answers each could outrun f at the start and settle on the
 mirror solution (every e near 1, f backwards). The typical annotator is the reference because the
