@@ -56,10 +56,10 @@ two flips in a row. It is for the slips the reliability model cannot see: one an
 to weigh it against) or labels without ids. Measured (2026-12-25, journal): with one synthetic
 human wrong 20% of the time on the Pusher, plain Bradley-Terry learns the slips by heart (training
 accuracy 0.89-0.97 against 0.59-0.64 held out) and ranks 0.65-0.69 of the pairs right; with a floor
-of 0.1, 0.83-0.88, and clean answers lose nothing. But on FourRooms, where a few hundred labels
-decide a run and f is underfit rather than overfit, the floor damps exactly the answers that
-correct f at the frontier and costs labels (clean 260 against 200; 20% mistakes 740 against 420),
-so it is off by default.
+of 0.1, 0.83-0.88, and the same pairs answered cleanly lose little (0.92-0.97 against
+0.94-0.98). But on FourRooms, where a few hundred labels decide a run and f is underfit rather
+than overfit, the floor damps exactly the answers that correct f at the frontier and costs labels
+(clean 260 against 200; 20% mistakes 740 against 420), so it is off by default.
 
 Why EM and not gradient: fitted by gradient beside f (an earlier version), the flip probabilities
 of a crowd of many annotators with few answers each could outrun f at the start and settle on the

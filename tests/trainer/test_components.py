@@ -81,7 +81,7 @@ def _ranking_after_noisy_labels(flip_floor: float) -> float:
 def test_a_slip_floor_keeps_the_goal_selector_from_learning_mistakes_by_heart():
     # plain Bradley-Terry pulls on a wrong answer until f agrees with it; with the floor, an answer f
     # finds very unlikely pulls little (measured on the Pusher: 0.65-0.69 of pairs ranked right
-    # against 0.85-0.89, journal 2026-12-25)
+    # against 0.83-0.88 with a floor of 0.1, journal 2026-12-25)
     plain, floored = _ranking_after_noisy_labels(0.0), _ranking_after_noisy_labels(0.1)
     assert floored > 0.83 and floored > plain + 0.04, (plain, floored)
 
