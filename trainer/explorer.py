@@ -24,11 +24,17 @@ def is_stuck(states: list[np.ndarray], window: int, threshold: float) -> bool:
 
 
 class Explorer:
-    """Runs the policy toward a breadcrumb until reached / stuck / budget, then random actions."""
+    """Runs the policy toward a breadcrumb until reached / stuck / budget, then random actions.
+
+    On the way, each step takes the greedy action (the policy's ``greedy_actor``, fresh per
+    episode) with probability ``greedy_prob`` and samples from the policy otherwise."""
 
     def __init__(self, env: HuGEEnvLike, *, explore_steps: int, sticky_prob: float, stuck_window: int,
-                 stuck_threshold: float, reach_threshold: float):
+                 stuck_threshold: float, reach_threshold: float, greedy_prob: float = 0.0):
+        if not 0.0 <= greedy_prob <= 1.0:
+            raise ValueError(f"return_greedy_prob must be in [0, 1] (a share of the steps), got {greedy_prob}")
         self.env = env
+        self.greedy_prob = greedy_prob
         self.explore_steps = explore_steps
         self.sticky_prob = sticky_prob
         self.stuck_window = stuck_window
@@ -46,8 +52,13 @@ class Explorer:
         reached = stuck = False
         trimmed = 0
         if policy is not None:
+            greedy = policy.greedy_actor() if self.greedy_prob > 0 else None
             while len(actions) < policy_budget:
-                actions.append(policy.act(states[-1], breadcrumb, rng))
+                # (no draw at 0 or 1, so that those runs' random streams are what they were)
+                if greedy is not None and (self.greedy_prob >= 1.0 or rng.random() < self.greedy_prob):
+                    actions.append(greedy(states[-1], breadcrumb))
+                else:
+                    actions.append(policy.act(states[-1], breadcrumb, rng))
                 obs, *_ = env.step(actions[-1])
                 states.append(obs["observation"])
                 if env.reached(obs["achieved_goal"], breadcrumb, self.reach_threshold):

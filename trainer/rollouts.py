@@ -51,7 +51,7 @@ from trainer.types import Trajectory
 def build_explorer(env: HuGEEnvLike, cfg: TrainConfig) -> Explorer:
     return Explorer(env, explore_steps=cfg.explore_steps, sticky_prob=cfg.sticky_prob,
                     stuck_window=cfg.stuck_window, stuck_threshold=stuck_threshold(env, cfg),
-                    reach_threshold=env.success_threshold)
+                    reach_threshold=env.success_threshold, greedy_prob=cfg.return_greedy_prob)
 
 
 def stuck_threshold(env: HuGEEnvLike, cfg: TrainConfig) -> float:

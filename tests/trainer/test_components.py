@@ -302,3 +302,44 @@ def test_greedy_acting_never_repeats_a_choice_that_came_back():
     a, b = np.zeros(2), np.ones(2)
     assert [actor(a, b), actor(b, b)] == [1, 1]  # new states: the argmax
     assert [actor(a, b), actor(a, b), actor(a, b)] == [2, 0, 1]  # back at a: untried ones, by likelihood, then anew
+
+
+class _CountingPolicy(_FixedPreferences):
+    """The fixed preferences, with a sampling ``act`` that counts its calls and always says "up"."""
+
+    def __init__(self):
+        super().__init__(avoid_loops=True)
+        self.sampled = 0
+
+    def act(self, state, goal, rng):
+        self.sampled += 1
+        return 7
+
+
+@pytest.mark.parametrize("greedy_prob", [0.0, 0.5, 1.0])
+def test_the_way_to_the_breadcrumb_takes_the_greedy_action_for_its_share_of_steps(greedy_prob):
+    """return_greedy_prob = 1 goes to the breadcrumb as evaluation would (the loop-free actor round
+    the wall); 0 samples every step, as before; in between, each step is one or the other."""
+    from envs.nav2d import Nav2DEnv
+    from trainer.explorer import Explorer
+
+    layout = "#####\n#S#.#\n#..G#\n#####\n"
+    env = Nav2DEnv(layout, cell_size=1.0, step_size=1.0, success_threshold=0.5, start_noise=0.0, goal_noise=0.0,
+                   max_episode_steps=30, render_mode=None)
+    explorer = Explorer(env, explore_steps=2, sticky_prob=0.0, stuck_window=3, stuck_threshold=0.5,
+                        reach_threshold=0.5, greedy_prob=greedy_prob)
+    obs, _ = env.reset(seed=0)
+    policy = _CountingPolicy()
+    trajectory = explorer.rollout(obs, policy, obs["desired_goal"], policy_budget=20, rng=np.random.default_rng(0))
+    greedy_steps = trajectory.policy_steps + (3 if trajectory.stuck else 0) - policy.sampled  # (stuck: 3 trimmed)
+    if greedy_prob == 1.0:
+        assert trajectory.reached_breadcrumb and policy.sampled == 0
+        assert trajectory.actions[: trajectory.policy_steps].tolist() == [5, 5, 1, 5, 5]
+    elif greedy_prob == 0.0:
+        assert greedy_steps == 0 and not trajectory.reached_breadcrumb  # "up" into the wall: stuck
+        assert trajectory.stuck
+    else:
+        assert greedy_steps > 0 and policy.sampled > 0
+    with pytest.raises(ValueError, match=r"return_greedy_prob must be in \[0, 1\].*got 1.5"):
+        Explorer(env, explore_steps=2, sticky_prob=0.0, stuck_window=3, stuck_threshold=0.5, reach_threshold=0.5,
+                 greedy_prob=1.5)
