@@ -26,8 +26,8 @@ def is_stuck(states: list[np.ndarray], window: int, threshold: float) -> bool:
 class Explorer:
     """Runs the policy toward a breadcrumb until reached / stuck / budget, then random actions.
 
-    On the way, each step takes the greedy action (the policy's ``greedy_actor``, fresh per
-    episode) with probability ``greedy_prob`` and samples from the policy otherwise."""
+    On the way, each step takes the greedy action (the policy's ``greedy_actor`` of its last
+    weights, fresh per episode) with probability ``greedy_prob`` and samples from the policy otherwise."""
 
     def __init__(self, env: HuGEEnvLike, *, explore_steps: int, sticky_prob: float, stuck_window: int,
                  stuck_threshold: float, reach_threshold: float, greedy_prob: float = 0.0):
@@ -52,7 +52,8 @@ class Explorer:
         reached = stuck = False
         trimmed = 0
         if policy is not None:
-            greedy = policy.greedy_actor() if self.greedy_prob > 0 else None
+            # the last weights, as a sampled step's (and a rollout worker's copy, which has no average)
+            greedy = policy.greedy_actor(averaged=False) if self.greedy_prob > 0 else None
             while len(actions) < policy_budget:
                 # (no draw at 0 or 1, so that those runs' random streams are what they were)
                 if greedy is not None and (self.greedy_prob >= 1.0 or rng.random() < self.greedy_prob):

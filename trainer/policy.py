@@ -68,9 +68,14 @@ class _Policy:
                                      1.0 - self.average_decay)
         return float(loss.detach())
 
-    def greedy_actor(self) -> Callable[[np.ndarray, np.ndarray], Any]:
-        """A fresh episode's greedy actor: ``actor(state, goal)`` -> the action (evaluation)."""
-        return lambda state, goal: self.act(state, goal, None)
+    def greedy_actor(self, averaged: bool = True) -> Callable[[np.ndarray, np.ndarray], Any]:
+        """A fresh episode's greedy actor: ``actor(state, goal)`` -> the action, from the weight
+        average (evaluation) or, with ``averaged=False``, from the last weights (exploration's way to
+        a breadcrumb, which acts with the weights it learns from, as a rollout worker's copy does)."""
+        return lambda state, goal: self.greedy_action(state, goal, averaged)
+
+    def greedy_action(self, state: np.ndarray, goal: np.ndarray, averaged: bool = True) -> Any:
+        raise NotImplementedError
 
     def acting_weights(self, greedy: bool) -> dict[str, torch.Tensor]:
         """The weights that act (greedy: the average's), on the CPU, for a rollout worker's copy."""
@@ -113,16 +118,19 @@ class GoalConditionedPolicy(_Policy):
 
     def act(self, state: np.ndarray, goal: np.ndarray, rng: np.random.Generator | None) -> int:
         """Sample an action (or the most likely one when rng is None: greedy evaluation)."""
-        p = self.probabilities(state, goal, greedy=rng is None)
         if rng is None:
-            return int(np.argmax(p))
+            return self.greedy_action(state, goal)
+        p = self.probabilities(state, goal)
         return int(min(np.searchsorted(np.cumsum(p), rng.random() * p.sum()), self.num_actions - 1))
 
-    def greedy_actor(self) -> Callable[[np.ndarray, np.ndarray], int]:
+    def greedy_action(self, state: np.ndarray, goal: np.ndarray, averaged: bool = True) -> int:
+        return int(np.argmax(self.probabilities(state, goal, greedy=averaged)))
+
+    def greedy_actor(self, averaged: bool = True) -> Callable[[np.ndarray, np.ndarray], int]:
         """A fresh episode's greedy actor: ``LoopFreeGreedy`` (or the plain argmax without avoid_loops)."""
         if not self.avoid_loops:
-            return super().greedy_actor()
-        return LoopFreeGreedy(lambda state, goal: self.probabilities(state, goal, greedy=True))
+            return super().greedy_actor(averaged)
+        return LoopFreeGreedy(lambda state, goal: self.probabilities(state, goal, greedy=averaged))
 
     def update(self, batch: PolicyBatch) -> float:
         x = torch.as_tensor(np.concatenate([batch.observations, batch.goals], axis=1), device=self.device)
@@ -183,9 +191,16 @@ class GaussianPolicy(_Policy):
 
     def act(self, state: np.ndarray, goal: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
         """Sample an action (the squashed mean when rng is None: greedy evaluation)."""
+        return self._action(state, goal, rng, averaged=rng is None)
+
+    def greedy_action(self, state: np.ndarray, goal: np.ndarray, averaged: bool = True) -> np.ndarray:
+        return self._action(state, goal, None, averaged=averaged)
+
+    def _action(self, state: np.ndarray, goal: np.ndarray, rng: np.random.Generator | None, *,
+                averaged: bool) -> np.ndarray:
         x = torch.as_tensor(np.concatenate([state, goal])[None], dtype=torch.float32, device=self.device)
         with torch.inference_mode():
-            mean, log_std = (t[0].cpu().numpy().astype(np.float64) for t in self._heads(x, rng is None))
+            mean, log_std = (t[0].cpu().numpy().astype(np.float64) for t in self._heads(x, averaged))
         pre = mean if rng is None else mean + np.exp(log_std) * rng.standard_normal(self.dim)
         return (self.center + self.half * np.tanh(pre)).astype(np.float32)
 

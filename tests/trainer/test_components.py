@@ -234,6 +234,10 @@ def test_greedy_actions_come_from_the_weight_average(discrete):
     np.testing.assert_allclose(again.act(s, g, None), policy.act(s, g, None))
     for a, b in zip(again.greedy_net.parameters(), policy.greedy_net.parameters(), strict=True):
         assert torch.equal(a, b)
+    # exploration's greedy steps act with the last weights, as a rollout worker's copy (no average) does
+    worker = make_policy(space, low, high, low, high, **kwargs)
+    worker.load_acting_weights(policy.acting_weights(greedy=False))
+    np.testing.assert_allclose(policy.greedy_actor(averaged=False)(s, g), worker.greedy_actor()(s, g))
     with pytest.raises(ValueError, match="average_decay"):
         make_policy(space, low, high, low, high, average_decay=1.0, **kwargs)
 
@@ -274,7 +278,7 @@ class _FixedPreferences:
         self.p = np.full(9, 0.01)
         self.p[[5, 1, 7]] = [0.5, 0.3, 0.15]  # right, down, up (action = (dy + 1) * 3 + dx + 1)
 
-    def greedy_actor(self):
+    def greedy_actor(self, averaged=True):
         from trainer.policy import LoopFreeGreedy
 
         if self.avoid_loops:
