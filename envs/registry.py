@@ -73,6 +73,11 @@ def nav2d_map_defaults(settings: dict[str, Any]) -> dict[str, Any]:
             "policy_updates_per_episode": max(1, round(POLICY_UPDATES_PER_STEP * (horizon + explore)))}
 
 
+SAMPLED_RETURN: dict[str, Any] = {"return_greedy_prob": 0.0}
+"""The robot tasks go to the breadcrumb with sampled actions, as every one of their kept runs did:
+the greedy way (the default, measured on the 2-D maps' stability table) has not been measured on
+them yet. The reference uses 0 on its pusher, 0.25 on its kitchen and 1 on its block tasks."""
+
 # The reference settings of the block tasks: 2 random steps, a frontier from 4 (+2 every 200
 # episodes), a goal-selector update every episode (the true goal 10% of the time, as by default).
 PICK_PLACE_DEFAULTS: dict[str, Any] = {
@@ -87,6 +92,7 @@ PICK_PLACE_DEFAULTS: dict[str, Any] = {
     "stuck_window": 2,
     "eval_every": 50,
     "checkpoint_every": 200,
+    **SAMPLED_RETURN,
 }
 
 ENVS: dict[str, EnvSpec] = {
@@ -136,6 +142,7 @@ ENVS: dict[str, EnvSpec] = {
             "policy_lr_final": 1e-4,
             "policy_lr_decay_start": 400_000,
             "policy_lr_decay_steps": 500_000,
+            **SAMPLED_RETURN,
         },
     ),
     "kitchen": EnvSpec(
@@ -161,6 +168,7 @@ ENVS: dict[str, EnvSpec] = {
             "eval_episodes": 1,
             "final_eval_episodes": 1,
             "checkpoint_every": 20,
+            **SAMPLED_RETURN,
         },
     ),
     "block_stacking": EnvSpec(

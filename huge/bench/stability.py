@@ -11,7 +11,14 @@ import math
 import sys
 from pathlib import Path
 
-from huge.bench.common import median, number, read_kept_runs, read_record, update_section
+from huge.bench.common import (
+    median,
+    number,
+    read_kept_runs,
+    read_record,
+    record_note,
+    update_section,
+)
 from huge.bench.robots import PROTOCOL
 from huge.bench.training import TrainingRun, acting_note, check_config, train_and_keep
 from trainer.config import TrainConfig
@@ -130,7 +137,7 @@ def stability_table(kept: Path) -> str:
             by_task.setdefault(task, []).append(_with_held_from(folder / name, s))
         lines.append(f"`{record['command']}` ({record['date']}; {record['machine']}; {record['jobs']} runs side by "
                      f"side; about {record['elapsed_s']} s in all)."
-                     + acting_note([s for runs in by_task.values() for s in runs]))
+                     + record_note(record) + acting_note([s for runs in by_task.values() for s in runs]))
         rows += [_row(task, by_task.get(task, []), f"{record['budgets'][task]:,} env steps") for task in record["tasks"]]
     for env in ROBOT_ROWS:
         robot = read_record(kept / env)

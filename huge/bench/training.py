@@ -22,6 +22,10 @@ ACTING_ONLY = {"greedy_avoids_loops": False}
 """Fields that change only how a run's evaluations act, not what it trains on, each with the value
 a run that predates the field acted with. A kept run that differs from its bench's command only
 there is not refused; its table says how its evaluations acted (``acting_note``)."""
+PREDATES = {"return_greedy_prob": 0.0, **ACTING_ONLY}
+"""Fields whose default changed after kept runs were made without them, each with the value such a
+run trained or acted with (not today's default): a kept run that does not record
+``return_greedy_prob`` went to its breadcrumbs with sampled actions."""
 
 
 def acting_note(runs: list[dict], whose: str = "its") -> str:
@@ -37,13 +41,13 @@ def acting_note(runs: list[dict], whose: str = "its") -> str:
 
 def config_differences(saved: dict, expected: TrainConfig, *, acting: bool = False) -> list[str]:
     """Fields where a run's saved configuration differs from ``expected``, as "name: saved (bench: expected)".
-    A field the run does not record (it predates the field) counts as its default, except that an
-    ``ACTING_ONLY`` field counts as the value such a run acted with. Those fields are compared only
+    A field the run does not record (it predates the field) counts as its default, except that a
+    ``PREDATES`` field counts as the value such a run trained or acted with. Those fields are compared only
     with ``acting`` (a run to reuse must act as the bench's command would; a kept run for a table
     need not, since its table says how it acted)."""
     want = {k: v for k, v in json.loads(json.dumps(expected.to_dict())).items()
             if k not in WHERE_NOT_WHAT and (acting or k not in ACTING_ONLY)}
-    defaults = {**json.loads(json.dumps(TrainConfig(env=expected.env).to_dict())), **ACTING_ONLY}
+    defaults = {**json.loads(json.dumps(TrainConfig(env=expected.env).to_dict())), **PREDATES}
     have = json.loads(json.dumps(saved, default=str))
     return [f"{name}: {have.get(name, defaults[name])!r} (bench: {value!r})" for name, value in want.items()
             if have.get(name, defaults[name]) != value]

@@ -101,3 +101,21 @@ def test_a_run_that_predates_the_loop_free_actor_is_kept_and_its_table_says_how_
     assert acting_note([{"config": new}]) == ""
     assert "Its runs predate `greedy_avoids_loops`" in acting_note([{"config": old}, {"config": old}])
     assert acting_note([{"config": old}, {"config": new}]).startswith(" 1 of its 2 runs predate")
+
+
+def test_a_run_that_predates_the_greedy_way_to_the_breadcrumb_reads_as_sampled():
+    """return_greedy_prob's default became 1 after runs were kept without the field: such a run
+    went to its breadcrumbs with sampled actions, so it is refused where a table's command now
+    gives the greedy way, and taken where the command sets 0 (or the env keeps 0, as the robots do)."""
+    from huge.bench.training import config_differences
+    from trainer.config import TrainConfig
+
+    expected = TrainConfig.for_env("four_rooms", seed=0)
+    assert expected.return_greedy_prob == 1.0
+    old = {k: v for k, v in json.loads(json.dumps(expected.to_dict())).items() if k != "return_greedy_prob"}
+    assert config_differences(old, expected) == ["return_greedy_prob: 0.0 (bench: 1.0)"]
+    assert config_differences(old, TrainConfig.for_env("four_rooms", seed=0, return_greedy_prob=0.0)) == []
+    pusher = TrainConfig.for_env("pusher", seed=0)
+    assert pusher.return_greedy_prob == 0.0
+    assert config_differences({k: v for k, v in json.loads(json.dumps(pusher.to_dict())).items()
+                               if k != "return_greedy_prob"}, pusher) == []

@@ -33,7 +33,8 @@ def test_counts_every_env_step_trimmed_ones_too_and_writes_the_summary(tmp_path,
     real_make_env = trainer.loop.make_env
     monkeypatch.setattr(trainer.loop, "make_env", lambda *a, **k: made.append(counting(real_make_env(*a, **k)))
                         or made[-1])
-    run = HuGE(tiny_config(max_env_steps=500), tmp_path)
+    # (sampled ways to the breadcrumb, which run into walls and get trimmed; greedy ones seldom do)
+    run = HuGE(tiny_config(max_env_steps=500, return_greedy_prob=0.0), tmp_path)
     summary = run.train()
     lengths = run.buffer.lengths[: run.buffer.size]
     # every call to env.step counts: exploration's (stuck steps trimmed from the stored trajectories
