@@ -30,7 +30,7 @@ class Explorer:
     weights, fresh per episode) with probability ``greedy_prob`` and samples from the policy otherwise."""
 
     def __init__(self, env: HuGEEnvLike, *, explore_steps: int, sticky_prob: float, stuck_window: int,
-                 stuck_threshold: float, reach_threshold: float, greedy_prob: float = 0.0):
+                 stuck_threshold: float, reach_threshold: float, greedy_prob: float):
         if not 0.0 <= greedy_prob <= 1.0:
             raise ValueError(f"return_greedy_prob must be in [0, 1] (a share of the steps), got {greedy_prob}")
         self.env = env
