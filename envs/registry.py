@@ -74,9 +74,13 @@ def nav2d_map_defaults(settings: dict[str, Any]) -> dict[str, Any]:
 
 
 SAMPLED_RETURN: dict[str, Any] = {"return_greedy_prob": 0.0}
-"""The robot tasks go to the breadcrumb with sampled actions, as every one of their kept runs did:
-the greedy way (the default, measured on the 2-D maps' stability table) has not been measured on
-them yet. The reference uses 0 on its pusher, 0.25 on its kitchen and 1 on its block tasks."""
+"""The robot tasks go to the breadcrumb with sampled actions, as every one of their kept runs did.
+The greedy way (the default, from the 2-D maps' stability table) was probed on two of them
+(journal, 2026-12-25, session 34) and is worse there: the greedy policy's action often moves
+nothing (stuck in 30-59% of the episodes against 9-27% sampled), and the evaluations lag the
+sampled runs' at the same env steps (Bandu 4.81 / 3.30 against 3.86 / 2.02 at 18k, the Pusher
+0.70 / 0.55 against 0.39 / 0.31 at 200-230k). The reference uses 0 on its pusher, 0.25 on its
+kitchen and 1 on its block tasks."""
 
 # The reference settings of the block tasks: 2 random steps, a frontier from 4 (+2 every 200
 # episodes), a goal-selector update every episode (the true goal 10% of the time, as by default).

@@ -41,7 +41,10 @@ careful annotators too; 690 with adversaries, 840 and 540 on two careless seeds)
 What it is worth (2026-12-24): on the Pusher under 30% adversaries, the task (final distance
 0.138, against 0.719 for plain Bradley-Terry, whose f learnt the flipped answers by heart); on
 FourRooms over ten seeds, no labels (530 to success against plain's 385): a few hundred labels
-rank poorly either way, and the adversaries are believed flipped only after a few hundred. Two
+rank poorly either way, and the adversaries are believed flipped only after a few hundred. Since
+the greedy way to the breadcrumb (2026-12-25) FourRooms is solved in 100-400 labels and the model
+costs labels there (ten seeds: 470 against 340 with adversaries, 445 against 295 with a careless
+crowd, Mann-Whitney p = 0.36 and 0.009). Two
 rules that decide sooner (calibration pairs asked five times; an empirical-Bayes prior over r on
 a grid) did not help there either (journal).
 
