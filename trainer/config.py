@@ -68,7 +68,8 @@ class TrainConfig:
     kitchen, 0 in its pusher). 0 samples every step; the random exploration after it is unchanged.
     A sampled way strays over a long route: on the Maze and the spiral it reached the breadcrumb in
     24-54% of episodes, so the goal was explored late and the greedy policy passed before it held
-    (the stability table; journal, 2026-12-25). The robot tasks keep 0 (envs/registry.py)."""
+    (the stability table; journal, 2026-12-25). The robot tasks keep 0 (envs/registry.py), where
+    the greedy way got stuck more; on FetchReach it was unsteady (docs/benchmarks/tables.md)."""
     random_episodes: int = 10
     """The first episodes act at random only, to fill the buffer."""
     frontier_start: int | None = None
