@@ -73,14 +73,18 @@ def nav2d_map_defaults(settings: dict[str, Any]) -> dict[str, Any]:
             "policy_updates_per_episode": max(1, round(POLICY_UPDATES_PER_STEP * (horizon + explore)))}
 
 
-SAMPLED_RETURN: dict[str, Any] = {"return_greedy_prob": 0.0}
-"""The robot tasks go to the breadcrumb with sampled actions, as every one of their kept runs did.
-The greedy way (the default, from the 2-D maps' stability table) was probed on two of them
-(journal, 2026-12-25, session 34) and is worse there: the greedy policy's action often moves
-nothing (stuck in 30-59% of the episodes against 9-27% sampled), and the evaluations lag the
-sampled runs' at the same env steps (Bandu 4.81 / 3.30 against 3.86 / 2.02 at 18k, the Pusher
-0.70 / 0.55 against 0.39 / 0.31 at 200-230k). The reference uses 0 on its pusher, 0.25 on its
-kitchen and 1 on its block tasks."""
+GREEDY_RETURN: dict[str, Any] = {"return_greedy_prob": 1.0}
+"""The 2-D maps (FourRooms, the Maze, a user's map) go to the breadcrumb with the greedy actor's
+actions, as the reference's 2-D mazes do. A sampled way strays over a long route: on the Maze and
+the spiral it reached the breadcrumb in 24-54% of episodes, the greedy one in 90-98%, and the Maze
+and the spiral then met the stability target; FourRooms was solved in 5,432 env steps and 120
+labels against 13,605 and 280 (journal, 2026-12-25). Everywhere else the default samples
+(``TrainConfig.return_greedy_prob``): the greedy way was worse on each other kind of task it was
+probed on. On Bandu and the Pusher the greedy policy's action often moves nothing (stuck in
+30-59% of the episodes against 9-27% sampled) and the evaluations lag the sampled runs' at the
+same env steps (Bandu 4.81 / 3.30 against 3.86 / 2.02 at 18k, the Pusher 0.70 / 0.55 against
+0.39 / 0.31 at 200-230k; journal, session 34); on FetchReach (a Gaussian policy) only 21% of the
+evaluations after the first pass passed and the run ended at 0.75, where sampled runs end at 1.00."""
 
 # The reference settings of the block tasks: 2 random steps, a frontier from 4 (+2 every 200
 # episodes), a goal-selector update every episode (the true goal 10% of the time, as by default).
@@ -96,7 +100,6 @@ PICK_PLACE_DEFAULTS: dict[str, Any] = {
     "stuck_window": 2,
     "eval_every": 50,
     "checkpoint_every": 200,
-    **SAMPLED_RETURN,
 }
 
 ENVS: dict[str, EnvSpec] = {
@@ -109,6 +112,7 @@ ENVS: dict[str, EnvSpec] = {
             # learn the route and then lose it again (seed 3 flipped between success 0 and 1 for 60k
             # steps); at 2.5e-4 all 5 seeds are solved (BENCHMARKS.md, noise table)
             "policy_lr": 2.5e-4,
+            **GREEDY_RETURN,
         },
     ),
     "maze": EnvSpec(
@@ -124,6 +128,7 @@ ENVS: dict[str, EnvSpec] = {
             # pairs among the newest trajectories keep the selector sharp at the frontier
             "label_last_trajectories": 20,
             "eval_every": 25,
+            **GREEDY_RETURN,
         },
     ),
     "pusher": EnvSpec(
@@ -146,7 +151,6 @@ ENVS: dict[str, EnvSpec] = {
             "policy_lr_final": 1e-4,
             "policy_lr_decay_start": 400_000,
             "policy_lr_decay_steps": 500_000,
-            **SAMPLED_RETURN,
         },
     ),
     "kitchen": EnvSpec(
@@ -172,7 +176,6 @@ ENVS: dict[str, EnvSpec] = {
             "eval_episodes": 1,
             "final_eval_episodes": 1,
             "checkpoint_every": 20,
-            **SAMPLED_RETURN,
         },
     ),
     "block_stacking": EnvSpec(
@@ -199,6 +202,7 @@ ENVS: dict[str, EnvSpec] = {
         name="nav2d",
         gym_id="huge/Nav2D-v0",
         description="2-D point on any ASCII map given with --layout FILE",
+        train_defaults=GREEDY_RETURN,
         scaled_defaults=nav2d_map_defaults,
     ),
 }

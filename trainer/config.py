@@ -61,15 +61,14 @@ class TrainConfig:
     """Random actions after the policy phase (paper: 'Execute pi_random for H timesteps')."""
     sticky_prob: float = 0.5
     """Probability that a random exploration action repeats the previous one."""
-    return_greedy_prob: float = 1.0
+    return_greedy_prob: float = 0.0
     """Share of the policy phase's steps (the way to the breadcrumb) that take the greedy action,
     as evaluation does (``policy.greedy_actor()``), instead of one sampled from the policy: the
-    reference's ``epsilon_greedy_rollout`` (1 in its common settings and 2-D mazes, 0.25 in its
-    kitchen, 0 in its pusher). 0 samples every step; the random exploration after it is unchanged.
-    A sampled way strays over a long route: on the Maze and the spiral it reached the breadcrumb in
-    24-54% of episodes, so the goal was explored late and the greedy policy passed before it held
-    (the stability table; journal, 2026-12-25). The robot tasks keep 0 (envs/registry.py), where
-    the greedy way got stuck more; on FetchReach it was unsteady (docs/benchmarks/tables.md)."""
+    reference's ``epsilon_greedy_rollout`` (1 in its 2-D mazes and block tasks, 0.25 in its kitchen,
+    0 in its pusher). 0 samples every step; the random exploration after it is unchanged. The 2-D
+    maps, a user's included, take 1 (``envs.registry.GREEDY_RETURN``: a sampled way strays over a
+    long route); every other task samples, since the greedy way was worse on each one probed (the
+    robots got stuck, FetchReach was unsteady). On a task of your own, compare both."""
     random_episodes: int = 10
     """The first episodes act at random only, to fill the buffer."""
     frontier_start: int | None = None

@@ -104,9 +104,10 @@ def test_a_run_that_predates_the_loop_free_actor_is_kept_and_its_table_says_how_
 
 
 def test_a_run_that_predates_the_greedy_way_to_the_breadcrumb_reads_as_sampled():
-    """return_greedy_prob's default became 1 after runs were kept without the field: such a run
+    """The 2-D maps' return_greedy_prob became 1 after runs were kept without the field: such a run
     went to its breadcrumbs with sampled actions, so it is refused where a table's command now
-    gives the greedy way, and taken where the command sets 0 (or the env keeps 0, as the robots do)."""
+    gives the greedy way, and taken where the command sets 0 or the task samples by default (the
+    robots, a user's task)."""
     from huge.bench.training import config_differences
     from trainer.config import TrainConfig
 

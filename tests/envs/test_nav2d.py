@@ -190,3 +190,15 @@ def test_a_users_map_explores_for_a_fifth_of_its_horizon():
     assert updates(policy_updates_per_episode=7) == 7
     # the shipped maps keep their own settings
     assert TrainConfig.for_env("four_rooms").explore_steps == 15 and TrainConfig.for_env("maze").explore_steps == 40
+
+
+def test_the_maps_go_to_the_breadcrumb_greedily_and_every_other_task_samples():
+    """return_greedy_prob: 1 on the 2-D maps (the shipped ones and a user's), 0 on the robots and on
+    a user's own task (where the greedy way was probed, it was worse); what the user sets wins."""
+    from trainer.config import TrainConfig
+
+    for env, settings in [("four_rooms", {}), ("maze", {}), ("nav2d", {"layout": TINY_MAP})]:
+        assert TrainConfig.for_env(env, **settings).return_greedy_prob == 1.0, env
+    for env in ["pusher", "kitchen", "block_stacking", "bandu", "examples.reacher:ReacherEnv", "gym:FetchReach-v4"]:
+        assert TrainConfig.for_env(env).return_greedy_prob == 0.0, env
+    assert TrainConfig.for_env("four_rooms", return_greedy_prob=0.25).return_greedy_prob == 0.25
