@@ -143,6 +143,11 @@ class TrainConfig:
     """The synthetic annotators' profiles, PROFILE:FRACTION,... (oracle, adversarial, lazy, random)."""
     reliability_model: bool = True
     """Learn each annotator's reliability with the goal selector, wherever labels carry annotator ids."""
+    reliability_given: bool = False
+    """A benchmark's bound, not a way to train: the reliability model's flips are the synthetic
+    crowd's true ones (each annotator's profile: an adversary answers backwards, a lazy or random
+    one carries nothing) instead of fitted from the answers, so a run shows what a model that knew
+    the crowd would save. Needs the synthetic crowd (annotators > 0) and the reliability model."""
     selector_flip_floor: float = 0.0
     """The share of answers the goal selector takes for slips, whoever gave them: its likelihood is
     Bradley-Terry's mixed with its mirror image, (1 - e) BT + e (1 - BT), so an answer f finds very

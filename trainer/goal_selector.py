@@ -157,6 +157,7 @@ class GoalSelector:
         self.estimated_flips = torch.zeros(0, device=device)  # r_a's point estimate (reported)
         self.lower_flips = torch.zeros(0, device=device)  # r_a from e_a - SIGNIFICANCE standard errors
         self.upper_flips = torch.zeros(0, device=device)  # and from e_a + SIGNIFICANCE
+        self.given_flips: dict[str, float] = {}  # annotator id -> true relative flip (reliability_given)
         self.skipped = 0
         # the E step's judgements, P(right) by the fold net that did not train on each training pair, and
         # where the next update's turn of re-judging the older ones starts
@@ -197,6 +198,14 @@ class GoalSelector:
             self.lower_flips = torch.cat([self.lower_flips, torch.zeros(1, device=self.device)])
             self.upper_flips = torch.cat([self.upper_flips, torch.zeros(1, device=self.device)])
         return self.annotators[annotator]
+
+    def give_flips(self, flips: dict[str, float]) -> None:
+        """Train f (and the fold nets) with these annotators' relative flips instead of the fitted
+        ones: a benchmark's bound (config reliability_given). The reported estimates are still
+        fitted from the answers."""
+        if not self.reliability:
+            raise ValueError("given flips need the reliability model")
+        self.given_flips = dict(flips)
 
     def reliabilities(self) -> dict[str, float]:
         """Each annotator's estimated reliability, 1 - the point estimate of its flip probability
@@ -291,6 +300,10 @@ class GoalSelector:
         # (copied out of inference mode: f's loss needs tensors autograd can save)
         self.flips, self.relative_flips, self.estimated_flips = flips.clone(), believed.clone(), point.clone()
         self.lower_flips, self.upper_flips = lower.clone(), upper.clone()
+        if self.given_flips:
+            given = [self.given_flips.get(a) for a in self.annotators]
+            self.relative_flips = torch.tensor([r if r is not None else float(believed[i]) for i, r in enumerate(given)],
+                                               device=self.device)
 
     def _judge(self, left, right, goal) -> torch.Tensor:
         """P(right) of every training pair by the fold net that did not train on it. Each update

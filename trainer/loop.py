@@ -28,6 +28,7 @@ from trainer.buffer import ReplayBuffer
 from trainer.config import TrainConfig
 from trainer.evaluate import EvalResult, protocol_figures
 from trainer.feedback import (
+    TRUE_RELIABILITY,
     FeedbackSource,
     OracleFeedback,
     ReplayFeedback,
@@ -140,6 +141,8 @@ class HuGE:
         self._broker = broker
         self._server_token = server_token
         self.feedback = self._make_feedback() if cfg.mode == Mode.HUGE else None
+        if cfg.reliability_given:
+            self.goal_selector.give_flips(self._true_flips())
         self.counters = Counters()
         self.history: list[dict[str, Any]] = []
         self.breadcrumbs: list[np.ndarray] = []
@@ -175,6 +178,15 @@ class HuGE:
             except ValueError as exc:
                 raise ConfigError(str(exc)) from None
         raise ConfigError(f"unknown feedback {cfg.feedback!r}; expected 'oracle', 'replay:FILE' or 'crowd'")
+
+    def _true_flips(self) -> dict[str, float]:
+        """Each synthetic annotator's true flip relative to a careful one, for reliability_given."""
+        if not (self.cfg.reliability_model and isinstance(self.feedback, SyntheticCrowdFeedback)):
+            raise ConfigError("reliability_given takes the true profiles of the synthetic crowd: it needs "
+                              f"feedback 'oracle' with annotators > 0 and the reliability model on (got feedback "
+                              f"{self.cfg.feedback!r}, annotators {self.cfg.annotators}, reliability_model "
+                              f"{self.cfg.reliability_model}); set --annotators N, or leave reliability_given off")
+        return {a: 1.0 - TRUE_RELIABILITY.get(profile, 1.0) for a, profile in self.feedback.profiles.items()}
 
     # =============================================================================================
     def train(self, on_progress: Callable[[Progress], None] | None = None) -> dict[str, Any]:

@@ -38,10 +38,12 @@ VARIANTS: dict[str, dict] = {
     "model-disagreement": {"reliability_model": True, "query_selection": "disagreement"},
     "plain-floor-random": {"reliability_model": False, "query_selection": "random", "selector_flip_floor": SLIP_FLOOR},
     "model-floor-random": {"reliability_model": True, "query_selection": "random", "selector_flip_floor": SLIP_FLOOR},
+    "bound-random": {"reliability_model": True, "reliability_given": True, "query_selection": "random"},
 }
 """How the trainer takes them: with the reliability model or not (plain: Bradley-Terry alone), random
 or disagreement query selection, and with the floor variants a goal selector that takes a tenth of
-all answers for slips."""
+all answers for slips. The bound is the reliability model given the crowd's true profiles instead
+of fitting them (``reliability_given``): what a model that knew who is who would save."""
 
 
 def runs_on_its_own(condition: str, variant: str) -> bool:
@@ -53,7 +55,7 @@ def runs_on_its_own(condition: str, variant: str) -> bool:
 
 def plain_twin(variant: str) -> str:
     """The variant with the same query selection and no reliability model."""
-    return variant.replace("model-", "plain-", 1)
+    return variant.replace("model-", "plain-", 1).replace("bound-", "plain-", 1)
 
 
 def baseline_variant(variant: str) -> str:

@@ -201,6 +201,27 @@ def test_a_run_with_synthetic_annotators_reports_each_one(tmp_path):
     assert resumed.goal_selector.reliabilities() == run.goal_selector.reliabilities()
 
 
+def test_the_bound_trains_with_the_crowds_true_flips_and_still_reports_fitted_estimates(tmp_path):
+    """reliability_given (a benchmark's bound): f and the fold nets believe each annotator's true
+    flip (an adversary 1, a lazy or random one 1/2, a careful one 0) from the first update, while
+    the reported estimates are still fitted from the answers; without a synthetic crowd it is refused."""
+    from trainer.loop import ConfigError
+
+    mix = "oracle:0.5,adversarial:0.25,lazy:0.25"
+    run = HuGE(tiny_config(annotators=8, crowd_mix=mix, reliability_given=True, max_env_steps=600), tmp_path)
+    run.train()
+    selector, profiles = run.goal_selector, run.feedback.profiles
+    truth = {"oracle": 0.0, "adversarial": 1.0, "lazy": 0.5}
+    believed = selector.relative_flips.cpu().numpy()
+    assert selector.annotators and all(believed[i] == truth[profiles[a]] for a, i in selector.annotators.items())
+    reported = selector.reliabilities()  # fitted from the answers, not the truth
+    assert reported == pytest.approx({a: 1 - selector.estimated_flips[i].item() for a, i in selector.annotators.items()})
+    assert any(r not in (0.0, 0.5, 1.0) for r in reported.values())
+    for settings in ({"annotators": 0}, {"annotators": 4, "reliability_model": False}):
+        with pytest.raises(ConfigError, match="reliability_given takes the true profiles of the synthetic crowd"):
+            HuGE(tiny_config(reliability_given=True, **settings), tmp_path / "refused")
+
+
 def test_disagreement_selection_asks_where_the_ensemble_is_least_sure(tmp_path):
     run = HuGE(tiny_config(query_selection="disagreement", max_env_steps=600), tmp_path)
     assert len(run.goal_selector.nets) == 3
