@@ -336,7 +336,8 @@ def bench_labels(
                                                  "adversarial30, careless40.")] =
         "clean,sigma0.5,sigma1,mistake0.2,adversarial30,careless40",
     variants: Annotated[str, typer.Option(help="Comma-separated: plain-random, model-random, plain-disagreement, "
-                                               "model-disagreement, plain-floor-random, model-floor-random.")] =
+                                               "model-disagreement, plain-floor-random, model-floor-random, "
+                                               "bound-random (the model given the crowd's true profiles: a bound).")] =
         "plain-random,model-random,plain-disagreement,model-disagreement",
     seeds: Annotated[str, typer.Option(help="Seeds: '0-4' or '0,1,2'.")] = "0-4",
     max_env_steps: Annotated[int, typer.Option("--max-env-steps", "--steps", "-n", min=1)] = 100_000,

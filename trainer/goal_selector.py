@@ -44,7 +44,8 @@ FourRooms over ten seeds, no labels (530 to success against plain's 385): a few 
 rank poorly either way, and the adversaries are believed flipped only after a few hundred. Since
 the greedy way to the breadcrumb (2026-12-25) FourRooms is solved in 100-400 labels and the model
 costs labels there (ten seeds: 470 against 340 with adversaries, 445 against 295 with a careless
-crowd, Mann-Whitney p = 0.36 and 0.009). Two
+crowd, Mann-Whitney p = 0.36 and 0.009), where f given the true flips (``give_flips``, a
+benchmark's bound) needs 245 with adversaries: the gap is the adversaries' slow belief. Two
 rules that decide sooner (calibration pairs asked five times; an empirical-Bayes prior over r on
 a grid) did not help there either (journal).
 
