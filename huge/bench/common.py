@@ -96,14 +96,33 @@ def fresh_database(admin_url: str) -> tuple[str, Callable[[], None]]:
     return admin_url.rsplit("/", 1)[0].replace("postgresql://", "postgresql+psycopg://", 1) + "/" + name, drop
 
 
-def update_section(path: Path, key: str, section: str) -> None:
-    """Replace the section marked ``key`` in the markdown file, or append it."""
+FURTHER_TABLES = Path("docs/benchmarks/tables.md")
+"""The page of further tables, beside the main page (BENCHMARKS.md) that summarises them."""
+
+
+def _marks(path: Path, key: str) -> bool:
+    return path.exists() and f"<!-- bench:{key} -->" in path.read_text()
+
+
+def page_holding(path: Path, key: str) -> Path:
+    """The page a bench's section goes to: ``path``, unless ``path`` does not mark the section and the
+    page of further tables beside it does (a rerun of a table that lives there lands there, not as
+    a second copy at the end of the main page)."""
+    further = path.parent / FURTHER_TABLES
+    return further if not _marks(path, key) and _marks(further, key) else path
+
+
+def update_section(path: Path, key: str, section: str) -> Path:
+    """Replace the section marked ``key`` in the markdown file (or in the page of further tables
+    beside it, where that one holds it: ``page_holding``), or append it; returns the page written."""
+    path = page_holding(path, key)
     begin, end = f"<!-- bench:{key} -->", f"<!-- /bench:{key} -->"
     block = f"{begin}\n{section}{end}\n"
     text = path.read_text() if path.exists() else "# Benchmarks\n\n"
     pattern = re.compile(re.escape(begin) + r".*?" + re.escape(end) + r"\n?", re.S)
     text = pattern.sub(lambda _: block, text) if pattern.search(text) else text.rstrip("\n") + "\n\n" + block
     path.write_text(text)
+    return path
 
 
 # --- the kept runs: docs/benchmarks/runs/<table>/ holds bench.json (the command, date, machine and the

@@ -13,6 +13,7 @@ from envs.task import is_outside, signature
 from huge.bench.common import (
     median,
     number,
+    page_holding,
     picture,
     read_kept_runs,
     read_record,
@@ -71,10 +72,11 @@ def run_nav_bench(*, env: str, modes: list[str], seeds: list[int], max_env_steps
                   f"budget {max_env_steps:,} env steps")
     train_and_keep(runs, kept / table, record, jobs=jobs, reuse=reuse, console=console, ray_address=ray_address)
     draw(kept / table, kept.parent / f"{table}-curves.png")
-    section = nav_table(kept / table, page=benchmarks_file)
-    update_section(benchmarks_file, f"nav:{table}", section)
+    page = page_holding(benchmarks_file, f"nav:{table}")  # (the section's links are relative to its page)
+    section = nav_table(kept / table, page=page)
+    update_section(page, f"nav:{table}", section)
     console.print(section)
-    console.print(f"kept in {kept / table}; table in {benchmarks_file}; curves: {kept.parent / f'{table}-curves.png'}")
+    console.print(f"kept in {kept / table}; table in {page}; curves: {kept.parent / f'{table}-curves.png'}")
 
 
 def draw(folder: Path, png: Path) -> None:

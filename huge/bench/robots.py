@@ -20,6 +20,7 @@ from huge.bench.common import (
     machine_description,
     median,
     number,
+    page_holding,
     picture,
     read_kept_runs,
     read_record,
@@ -128,9 +129,10 @@ def run_robot_bench(*, envs: list[str], seeds: list[int], max_minutes: float, jo
                                       "date": dt.date.today().isoformat(), "machine": machine_description(),
                                       "elapsed_s": round(elapsed)})
         draw(kept / name, kept.parent / f"{name}-curves.png")
-    key, section = (("robots:crowd", robots_crowd_table(kept, page=benchmarks_file)) if crowd else
-                    ("robots", robots_table(kept, page=benchmarks_file)))
-    update_section(benchmarks_file, key, section)
+    key = "robots:crowd" if crowd else "robots"
+    page = page_holding(benchmarks_file, key)  # (the section's links are relative to its page)
+    section = robots_crowd_table(kept, page=page) if crowd else robots_table(kept, page=page)
+    update_section(page, key, section)
     console.print(section)
 
 

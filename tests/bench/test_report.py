@@ -120,3 +120,21 @@ def test_a_run_that_predates_the_greedy_way_to_the_breadcrumb_reads_as_sampled()
     assert pusher.return_greedy_prob == 0.0
     assert config_differences({k: v for k, v in json.loads(json.dumps(pusher.to_dict())).items()
                                if k != "return_greedy_prob"}, pusher) == []
+
+
+def test_a_bench_rerun_updates_its_table_where_the_page_of_further_tables_holds_it(tmp_path):
+    """A table that lives on docs/benchmarks/tables.md is replaced there when its bench writes to the
+    main page (the default --benchmarks-file), not appended to the main page a second time; one that
+    neither page marks is appended to the main page."""
+    from huge.bench.common import update_section
+
+    main, further = tmp_path / "BENCHMARKS.md", tmp_path / "docs" / "benchmarks" / "tables.md"
+    further.parent.mkdir(parents=True)
+    main.write_text("# Benchmarks\n\n<!-- bench:envs -->\nold envs\n<!-- /bench:envs -->\n")
+    further.write_text("# More\n\n<!-- bench:labels:x -->\nold x\n<!-- /bench:labels:x -->\n\nprose\n")
+    assert update_section(main, "labels:x", "new x\n") == further
+    assert further.read_text() == "# More\n\n<!-- bench:labels:x -->\nnew x\n<!-- /bench:labels:x -->\n\nprose\n"
+    assert update_section(main, "envs", "new envs\n") == main
+    assert update_section(main, "labels:y", "y\n") == main
+    assert main.read_text() == ("# Benchmarks\n\n<!-- bench:envs -->\nnew envs\n<!-- /bench:envs -->\n\n"
+                                "<!-- bench:labels:y -->\ny\n<!-- /bench:labels:y -->\n")
