@@ -301,10 +301,9 @@ class GoalSelector:
         # (copied out of inference mode: f's loss needs tensors autograd can save)
         self.flips, self.relative_flips, self.estimated_flips = flips.clone(), believed.clone(), point.clone()
         self.lower_flips, self.upper_flips = lower.clone(), upper.clone()
-        if self.given_flips:
-            given = [self.given_flips.get(a) for a in self.annotators]
-            self.relative_flips = torch.tensor([r if r is not None else float(believed[i]) for i, r in enumerate(given)],
-                                               device=self.device)
+        if self.given_flips:  # (the annotators in index order; one not given keeps its fitted belief)
+            self.relative_flips = torch.tensor([self.given_flips.get(a, float(believed[i]))
+                                                for i, a in enumerate(self.annotators)], device=self.device)
 
     def _judge(self, left, right, goal) -> torch.Tensor:
         """P(right) of every training pair by the fold net that did not train on it. Each update
